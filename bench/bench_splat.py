@@ -1,0 +1,137 @@
+"""Benchmark of the contact splat renderer against the NumPy loop reference.
+
+Frames/s for N contacts per frame at 256x256 (batch 1 and 1024 by default), the NumPy reference's
+frames/s on the same scenes, and the memory floor of the batched call: the output's bytes over
+the device-to-device copy bandwidth measured in the same run (bytes read + written per second).
+
+    python -m bench.bench_splat [--out runs/bench_splat.json] [--ns 8,64,256] [--batches 1,1024]
+
+Prints a table and writes JSON (device, jax version, commit, every row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import chronodreamer_jax  # noqa: F401  (sets the CPU XLA flag before jax starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax.splat import Camera, SplatConfig, render_contact_splat
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from tests.splat_reference import render_contact_splat_reference  # noqa: E402
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=5).stdout.strip()
+        return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return os.environ.get("BENCH_COMMIT", "unknown")
+
+
+def random_scenes(rng, batch, n, cfg):
+    """Contacts spread over the view of a camera at the origin looking along +x (world = camera)."""
+    depth = rng.uniform(0.3, 1.5, size=(batch, n))
+    lateral = rng.uniform(-0.55, 0.55, size=(batch, n, 2)) * depth[..., None]
+    points = np.concatenate([depth[..., None], lateral], axis=-1).astype(np.float32)
+    forces = (rng.normal(size=(batch, n, 3)) * rng.uniform(0, 1.5 * cfg.m_max, (batch, n, 1))).astype(np.float32)
+    valid = rng.uniform(size=(batch, n)) < 0.9
+    f = (cfg.height / 2) / np.tan(np.deg2rad(30.0))
+    cam = Camera(np.zeros((batch, 3), np.float32), np.tile(np.eye(3, dtype=np.float32), (batch, 1, 1)),
+                 np.full(batch, f, np.float32), np.full(batch, f, np.float32),
+                 np.full(batch, (cfg.width - 1) / 2, np.float32), np.full(batch, (cfg.height - 1) / 2, np.float32))
+    return points, forces, valid, cam
+
+
+def time_call(fn, *args, min_repeats=3, min_seconds=1.0):
+    """Median seconds per call after a warm-up (compile) call; blocks on the result."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_repeats or time.perf_counter() - start < min_seconds:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+        if len(times) >= 200:
+            break
+    return float(np.median(times))
+
+
+def copy_bandwidth(nbytes: int) -> float:
+    """Device copy bandwidth in bytes/s, counting bytes read plus bytes written."""
+    x = jnp.arange(nbytes // 4, dtype=jnp.float32)
+    scale = jax.jit(lambda a: a * 1.0001)  # one read and one write per element; not elided
+    seconds = time_call(scale, x, min_repeats=10, min_seconds=0.5)
+    return 2 * x.size * 4 / seconds
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/bench_splat.json")
+    parser.add_argument("--ns", default="8,64,256", help="contacts per frame")
+    parser.add_argument("--batches", default="1,1024", help="frames per call")
+    parser.add_argument("--size", type=int, default=256, help="image height = width")
+    parser.add_argument("--ref-frames", type=int, default=2, help="frames the NumPy reference renders per N")
+    parser.add_argument("--copy-mib", type=int, default=1024, help="buffer size of the bandwidth probe")
+    args = parser.parse_args(argv)
+
+    cfg = SplatConfig(height=args.size, width=args.size)
+    ns = [int(x) for x in args.ns.split(",")]
+    batches = [int(x) for x in args.batches.split(",")]
+    device = jax.devices()[0]
+    rng = np.random.default_rng(0)
+    bandwidth = copy_bandwidth(args.copy_mib * 2**20)
+    render = jax.jit(lambda p, f, v, c: render_contact_splat(p, f, v, c, cfg))
+
+    rows = []
+    for n in ns:
+        ref_p, ref_f, ref_v, ref_c = random_scenes(rng, args.ref_frames, n, cfg)
+        t0 = time.perf_counter()
+        for i in range(args.ref_frames):
+            render_contact_splat_reference(ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i],
+                                           ref_c.fx[i], ref_c.fy[i], ref_c.cx[i], ref_c.cy[i], cfg)
+        ref_fps = args.ref_frames / (time.perf_counter() - t0)
+        for batch in batches:
+            p, f, v, c = random_scenes(rng, batch, n, cfg)
+            p, f, v = jax.device_put(p), jax.device_put(f), jax.device_put(v)
+            c = jax.device_put(c)
+            seconds = time_call(render, p, f, v, c)
+            out_bytes = batch * cfg.height * cfg.width * 3 * 4
+            floor = out_bytes / bandwidth
+            rows.append(dict(n=n, batch=batch, seconds=seconds, fps=batch / seconds, numpy_fps=ref_fps,
+                             speedup=batch / seconds / ref_fps, floor_seconds=floor, x_floor=seconds / floor))
+            print(f"  N={n:4d} batch={batch:5d}: {seconds * 1e3:9.3f} ms/call", flush=True)
+
+    result = dict(
+        benchmark="splat", device=str(device.device_kind), platform=device.platform, jax=jax.__version__,
+        python=platform.python_version(), commit=git_commit(), image=[cfg.height, cfg.width],
+        copy_bandwidth_GBps=bandwidth / 1e9, rows=rows,
+    )
+    print(f"\ncontact splat {cfg.height}x{cfg.width} on {device.device_kind} ({device.platform}), jax "
+          f"{jax.__version__}, commit {result['commit']}; copy bandwidth {bandwidth / 1e9:.1f} GB/s (read+write)")
+    header = f"{'N':>5} {'batch':>6} {'ms/call':>10} {'frames/s':>12} {'numpy f/s':>10} {'speedup':>9} {'floor ms':>9} {'x floor':>8}"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(f"{r['n']:>5} {r['batch']:>6} {r['seconds'] * 1e3:>10.3f} {r['fps']:>12.1f} {r['numpy_fps']:>10.2f} "
+              f"{r['speedup']:>8.0f}x {r['floor_seconds'] * 1e3:>9.3f} {r['x_floor']:>8.1f}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(result, fh, indent=2)
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

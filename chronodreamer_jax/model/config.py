@@ -1,0 +1,129 @@
+"""The world model's configuration: one frozen, hashable dataclass (usable as a static jit arg).
+
+``WorldModelConfig.paper()`` is the paper's "Model Configuration" (L=24, D=256, N_h=8, D_ff=1024,
+T=16, S=1024 = 32x32, V=65536 = 256^2 factorized into K=2 vocabularies of V_f=256, N_j=4,
+3-d actions); ``WorldModelConfig.tiny()`` is a CPU-sized debug model with the same structure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum")
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """Hyperparameters of the spatial-temporal MaskGIT world model.
+
+    Architecture: ``num_layers`` ST-blocks of width ``d_model`` with ``num_heads`` heads and an FFN of
+    ``d_ff``; sequences of ``T`` frames of ``S`` video tokens plus one control token each.
+    Tokens are ids in ``[0, vocab_size)``; ``vocab_size`` (the mask id) marks a masked token.
+    ``vocab_size == factored_vocab_size ** num_factored_vocabs`` (z = sum_k z_k V_f^k).
+
+    Numerics: ``dtype`` is the compute dtype ("bfloat16" or "float32"); parameters, LayerNorm and
+    softmax statistics are always float32.
+
+    Attention back ends (``spatial_attn_impl``, ``temporal_attn_impl``): "auto" uses
+    ``jax.nn.dot_product_attention`` with the cuDNN flash kernel on a GPU in bf16/fp16 and XLA
+    elsewhere; "cudnn" / "xla" force that implementation; "einsum" is a plain fp32-softmax einsum
+    (often the fastest for the short temporal axis, T = 16).
+    """
+
+    # Architecture (paper defaults).
+    num_layers: int = 24
+    d_model: int = 256
+    num_heads: int = 8
+    d_ff: int = 1024
+    T: int = 16
+    S: int = 1024
+    vocab_size: int = 65536
+    num_factored_vocabs: int = 2
+    factored_vocab_size: int = 256
+    num_joints: int = 4
+    action_dim: int = 3
+    dropout: float = 0.0
+    qk_norm: bool = True
+    use_mup: bool = False
+    temporal_prenorm: bool = False  # the paper puts no norm before temporal attention
+    # History / training objective.
+    num_history_frames: int = 8  # T_h: frames given as context; joints of later frames are unknown
+    max_corruption_rate: float = 0.2  # r: random per-factor token corruption at rate r * u
+    non_mlm_prob: float = 0.5  # rho_non_mlm: probability of the autoregressive-style masking case
+    contact_loss_weight: float = 2.0
+    joint_loss_weight: float = 1.0
+    # Numerics and performance.
+    dtype: str = "bfloat16"
+    spatial_attn_impl: str = "auto"
+    temporal_attn_impl: str = "einsum"
+    scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
+    remat: bool = False  # rematerialize each block in the backward pass (less memory, ~1/3 more compute)
+    init_std: float = 0.02
+
+    def __post_init__(self):
+        def bad(msg):
+            raise ValueError(f"WorldModelConfig: {msg}")
+
+        for name in ("num_layers", "d_model", "num_heads", "d_ff", "T", "S", "vocab_size",
+                     "num_factored_vocabs", "factored_vocab_size", "num_joints", "action_dim"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) <= 0:
+                bad(f"{name} must be a positive int, got {getattr(self, name)!r}")
+        if self.d_model % self.num_heads:
+            bad(f"d_model={self.d_model} is not divisible by num_heads={self.num_heads}")
+        if self.factored_vocab_size ** self.num_factored_vocabs != self.vocab_size:
+            bad(f"vocab_size={self.vocab_size} != factored_vocab_size**num_factored_vocabs = "
+                f"{self.factored_vocab_size}**{self.num_factored_vocabs}")
+        if not 1 <= self.num_history_frames < self.T:
+            bad(f"num_history_frames={self.num_history_frames} must be in [1, T={self.T})")
+        if self.dtype not in ("bfloat16", "float32", "float16"):
+            bad(f"dtype must be 'bfloat16', 'float16' or 'float32', got {self.dtype!r}")
+        for name in ("spatial_attn_impl", "temporal_attn_impl"):
+            if getattr(self, name) not in _ATTN_IMPLS:
+                bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            bad(f"dropout must be in [0, 1), got {self.dropout}")
+        if not 0.0 <= self.max_corruption_rate <= 1.0 or not 0.0 <= self.non_mlm_prob <= 1.0:
+            bad("max_corruption_rate and non_mlm_prob must be in [0, 1]")
+
+    # Derived quantities.
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.num_heads
+
+    @property
+    def mask_id(self) -> int:
+        return self.vocab_size
+
+    @property
+    def P(self) -> int:
+        """Positions per frame: the control token plus S video tokens."""
+        return self.S + 1
+
+    @property
+    def attn_scale(self) -> float:
+        """Attention logit scale: 1/sqrt(d_k), or 8/d_k under muP."""
+        return 8.0 / self.head_dim if self.use_mup else 1.0 / math.sqrt(self.head_dim)
+
+    @property
+    def compute_dtype(self):
+        return jnp.dtype(self.dtype)
+
+    def replace(self, **kwargs) -> "WorldModelConfig":
+        return dataclasses.replace(self, **kwargs)
+
+    @classmethod
+    def paper(cls, **overrides) -> "WorldModelConfig":
+        """The paper's default configuration (about 30M parameters)."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "WorldModelConfig":
+        """A CPU debug model: 2 layers of width 32, 4 frames of 4x4 tokens, V = 16^2."""
+        base = dict(num_layers=2, d_model=32, num_heads=4, d_ff=64, T=4, S=16, vocab_size=256,
+                    num_factored_vocabs=2, factored_vocab_size=16, num_history_frames=2,
+                    dtype="float32")
+        base.update(overrides)
+        return cls(**base)

@@ -1,0 +1,201 @@
+"""MaskGIT decoding of future frames (paper, Algorithm 1) with ``lax.scan`` over frames and steps.
+
+Dimension keys: B = batch, T = frames, S = tokens per frame, K = factored vocabularies,
+V = factored vocabulary size, J = joint channels, Th = prompt frames, Tf = generated frames.
+
+Per future frame t: all S tokens start masked; at MaskGIT step i = 0..N-1 the model gives logits,
+a token is drawn per factor (argmax at temperature 0, else softmax(logits / temperature)), its
+confidence is the product over factors of the chosen factor ids' (untempered) probabilities, and
+the n_i = ceil(cos(pi/2 (i+1)/N) S) lowest-scoring still-masked positions stay masked (score =
+confidence for ``unmask_mode="greedy"``, a uniform draw for ``"random"``); the others keep their
+token from that step on. Contact tokens (and, with ``return_logits``, the logits) of a position are
+taken at the step that unmasks it; joints come from the frame's control token at the last step.
+
+``cached=False`` recomputes the whole (Th + Tf)-frame sequence at every step. ``cached=True``
+keeps each layer's temporal keys/values of finished frames: spatial attention stays inside a frame
+and temporal attention is causal, so a finished frame's activations never change; each step
+then runs one frame, and a finished frame is run once more with its final tokens to fill the cache.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax.model import transformer as tr
+from chronodreamer_jax.model.config import WorldModelConfig
+
+f32 = jnp.float32
+
+
+def masked_counts(num_tokens: int, steps: int) -> np.ndarray:
+    """Tokens still masked after each step: n_i = ceil(cos(pi/2 (i+1)/N) S), with n_{N-1} = 0."""
+    gamma = np.cos(0.5 * np.pi * (np.arange(steps) + 1) / steps)
+    n = np.ceil(gamma * num_tokens - 1e-6).astype(np.int32)  # cos(pi/2) ~ 6e-17 must give 0
+    return np.clip(n, 0, num_tokens - 1)
+
+
+def _sample(key, logits, temperature: float):
+    if temperature == 0:
+        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    return jax.random.categorical(key, logits / temperature, axis=-1).astype(jnp.int32)
+
+
+def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, steps: int,
+                         temperature: float, unmask_mode: str, return_logits: bool = False):
+    """Decodes one frame with ``steps`` MaskGIT iterations (``lax.scan``).
+
+    ``logits_fn(tokens_BS)`` -> (video_logits (B,S,K,V), contact_logits (B,S,K,V), joints (B,J)),
+    with masked positions holding ``cfg.mask_id``. Returns a dict of video_tokens (B,S), contact_tokens
+    (B,S), joints (B,J) and, with ``return_logits``, video_logits / contact_logits (B,S,K,V).
+    """
+    S, K, Vf = cfg.S, cfg.num_factored_vocabs, cfg.factored_vocab_size
+    state = {
+        "tokens": jnp.full((batch, S), cfg.mask_id, jnp.int32),
+        "contact": jnp.zeros((batch, S), jnp.int32),
+        "masked": jnp.ones((batch, S), bool),
+        "joints": jnp.zeros((batch, cfg.num_joints), f32),
+    }
+    if return_logits:
+        state["video_logits"] = jnp.zeros((batch, S, K, Vf), f32)
+        state["contact_logits"] = jnp.zeros((batch, S, K, Vf), f32)
+
+    def step(state, xs):
+        i, n_masked = xs
+        k_video, k_contact, k_order = jax.random.split(jax.random.fold_in(key, i), 3)
+        video_BSKV, contact_BSKV, joints_BJ = logits_fn(state["tokens"])
+        factors_BSK = _sample(k_video, video_BSKV, temperature)
+        logp_BSK = jnp.take_along_axis(jax.nn.log_softmax(video_BSKV, axis=-1), factors_BSK[..., None], -1)[..., 0]
+        if unmask_mode == "greedy":
+            score_BS = logp_BSK.sum(-1)  # log of the product over factors of the chosen probabilities
+        else:
+            score_BS = jax.random.uniform(k_order, (batch, S))
+        score_BS = jnp.where(state["masked"], score_BS, jnp.inf)  # finished tokens never re-mask
+        rank_BS = jnp.argsort(jnp.argsort(score_BS, axis=-1, stable=True), axis=-1, stable=True)
+        still_masked = rank_BS < n_masked
+        newly = state["masked"] & ~still_masked
+        contact_ids = tr.unfactorize(_sample(k_contact, contact_BSKV, temperature), cfg)
+        new = dict(state)
+        new["tokens"] = jnp.where(newly, tr.unfactorize(factors_BSK, cfg), state["tokens"])
+        new["contact"] = jnp.where(newly, contact_ids, state["contact"])
+        new["masked"] = still_masked
+        new["joints"] = joints_BJ.astype(f32)
+        if return_logits:
+            new["video_logits"] = jnp.where(newly[..., None, None], video_BSKV, state["video_logits"])
+            new["contact_logits"] = jnp.where(newly[..., None, None], contact_BSKV, state["contact_logits"])
+        return new, None
+
+    counts = jnp.asarray(masked_counts(S, steps))
+    state, _ = jax.lax.scan(step, state, (jnp.arange(steps), counts))
+    out = {"video_tokens": state["tokens"], "contact_tokens": state["contact"], "joints": state["joints"]}
+    if return_logits:
+        out["video_logits"], out["contact_logits"] = state["video_logits"], state["contact_logits"]
+    return out
+
+
+def _frame_outputs(outputs):
+    """Heads output of a single-frame slice (B, 1, ...) -> per-frame (B, S, K, V), (B, S, K, V), (B, J)."""
+    return outputs["video_logits"][:, 0], outputs["contact_logits"][:, 0], outputs["joints"][:, 0]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_frames", "maskgit_steps", "temperature",
+                                             "unmask_mode", "cached", "return_logits"))
+def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, cfg, num_frames,
+              maskgit_steps, temperature, unmask_mode, cached, return_logits):
+    B, Th, S = prompt_video_BHS.shape
+    T_total = Th + num_frames
+    prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
+    video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
+    joints_BTJ = jnp.concatenate([prompt_joints_BHJ.astype(f32), jnp.zeros((B, num_frames, cfg.num_joints), f32)], 1)
+    actions_BTA = actions_BTA.astype(f32)
+    decode = functools.partial(maskgit_decode_frame, cfg=cfg, batch=B, steps=maskgit_steps,
+                               temperature=temperature, unmask_mode=unmask_mode, return_logits=return_logits)
+    frame_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=1)  # noqa: E731
+
+    if not cached:
+        def frame(video_BTS, j):
+            t = Th + j
+
+            def logits_fn(tokens_BS):
+                seq_BTS = jax.lax.dynamic_update_slice_in_dim(video_BTS, tokens_BS[:, None], t, axis=1)
+                x_BTPD = tr.trunk(params, cfg, seq_BTS, actions_BTA, joints_BTJ, history_frames=Th)
+                return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t)))
+
+            out = decode(logits_fn, jax.random.fold_in(key, t))
+            return jax.lax.dynamic_update_slice_in_dim(video_BTS, out["video_tokens"][:, None], t, axis=1), out
+
+        _, outs = jax.lax.scan(frame, video_BTS, jnp.arange(num_frames))
+    else:
+        cache = tr.init_cache(cfg, B, T_total)
+        if Th > 1:  # prefill: the prompt frames but the last, which the first frame step commits
+            _, kv = tr.decode_chunk(params, cfg, cache, prompt_video_BHS[:, :-1], actions_BTA[:, :Th - 1],
+                                    joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False)
+            cache = tr.write_cache(cache, kv, 0)
+
+        def frame(carry, j):
+            cache, prev_BS = carry
+            t = Th + j
+            # Commit frame t-1 (final tokens) into the cache, then decode frame t against it.
+            _, kv = tr.decode_chunk(params, cfg, cache, prev_BS[:, None], frame_slice(actions_BTA, t - 1),
+                                    frame_slice(joints_BTJ, t - 1), t - 1, history_frames=Th, with_heads=False)
+            cache = tr.write_cache(cache, kv, t - 1)
+            act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
+
+            def logits_fn(tokens_BS):
+                outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
+                                             history_frames=Th)
+                return _frame_outputs(outputs)
+
+            out = decode(logits_fn, jax.random.fold_in(key, t))
+            return (cache, out["video_tokens"]), out
+
+        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1]), jnp.arange(num_frames))
+    return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
+
+
+def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
+             maskgit_steps: int = 2, temperature: float = 0.0, unmask_mode: str = "random",
+             cached: bool = True, return_logits: bool = False):
+    """Generates ``num_frames`` future frames after a prompt (jit-compiled; vmappable).
+
+    Args:
+      prompt_video: (B, Th, S) int token ids of the prompt frames, in [0, V).
+      prompt_joints: (B, Th, J) joint angles of the prompt frames.
+      actions: (B, Th + num_frames, A) actions of the prompt and the future frames.
+      key: PRNG key (same key -> same tokens, cached or not).
+      num_frames: Tf, with Th + Tf <= cfg.T. maskgit_steps: N MaskGIT iterations per frame.
+      temperature: 0 is greedy argmax per factor. unmask_mode: "random" or "greedy".
+      cached: temporal key/value cache (True) or full recomputation (False); same results.
+      return_logits: also return the factored logits of each token at its unmasking step.
+
+    Returns:
+      {"video_tokens": (B,Tf,S) int32, "contact_tokens": (B,Tf,S) int32, "joints": (B,Tf,J) fp32}
+      plus "video_logits" / "contact_logits" (B,Tf,S,K,V) fp32 with ``return_logits``.
+    """
+    if unmask_mode not in ("random", "greedy"):
+        raise ValueError(f"unmask_mode must be 'random' or 'greedy', got {unmask_mode!r}")
+    if not isinstance(num_frames, int) or num_frames < 1:
+        raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
+    if not isinstance(maskgit_steps, int) or maskgit_steps < 1:
+        raise ValueError(f"maskgit_steps must be a positive int, got {maskgit_steps!r}")
+    temperature = float(temperature)
+    if not temperature >= 0 or math.isinf(temperature):
+        raise ValueError(f"temperature must be a finite number >= 0, got {temperature}")
+    vs, js, as_ = np.shape(prompt_video), np.shape(prompt_joints), np.shape(actions)
+    if len(vs) != 3 or vs[2] != cfg.S or vs[1] < 1:
+        raise ValueError(f"prompt_video must be (B, Th>=1, S={cfg.S}), got {vs}")
+    B, Th = vs[0], vs[1]
+    if Th + num_frames > cfg.T:
+        raise ValueError(f"prompt frames {Th} + num_frames {num_frames} exceed the model's T = {cfg.T}")
+    if js != (B, Th, cfg.num_joints):
+        raise ValueError(f"prompt_joints must be (B, Th, J) = {(B, Th, cfg.num_joints)}, got {js}")
+    if as_ != (B, Th + num_frames, cfg.action_dim):
+        raise ValueError(f"actions must be (B, Th + num_frames, A) = {(B, Th + num_frames, cfg.action_dim)}, got {as_}")
+    tr.check_tokens("prompt_video", prompt_video, cfg, allow_mask=False)
+    return _generate(params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key,
+                     cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
+                     unmask_mode=unmask_mode, cached=cached, return_logits=return_logits)

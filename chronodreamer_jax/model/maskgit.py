@@ -1,0 +1,123 @@
+"""The MaskGIT training objective: token corruption, the two masking cases, and the losses.
+
+Dimension keys: B = batch, T = frames, S = tokens per frame, K = factored vocabularies,
+V = factored vocabulary size, J = joint channels.
+
+Masking (paper, "Masking Strategy"), per sample:
+  * Random corruption first: each factor of each token is replaced by a uniform factor id with
+    probability ``r * u`` (r = ``cfg.max_corruption_rate`` = 0.2, u ~ U(0, 1) once per batch), on all
+    frames. Targets stay the clean tokens.
+  * Case 1 (prob. 1 - rho_non_mlm): every frame t > 0 masks each position with p_t = cos(pi/2 u_t),
+    u_t ~ U(0, 1) per sample and frame (E[p_t] = 2/pi); frame 0 is never masked.
+  * Case 2 (prob. rho_non_mlm = 0.5): a boundary t* ~ U{T_h, ..., T-1}; frames < t* unmasked; frames
+    t >= t* mask with a probability rising linearly from p0 = cos(pi/2 u) at t* to 1 at T-1:
+    p_t = p0 + (1 - p0) (t - t*) / max(T - 1 - t*, 1)   (u ~ U(0, 1) per sample).
+Losses: factorized cross-entropy (sum over K) averaged over masked positions for video and for
+contact tokens, MSE of the joints (squared L2 over J) averaged over future frames t >= T_h; total
+L_video + w_contact L_contact + w_joint L_joint.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax.model.config import WorldModelConfig
+from chronodreamer_jax.model.transformer import apply, check_tokens, factorize, unfactorize
+
+f32 = jnp.float32
+
+
+def corrupt_tokens(key, cfg: WorldModelConfig, tokens_BTS, rate):
+    """Replaces each factor of each token by a uniform factor id with probability ``rate``."""
+    k_where, k_value = jax.random.split(key)
+    factors_BTSK = factorize(tokens_BTS, cfg)
+    hit = jax.random.bernoulli(k_where, rate, factors_BTSK.shape)
+    random_ids = jax.random.randint(k_value, factors_BTSK.shape, 0, cfg.factored_vocab_size)
+    return unfactorize(jnp.where(hit, random_ids, factors_BTSK), cfg)
+
+
+def mask_probabilities(key, cfg: WorldModelConfig, batch: int, num_frames: int, history_frames: int):
+    """Per-sample, per-frame masking probabilities (B, T) and the case-2 flags (B,) (see module doc)."""
+    k_case, k_u1, k_tstar, k_u2 = jax.random.split(key, 4)
+    t_T = jnp.arange(num_frames)
+    case2_B = jax.random.bernoulli(k_case, cfg.non_mlm_prob, (batch,))
+    u_BT = jax.random.uniform(k_u1, (batch, num_frames))
+    p1_BT = jnp.where(t_T[None] > 0, jnp.cos(0.5 * math.pi * u_BT), 0.0)
+    tstar_B1 = jax.random.randint(k_tstar, (batch, 1), history_frames, num_frames)
+    p0_B1 = jnp.cos(0.5 * math.pi * jax.random.uniform(k_u2, (batch, 1)))
+    ramp_BT = (t_T[None] - tstar_B1) / jnp.maximum(num_frames - 1 - tstar_B1, 1)
+    p2_BT = jnp.where(t_T[None] >= tstar_B1, p0_B1 + (1.0 - p0_B1) * ramp_BT, 0.0)
+    return jnp.where(case2_B[:, None], p2_BT, p1_BT), case2_B
+
+
+def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None):
+    """The model's training input: corrupted, masked tokens (mask id V) and the mask (B, T, S) bool."""
+    history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    B, T, S = tokens_BTS.shape
+    k_rate, k_corrupt, k_prob, k_mask = jax.random.split(key, 4)
+    rate = cfg.max_corruption_rate * jax.random.uniform(k_rate, ())
+    corrupted_BTS = corrupt_tokens(k_corrupt, cfg, tokens_BTS, rate)
+    p_BT, _ = mask_probabilities(k_prob, cfg, B, T, history_frames)
+    mask_BTS = jax.random.uniform(k_mask, (B, T, S)) < p_BT[..., None]
+    return jnp.where(mask_BTS, cfg.mask_id, corrupted_BTS), mask_BTS
+
+
+def factorized_cross_entropy(logits_BTSKV, targets_BTS, cfg: WorldModelConfig):
+    """Cross-entropy summed over the K factors per position (B, T, S), and all-factors-correct (bool)."""
+    factors_BTSK = factorize(targets_BTS, cfg)
+    logp = jax.nn.log_softmax(logits_BTSKV.astype(f32), axis=-1)
+    nll_BTSK = -jnp.take_along_axis(logp, factors_BTSK[..., None], axis=-1)[..., 0]
+    correct_BTS = jnp.all(jnp.argmax(logits_BTSKV, axis=-1) == factors_BTSK, axis=-1)
+    return nll_BTSK.sum(-1), correct_BTS
+
+
+def masked_losses(outputs, batch, mask_BTS, cfg: WorldModelConfig, history_frames=None):
+    """Losses and metrics of model ``outputs`` against clean ``batch`` targets over ``mask_BTS``."""
+    history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    m = mask_BTS.astype(f32)
+    count = jnp.maximum(m.sum(), 1.0)
+    ce_v, ok_v = factorized_cross_entropy(outputs["video_logits"], batch["video_tokens"], cfg)
+    ce_c, ok_c = factorized_cross_entropy(outputs["contact_logits"], batch["contact_tokens"], cfg)
+    loss_video = (ce_v * m).sum() / count
+    loss_contact = (ce_c * m).sum() / count
+    future = (jnp.arange(batch["joints"].shape[1]) >= history_frames).astype(f32)
+    sq_BT = jnp.sum((outputs["joints"] - batch["joints"].astype(f32)) ** 2, axis=-1)
+    loss_joint = (sq_BT * future[None]).sum() / jnp.maximum(future.sum() * sq_BT.shape[0], 1.0)
+    loss = loss_video + cfg.contact_loss_weight * loss_contact + cfg.joint_loss_weight * loss_joint
+    return loss, {
+        "loss": loss, "loss_video": loss_video, "loss_contact": loss_contact, "loss_joint": loss_joint,
+        "acc_video": (ok_v * m).sum() / count, "acc_contact": (ok_c * m).sum() / count,
+        "mask_fraction": m.mean(),
+    }
+
+
+def check_batch(cfg: WorldModelConfig, batch) -> None:
+    """Raises ValueError when a training batch misses keys or has inconsistent shapes."""
+    needed = ("video_tokens", "contact_tokens", "actions", "joints")
+    missing = [k for k in needed if k not in batch]
+    if missing:
+        raise ValueError(f"batch misses {missing}; a batch has {list(needed)}")
+    shape = np.shape(batch["video_tokens"])
+    if np.shape(batch["contact_tokens"]) != shape:
+        raise ValueError(f"contact_tokens shape {np.shape(batch['contact_tokens'])} != video_tokens {shape}")
+    check_tokens("video_tokens", batch["video_tokens"], cfg, allow_mask=False)
+    check_tokens("contact_tokens", batch["contact_tokens"], cfg, allow_mask=False)
+
+
+def loss_fn(params, cfg: WorldModelConfig, batch, key, *, train: bool = True, history_frames=None):
+    """MaskGIT loss of one batch: returns (loss, metrics) (use ``jax.value_and_grad(has_aux=True)``).
+
+    ``batch``: {"video_tokens": (B,T,S) int, "contact_tokens": (B,T,S) int, "actions": (B,T,A),
+    "joints": (B,T,J)}, clean ids in [0, V). ``key`` draws the corruption, the masks and dropout.
+    """
+    check_batch(cfg, batch)
+    history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    k_mask, k_dropout = jax.random.split(key)
+    inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, jnp.asarray(batch["video_tokens"]), history_frames)
+    outputs = apply(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
+                    history_frames=history_frames)
+    return masked_losses(outputs, batch, mask_BTS, cfg, history_frames)

@@ -1,0 +1,395 @@
+"""The spatial-temporal transformer (paper, "World Model Architecture") as Flax Linen modules.
+
+Dimension keys: B = batch, T = frames, S = video tokens per frame, P = S + 1 positions per frame
+(position 0 is the control token), D = model width, H = heads, d = head dim, K = factored
+vocabularies, V = factored vocabulary size, A = action dim, J = joint channels, L = layers,
+C = frames in a decoded chunk, N = a flattened batch of sequences.
+
+The modules define parameters; the pure functions at the bottom (``init``, ``apply``, ``trunk``,
+``heads``, ``decode_chunk``) are what the rest of the package calls. Layer parameters are stacked
+along a leading L axis and the blocks run under ``lax.scan`` (one block compiled, not 24).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax.model.config import WorldModelConfig
+
+Params = Any
+f32 = jnp.float32
+_TRACER = getattr(jax.core, "Tracer", ())
+
+
+# ----------------------------------------------------------------------------- token factorization
+def factorize(tokens, cfg: WorldModelConfig):
+    """Splits ids z in [0, V_f^K) into K factors, z = sum_k z_k V_f^k: (...) -> (..., K) int32."""
+    tokens = jnp.asarray(tokens, jnp.int32)
+    base = cfg.factored_vocab_size
+    return jnp.stack([(tokens // base**k) % base for k in range(cfg.num_factored_vocabs)], axis=-1)
+
+
+def unfactorize(factors, cfg: WorldModelConfig):
+    """Inverse of ``factorize``: (..., K) factor ids -> (...) token ids (int32)."""
+    factors = jnp.asarray(factors, jnp.int32)
+    base = cfg.factored_vocab_size
+    weights = jnp.asarray([base**k for k in range(cfg.num_factored_vocabs)], jnp.int32)
+    return jnp.sum(factors * weights, axis=-1)
+
+
+# ----------------------------------------------------------------------------- attention
+def _half(dtype) -> bool:
+    return jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+
+
+def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool, impl: str):
+    """Multi-head attention over (N, seq, H, d) inputs; fp32 logits and softmax statistics.
+
+    ``impl``: "einsum" (plain einsum, fp32 softmax), "xla" / "cudnn" (``jax.nn.dot_product_attention``
+    with that implementation) or "auto" (cuDNN flash attention on a GPU for bf16/fp16 inputs, where
+    it supports the shape, else ``implementation=None``, i.e. XLA).
+    """
+    if impl == "einsum":
+        logits = jnp.einsum("nqhd,nkhd->nhqk", q_NQHd, k_NKHd, preferred_element_type=f32) * scale
+        if causal:
+            nq, nk = q_NQHd.shape[1], k_NKHd.shape[1]
+            allowed = jnp.arange(nk)[None, :] <= jnp.arange(nq)[:, None]
+            logits = jnp.where(allowed, logits, -jnp.inf)
+        probs = jax.nn.softmax(logits, axis=-1).astype(v_NKHd.dtype)
+        return jnp.einsum("nhqk,nkhd->nqhd", probs, v_NKHd)
+    kwargs = dict(scale=scale, is_causal=causal)
+    if impl == "auto":
+        if jax.default_backend() == "gpu" and _half(q_NQHd.dtype):
+            try:
+                return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
+            except Exception:  # noqa: BLE001 - unsupported shape/cuDNN version: fall back to XLA
+                pass
+        return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=None, **kwargs)
+    return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=impl, **kwargs)
+
+
+def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: float):
+    """Causal attention along time at every position: a query at time t sees keys at times <= t.
+
+    Times are absolute frame indices (may be traced), so the same code serves the full sequence and
+    a chunk of frames attending to a cache of earlier frames' keys and values.
+    """
+    logits = jnp.einsum("bqphd,bkphd->bphqk", q_BQPHd, k_BKPHd, preferred_element_type=f32) * scale
+    allowed_QK = k_time_K[None, :] <= q_time_Q[:, None]
+    logits = jnp.where(allowed_QK, logits, -jnp.inf)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v_BKPHd.dtype)
+    return jnp.einsum("bphqk,bkphd->bqphd", probs, v_BKPHd)
+
+
+# ----------------------------------------------------------------------------- modules
+class Embedder(nn.Module):
+    """Factorized token embedding + control token + learned positional embedding -> (B, T, P, D)."""
+
+    cfg: WorldModelConfig
+
+    @nn.compact
+    def __call__(self, tokens_BTS, actions_BTA, joints_BTJ, t_start, history_frames):
+        cfg = self.cfg
+        D, K, Vf = cfg.d_model, cfg.num_factored_vocabs, cfg.factored_vocab_size
+        init = nn.initializers.normal(cfg.init_std)
+        tables_KVD = self.param("factor_embed", init, (K, Vf, D))
+        mask_D = self.param("mask_embed", init, (D,))
+        unknown_joint_D = self.param("unknown_joint_embed", init, (D,))
+        pos_TPD = self.param("pos_embed", init, (1, cfg.T, cfg.P, D))[0]
+
+        B, T, S = tokens_BTS.shape
+        is_mask_BTS = tokens_BTS == cfg.mask_id
+        factors_BTSK = factorize(jnp.where(is_mask_BTS, 0, tokens_BTS), cfg)
+        video_BTSD = sum(jnp.take(tables_KVD[k], factors_BTSK[..., k], axis=0) for k in range(K))
+        video_BTSD = jnp.where(is_mask_BTS[..., None], mask_D, video_BTSD)
+
+        # Control token: LayerNorm(W_a a + b_a) + LayerNorm(W_j theta + b_j). Frames at or after
+        # ``history_frames`` have unknown joints: their input is zeroed and the embedding replaced by
+        # a learned vector, so ground truth future joints can never reach the outputs.
+        time_T = t_start + jnp.arange(T)
+        future_T = time_T >= history_frames
+        act_BTD = nn.LayerNorm(name="action_norm")(nn.Dense(D, name="action_proj")(actions_BTA.astype(f32)))
+        joints_BTJ = jnp.where(future_T[None, :, None], 0.0, joints_BTJ.astype(f32))
+        jnt_BTD = nn.LayerNorm(name="joint_norm")(nn.Dense(D, name="joint_proj")(joints_BTJ))
+        jnt_BTD = jnp.where(future_T[None, :, None], unknown_joint_D, jnt_BTD)
+        control_BT1D = (act_BTD + jnt_BTD)[:, :, None, :]
+
+        x_BTPD = jnp.concatenate([control_BT1D, video_BTSD], axis=2)
+        x_BTPD = x_BTPD + jax.lax.dynamic_slice_in_dim(pos_TPD, t_start, T, axis=0)[None]
+        return x_BTPD.astype(cfg.compute_dtype)
+
+
+class STBlock(nn.Module):
+    """X1 = X + SpatialAttn(Norm(X)); X2 = X1 + TemporalAttn(X1); X3 = X2 + FFN(Norm(X2))."""
+
+    cfg: WorldModelConfig
+
+    def setup(self):
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        D, H, d = cfg.d_model, cfg.num_heads, cfg.head_dim
+        dense = lambda n, name: nn.Dense(n, dtype=dt, name=name)  # noqa: E731
+        norm = lambda name: nn.LayerNorm(dtype=dt, name=name)  # noqa: E731 - fp32 statistics
+        self.spatial_norm = norm("spatial_norm")
+        self.spatial_qkv = dense(3 * D, "spatial_qkv")
+        self.spatial_out = dense(D, "spatial_out")
+        self.temporal_qkv = dense(3 * D, "temporal_qkv")
+        self.temporal_out = dense(D, "temporal_out")
+        if cfg.temporal_prenorm:
+            self.temporal_norm = norm("temporal_norm")
+        if cfg.qk_norm:
+            self.spatial_q_norm, self.spatial_k_norm = norm("spatial_q_norm"), norm("spatial_k_norm")
+            self.temporal_q_norm, self.temporal_k_norm = norm("temporal_q_norm"), norm("temporal_k_norm")
+        self.ffn_norm = norm("ffn_norm")
+        self.ffn_in = dense(cfg.d_ff, "ffn_in")
+        self.ffn_out = dense(D, "ffn_out")
+        self.ffn_dropout = nn.Dropout(cfg.dropout)
+        del H, d
+
+    def _qkv(self, x, proj, q_norm, k_norm):
+        cfg = self.cfg
+        qkv = proj(x).reshape(*x.shape[:-1], 3, cfg.num_heads, cfg.head_dim)
+        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        if cfg.qk_norm:
+            q, k = q_norm(q), k_norm(k)
+        return q, k, v
+
+    def _spatial(self, x_BTPD):
+        cfg = self.cfg
+        B, T, P, D = x_BTPD.shape
+        h_NPD = self.spatial_norm(x_BTPD.reshape(B * T, P, D))
+        q, k, v = self._qkv(h_NPD, self.spatial_qkv,
+                            *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)))
+        o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl)
+        return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
+
+    def _temporal_qkv(self, x_BTPD):
+        cfg = self.cfg
+        h = self.temporal_norm(x_BTPD) if cfg.temporal_prenorm else x_BTPD
+        return self._qkv(h, self.temporal_qkv,
+                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)))
+
+    def _ffn(self, x_BTPD, train: bool):
+        h = nn.gelu(self.ffn_in(self.ffn_norm(x_BTPD)), approximate=False)
+        h = self.ffn_dropout(h, deterministic=not train)
+        return x_BTPD + self.ffn_out(h)
+
+    def __call__(self, x_BTPD, train: bool = False):
+        """Full sequence: (B, T, P, D) -> (B, T, P, D), temporal attention causal over T."""
+        cfg = self.cfg
+        B, T, P, D = x_BTPD.shape
+        x_BTPD = self._spatial(x_BTPD)
+        q, k, v = self._temporal_qkv(x_BTPD)  # (B, T, P, H, d)
+        if cfg.temporal_attn_impl == "einsum":
+            time_T = jnp.arange(T)
+            o = temporal_attention(q, k, v, time_T, time_T, scale=cfg.attn_scale)
+        else:
+            to_N = lambda a: a.transpose(0, 2, 1, 3, 4).reshape(B * P, T, cfg.num_heads, cfg.head_dim)  # noqa: E731
+            o = dot_product_attention(to_N(q), to_N(k), to_N(v), scale=cfg.attn_scale, causal=True,
+                                      impl=cfg.temporal_attn_impl)
+            o = o.reshape(B, P, T, cfg.num_heads, cfg.head_dim).transpose(0, 2, 1, 3, 4)
+        x_BTPD = x_BTPD + self.temporal_out(o.reshape(B, T, P, D))
+        return self._ffn(x_BTPD, train)
+
+    def decode(self, x_BCPD, k_cache_BTPHd, v_cache_BTPHd, t0):
+        """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
+
+        The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
+        the causal mask hides them). Returns the output (B, C, P, D) and the chunk's own keys and
+        values (B, C, P, H, d), which the caller writes into the cache once the frames are final.
+        """
+        cfg = self.cfg
+        B, C, P, D = x_BCPD.shape
+        x_BCPD = self._spatial(x_BCPD)
+        q, k, v = self._temporal_qkv(x_BCPD)
+        keys = jax.lax.dynamic_update_slice_in_dim(k_cache_BTPHd.astype(k.dtype), k, t0, axis=1)
+        values = jax.lax.dynamic_update_slice_in_dim(v_cache_BTPHd.astype(v.dtype), v, t0, axis=1)
+        o = temporal_attention(q, keys, values, t0 + jnp.arange(C), jnp.arange(keys.shape[1]),
+                               scale=cfg.attn_scale)
+        x_BCPD = x_BCPD + self.temporal_out(o.reshape(B, C, P, D))
+        return self._ffn(x_BCPD, False), (k, v)
+
+
+class Heads(nn.Module):
+    """Final LayerNorm; video and contact logits (K*V_f) per video position, joints per control token."""
+
+    cfg: WorldModelConfig
+
+    @nn.compact
+    def __call__(self, x_BTPD):
+        cfg = self.cfg
+        dt = cfg.compute_dtype
+        B, T, P, _ = x_BTPD.shape
+        K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
+        h = nn.LayerNorm(dtype=dt, name="final_norm")(x_BTPD)
+        video = nn.Dense(K * Vf, dtype=dt, name="video_head")(h[:, :, 1:])
+        contact = nn.Dense(K * Vf, dtype=dt, name="contact_head")(h[:, :, 1:])
+        joints = nn.Dense(cfg.num_joints, dtype=dt, name="joint_head")(h[:, :, 0])
+        return {
+            "video_logits": video.astype(f32).reshape(B, T, P - 1, K, Vf),
+            "contact_logits": contact.astype(f32).reshape(B, T, P - 1, K, Vf),
+            "joints": joints.astype(f32),
+        }
+
+
+# ----------------------------------------------------------------------------- pure functions
+def init(key, cfg: WorldModelConfig) -> Params:
+    """Fresh float32 parameters: {"embed": ..., "blocks": (leaves stacked along L), "heads": ...}."""
+    k_embed, k_blocks, k_heads = jax.random.split(key, 3)
+    D, S = cfg.d_model, cfg.S
+    embed = Embedder(cfg).init(k_embed, jnp.zeros((1, 1, S), jnp.int32), jnp.zeros((1, 1, cfg.action_dim)),
+                               jnp.zeros((1, 1, cfg.num_joints)), 0, cfg.num_history_frames)["params"]
+    dummy = jnp.zeros((1, 1, 2, D), cfg.compute_dtype)
+    blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(jax.random.split(k_blocks, cfg.num_layers))
+    heads_p = Heads(cfg).init(k_heads, dummy)["params"]
+    return {"embed": embed, "blocks": blocks, "heads": heads_p}
+
+
+def count_params(params: Params) -> int:
+    """Total number of parameters (scalars) in a parameter tree."""
+    return int(sum(np.prod(np.shape(leaf)) for leaf in jax.tree_util.tree_leaves(params)))
+
+
+def _concrete(x):
+    """``x`` as a numpy array, or None when it is traced (checks on values only run outside jit)."""
+    if isinstance(x, _TRACER):
+        return None
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def check_tokens(name: str, tokens, cfg: WorldModelConfig, *, allow_mask: bool = True) -> None:
+    """Raises ValueError for non-integer tokens or (outside jit) ids outside [0, V] (V = mask id)."""
+    if not jnp.issubdtype(jnp.result_type(tokens), jnp.integer):
+        raise ValueError(f"{name} must be integer token ids, got dtype {jnp.result_type(tokens)}")
+    values = _concrete(tokens)
+    if values is not None and values.size:
+        top = cfg.mask_id if allow_mask else cfg.vocab_size - 1
+        lo, hi = int(values.min()), int(values.max())
+        if lo < 0 or hi > top:
+            raise ValueError(f"{name} ids must lie in [0, {top}] ({'V = mask id, ' if allow_mask else ''}"
+                             f"V = {cfg.vocab_size}); got min {lo}, max {hi}")
+
+
+def check_inputs(cfg: WorldModelConfig, video_tokens, actions, joints, *, max_T=None) -> None:
+    """Shape checks shared by ``apply`` and ``generate``; raises ValueError with the expected shapes."""
+    max_T = cfg.T if max_T is None else max_T
+    vs, as_, js = np.shape(video_tokens), np.shape(actions), np.shape(joints)
+    if len(vs) != 3 or vs[2] != cfg.S or not 1 <= vs[1] <= max_T:
+        raise ValueError(f"video_tokens must be (B, T<={max_T}, S={cfg.S}), got {vs}")
+    B, T = vs[0], vs[1]
+    if as_ != (B, T, cfg.action_dim):
+        raise ValueError(f"actions must be (B, T, A) = {(B, T, cfg.action_dim)}, got {as_}")
+    if js != (B, T, cfg.num_joints):
+        raise ValueError(f"joints must be (B, T, N_j) = {(B, T, cfg.num_joints)}, got {js}")
+    check_tokens("video_tokens", video_tokens, cfg)
+
+
+def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
+    """Applies ``body(params_l, x, extra_l, layer) -> (x, y_l)`` over the L layers; ys stacked on L."""
+    if cfg.remat:
+        body = jax.checkpoint(body, static_argnums=())
+    layers = jnp.arange(cfg.num_layers)
+    if cfg.scan_layers:
+        def scan_body(x, inp):
+            p, extra, layer = inp
+            return body(p, x, extra, layer)
+        return jax.lax.scan(scan_body, x, (blocks, xs_extra, layers))
+    ys = []
+    for i in range(cfg.num_layers):
+        take = lambda a: a[i]  # noqa: E731
+        x, y = body(jax.tree_util.tree_map(take, blocks), x,
+                    jax.tree_util.tree_map(take, xs_extra), layers[i])
+        ys.append(y)
+    ys = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ys) if ys and ys[0] is not None else None
+    return x, ys
+
+
+def embed(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_BTJ, *, t_start=0,
+          history_frames=None):
+    """Input representation: (B, T, P, D) in the compute dtype, frames starting at ``t_start``."""
+    history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    return Embedder(cfg).apply({"params": params["embed"]}, video_tokens_BTS, actions_BTA, joints_BTJ,
+                               t_start, history_frames)
+
+
+def trunk(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_BTJ, *, train=False,
+          key=None, history_frames=None):
+    """Embedding and the L ST-blocks over a full sequence: (B, T, P, D) before the heads."""
+    x_BTPD = embed(params, cfg, video_tokens_BTS, actions_BTA, joints_BTJ, history_frames=history_frames)
+    use_dropout = train and cfg.dropout > 0
+    if use_dropout and key is None:
+        raise ValueError("apply(train=True) with dropout > 0 needs a PRNG key (key=...)")
+    block = STBlock(cfg)
+
+    def body(p, x, _, layer):
+        rngs = {"dropout": jax.random.fold_in(key, layer)} if use_dropout else None
+        return block.apply({"params": p}, x, train, rngs=rngs), None
+
+    x_BTPD, _ = _run_blocks(cfg, params["blocks"], x_BTPD, body)
+    return x_BTPD
+
+
+def heads(params, cfg: WorldModelConfig, x_BTPD):
+    """Output heads on trunk activations: video/contact logits (B,T,S,K,V_f) fp32, joints (B,T,J)."""
+    return Heads(cfg).apply({"params": params["heads"]}, x_BTPD)
+
+
+def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train: bool = False, key=None,
+          history_frames=None):
+    """The world model's forward pass.
+
+    Args:
+      video_tokens: (B, T, S) int ids in [0, V], V = ``cfg.mask_id`` for masked tokens; T <= cfg.T.
+      actions: (B, T, A) float actions of every frame (history and future).
+      joints: (B, T, N_j) float joint angles; only frames < ``history_frames`` (default
+        ``cfg.num_history_frames``) are read, later ones are replaced by a learned "unknown" token.
+      train: enables dropout (needs ``key`` when ``cfg.dropout > 0``).
+
+    Returns:
+      {"video_logits": (B,T,S,K,V_f), "contact_logits": (B,T,S,K,V_f), "joints": (B,T,N_j)}, fp32.
+    """
+    check_inputs(cfg, video_tokens, actions, joints)
+    x_BTPD = trunk(params, cfg, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints),
+                   train=train, key=key, history_frames=history_frames)
+    return heads(params, cfg, x_BTPD)
+
+
+# ----------------------------------------------------------------------------- cached decoding
+def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
+    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, T, P, H, d) in the compute dtype."""
+    shape = (cfg.num_layers, batch, num_frames, cfg.P, cfg.num_heads, cfg.head_dim)
+    return {"k": jnp.zeros(shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
+
+
+def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
+                 *, history_frames, with_heads=True):
+    """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
+
+    Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
+    keys and values with ``write_cache`` once its tokens are final.
+    """
+    x_BCPD = embed(params, cfg, video_tokens_BCS, actions_BCA, joints_BCJ, t_start=t0,
+                   history_frames=history_frames)
+    block = STBlock(cfg)
+
+    def body(p, x, kv, _):
+        x, (k, v) = block.apply({"params": p}, x, kv[0], kv[1], t0, method=STBlock.decode)
+        return x, (k, v)
+
+    x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, (cache["k"], cache["v"]))
+    outputs = heads(params, cfg, x_BCPD) if with_heads else None
+    return outputs, {"k": k_L, "v": v_L}
+
+
+def write_cache(cache, chunk_kv, t0):
+    """Writes a chunk's keys/values (L, B, C, P, H, d) into the cache at frames [t0, t0 + C)."""
+    return {name: jax.lax.dynamic_update_slice_in_dim(cache[name], chunk_kv[name].astype(cache[name].dtype),
+                                                      t0, axis=2) for name in ("k", "v")}

@@ -1,0 +1,409 @@
+"""Contact encoding via depth-weighted Gaussian splats (paper Sec. 3.1).
+
+Every simulation step's contacts become one RGB image aligned with a camera: red is the clipped,
+normalised force magnitude, green/blue the projected force direction, and each contact is a
+Gaussian disc whose radius grows with the force. Overlaps are blended by a per-pixel weighted
+average in which nearer contacts weigh more (a soft z-buffer).
+
+Conventions (shared by the whole project and its tests):
+
+* ``x = R_cw (p - c)``; ``X`` is depth along the camera's forward axis, ``Y`` points left and
+  ``Z`` up. Contacts with ``X < x_min`` are dropped.
+* ``u = cx - fx * Y / X`` is the column and ``v = cy - fy * Z / X`` the row; images are indexed
+  ``[v, u]`` and pixel centres sit on integers. The splat centre is the nearest pixel centre,
+  rounded half-up: ``floor(u + 0.5)``.
+* Force direction: the endpoint ``p + s f`` with ``s = L / |f|`` and
+  ``L = seg_len_min + (seg_len_max - seg_len_min) * min(|f|, m_max) / m_max`` metres; an endpoint
+  behind the near plane is first pulled back along the segment to ``X = x_min``. The projected
+  displacement ``(du, dv)`` is normalised; ``G = (du_hat + 1) / 2``, ``B = (dv_hat + 1) / 2``; a
+  zero displacement or zero force gives ``G = B = 0.5``. ``R = min(|f|, m_max) / m_max``.
+* Radius ``r = r_min + (r_max - r_min) * (min(|f|, m_max) / m_max) ** gamma`` pixels; kernel
+  ``exp(-(du^2 + dv^2) / (2 sigma^2))`` with ``sigma = r / 3`` over the integer offsets with
+  ``du^2 + dv^2 <= r^2``; depth weight ``exp(-X / tau_depth)``; the image is
+  ``sum_i w_i c_i / sum_i w_i`` where ``sum_i w_i > 0`` and 0 elsewhere.
+
+Dimension keys used in names and docstrings: N = contacts (padded, masked by ``valid``),
+H, W = image rows and columns, K = side of the square window around each splat centre.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Camera",
+    "SplatConfig",
+    "render_contact_splat",
+    "check_contacts",
+    "fit_m_max",
+    "camera_from_mujoco",
+    "splat_to_uint8",
+]
+
+# Projected force displacements shorter than this (pixels) count as zero: a force along the
+# viewing ray has no image-plane direction, and float32 round-off would otherwise give it a
+# random one.
+_MIN_DIRECTION_PIXELS = 1e-6
+
+
+class Camera(NamedTuple):
+    """A pinhole camera, as a pytree; every leaf may carry the same leading batch axes ``(...)``.
+
+    Attributes:
+      position: ``(..., 3)`` camera centre ``c`` in the world frame (metres).
+      R_cw: ``(..., 3, 3)`` rotation from world to camera: rows are the camera's forward (depth
+        ``X``), left (``Y``) and up (``Z``) axes expressed in the world frame.
+      fx, fy: ``(...)`` focal lengths in pixels.
+      cx, cy: ``(...)`` principal point in pixels (pixel centres on integers, so the centre of a
+        ``W``-wide image is ``(W - 1) / 2``).
+    """
+
+    position: jax.Array
+    R_cw: jax.Array
+    fx: jax.Array
+    fy: jax.Array
+    cx: jax.Array
+    cy: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SplatConfig:
+    """Static settings of the splat renderer (hashable: it is a static argument of the jit).
+
+    Attributes:
+      height, width: image size in pixels (256 x 256 as in the paper; 64 x 64 in the demo).
+      m_max: force magnitude (N) at which red, radius and segment length saturate. The paper
+        chooses it from the data's force quantiles: see :func:`fit_m_max`. 20 N is the 95th
+        percentile order of the arm-object contact forces of our tabletop scenes.
+      r_min, r_max: splat radius bounds in pixels, ``0 < r_min <= r_max``; the defaults suit a
+        256-pixel image (scale them with the image for other sizes).
+      gamma: shaping exponent of the radius, ``>= 1`` (paper); 1.5 keeps light contacts small.
+      tau_depth: depth scale (m) of the weight ``exp(-X / tau_depth)``; 0.5 m makes a contact
+        10 cm nearer weigh about 22% more, enough to win overlaps without erasing the far one.
+      x_min: near plane (m); contacts nearer than this are dropped.
+      seg_len_min, seg_len_max: length (m) of the force segment whose projection gives the
+        direction, affine in the clipped magnitude. Only its direction is stored, but its
+        length decides how perspective bends the projected direction.
+    """
+
+    height: int = 256
+    width: int = 256
+    m_max: float = 20.0
+    r_min: float = 2.0
+    r_max: float = 8.0
+    gamma: float = 1.5
+    tau_depth: float = 0.5
+    x_min: float = 0.02
+    seg_len_min: float = 0.01
+    seg_len_max: float = 0.05
+
+    def __post_init__(self):
+        problems = []
+        if self.height <= 0 or self.width <= 0:
+            problems.append(f"image size must be positive, got {self.height}x{self.width}")
+        if not self.m_max > 0:
+            problems.append(f"m_max must be > 0, got {self.m_max}")
+        if not 0 < self.r_min <= self.r_max:
+            problems.append(f"need 0 < r_min <= r_max, got r_min={self.r_min}, r_max={self.r_max}")
+        if not self.gamma >= 1:
+            problems.append(f"gamma must be >= 1, got {self.gamma}")
+        if not self.tau_depth > 0:
+            problems.append(f"tau_depth must be > 0, got {self.tau_depth}")
+        if not self.x_min > 0:
+            problems.append(f"x_min must be > 0, got {self.x_min}")
+        if not 0 <= self.seg_len_min <= self.seg_len_max:
+            problems.append(
+                f"need 0 <= seg_len_min <= seg_len_max, got {self.seg_len_min}, {self.seg_len_max}"
+            )
+        if problems:
+            raise ValueError("invalid SplatConfig: " + "; ".join(problems))
+
+    @property
+    def window_radius(self) -> int:
+        """Half-side of the square of integer offsets that can lie inside any splat's disc."""
+        return int(math.floor(self.r_max))
+
+
+def check_contacts(points, forces, valid) -> None:
+    """Validates contacts outside jit: shapes ``(..., N, 3)``, ``(..., N, 3)``, ``(..., N)``.
+
+    Raises:
+      ValueError: naming the problem: a wrong rank or shape, mismatched leading axes, a non-bool
+        ``valid``, or NaN/inf in the position or force of a valid contact.
+    """
+    points = np.asarray(points)
+    forces = np.asarray(forces)
+    valid = np.asarray(valid)
+    if points.ndim < 2 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (..., N, 3), got {points.shape}")
+    if forces.shape != points.shape:
+        raise ValueError(f"forces must have the shape of points {points.shape}, got {forces.shape}")
+    if valid.shape != points.shape[:-1]:
+        raise ValueError(f"valid must have shape {points.shape[:-1]}, got {valid.shape}")
+    if valid.dtype != np.bool_:
+        raise ValueError(f"valid must be a bool mask, got dtype {valid.dtype}")
+    for name, arr in (("points", points), ("forces", forces)):
+        bad = valid & ~np.all(np.isfinite(arr), axis=-1)
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{int(bad.sum())} valid contact(s) have non-finite {name} (first at index {where}: "
+                f"{arr[where].tolist()})"
+            )
+
+
+def fit_m_max(forces, valid, q: float = 0.95) -> float:
+    """The paper's quantile-based force scale: the ``q``-quantile of valid force magnitudes.
+
+    Args:
+      forces: ``(..., N, 3)`` contact forces of a dataset (any leading axes).
+      valid: ``(..., N)`` bool mask.
+      q: quantile in ``(0, 1]``.
+
+    Returns:
+      The quantile as a Python float, for ``SplatConfig(m_max=...)``.
+
+    Raises:
+      ValueError: ``q`` outside ``(0, 1]``, mismatched shapes, non-finite valid forces, no valid
+        contact, or a quantile of zero (all valid forces are zero).
+    """
+    if not 0 < q <= 1:
+        raise ValueError(f"q must be in (0, 1], got {q}")
+    forces = np.asarray(forces, dtype=np.float64)
+    valid = np.asarray(valid)
+    if forces.shape[-1:] != (3,) or valid.shape != forces.shape[:-1]:
+        raise ValueError(f"need forces (..., N, 3) and valid (..., N); got {forces.shape}, {valid.shape}")
+    magnitudes = np.linalg.norm(forces[valid.astype(bool)], axis=-1)
+    if magnitudes.size == 0:
+        raise ValueError("fit_m_max: no valid contact to fit the force scale on")
+    if not np.all(np.isfinite(magnitudes)):
+        raise ValueError("fit_m_max: non-finite valid contact forces")
+    m_max = float(np.quantile(magnitudes, q))
+    if m_max <= 0:
+        raise ValueError(f"fit_m_max: the {q}-quantile of the force magnitudes is {m_max}; need > 0")
+    return m_max
+
+
+def camera_from_mujoco(cam_xpos, cam_xmat, fovy_deg, height: int, width: int) -> Camera:
+    """A :class:`Camera` from a MuJoCo camera's world pose (``data.cam_xpos``, ``data.cam_xmat``).
+
+    MuJoCo cameras look along their local ``-z`` with ``x`` right and ``y`` up; the columns of
+    ``cam_xmat`` are those axes in the world frame. Here the rows of ``R_cw`` are forward
+    (``-z``), left (``-x``) and up (``y``). The focal length follows MuJoCo's vertical field of
+    view with square pixels, and the principal point is the image centre in pixel-centre
+    coordinates, so that splats line up with ``mujoco.Renderer`` images.
+
+    Args:
+      cam_xpos: ``(..., 3)``; cam_xmat: ``(..., 3, 3)`` or ``(..., 9)``; fovy_deg: scalar or ``(...)``.
+    """
+    cam_xpos = jnp.asarray(cam_xpos, jnp.float32)
+    cam_xmat = jnp.asarray(cam_xmat, jnp.float32)
+    if cam_xmat.shape[-1] == 9:
+        cam_xmat = cam_xmat.reshape(cam_xmat.shape[:-1] + (3, 3))
+    x_axis, y_axis, z_axis = cam_xmat[..., :, 0], cam_xmat[..., :, 1], cam_xmat[..., :, 2]
+    r_cw = jnp.stack([-z_axis, -x_axis, y_axis], axis=-2)
+    batch = cam_xpos.shape[:-1]
+    f = (height / 2.0) / jnp.tan(jnp.deg2rad(jnp.asarray(fovy_deg, jnp.float32)) / 2.0)
+    f = jnp.broadcast_to(f, batch)
+    return Camera(
+        position=cam_xpos,
+        R_cw=r_cw,
+        fx=f,
+        fy=f,
+        cx=jnp.full(batch, (width - 1) / 2.0, jnp.float32),
+        cy=jnp.full(batch, (height - 1) / 2.0, jnp.float32),
+    )
+
+
+def splat_to_uint8(image) -> jax.Array:
+    """Stores a splat image in ``[0, 1]`` as uint8: ``round(255 * clip(I, 0, 1))``."""
+    return jnp.round(jnp.clip(image, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
+def _contact_attributes(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig):
+    """Per-contact centre, radius, colour and depth weight; all ``(B, N[, 3])`` float32."""
+    finite = jnp.all(jnp.isfinite(points_BN3), -1) & jnp.all(jnp.isfinite(forces_BN3), -1)
+    active = valid_BN & finite
+    # Zero the masked contacts so that NaN/inf never reaches the arithmetic (0 * NaN is NaN).
+    p = jnp.where(active[..., None], points_BN3, 0.0)
+    f = jnp.where(active[..., None], forces_BN3, 0.0)
+    r_cw = camera.R_cw[:, None]  # (B, 1, 3, 3)
+    x = jnp.einsum("bnij,bnj->bni", r_cw, p - camera.position[:, None, :])
+    depth, left, up = x[..., 0], x[..., 1], x[..., 2]
+    active = active & (depth >= cfg.x_min)
+    depth = jnp.where(active, depth, 1.0)
+    fx, fy = camera.fx[:, None], camera.fy[:, None]
+    cx, cy = camera.cx[:, None], camera.cy[:, None]
+    u = cx - fx * left / depth
+    v = cy - fy * up / depth
+
+    magnitude = jnp.linalg.norm(f, axis=-1)
+    scaled = jnp.minimum(magnitude, cfg.m_max) / cfg.m_max
+    seg_len = cfg.seg_len_min + (cfg.seg_len_max - cfg.seg_len_min) * scaled
+    safe_magnitude = jnp.where(magnitude > 0, magnitude, 1.0)
+    step = jnp.where(magnitude > 0, seg_len / safe_magnitude, 0.0)
+    disp = jnp.einsum("bnij,bnj->bni", r_cw, step[..., None] * f)  # camera-frame segment
+    end_depth = depth + disp[..., 0]
+    # Pull an endpoint behind the near plane back along the segment onto X = x_min.
+    behind = end_depth < cfg.x_min
+    shrink = jnp.where(behind, (depth - cfg.x_min) / jnp.where(behind, depth - end_depth, 1.0), 1.0)
+    disp = disp * shrink[..., None]
+    end_depth = depth + disp[..., 0]
+    # u_end - u written without the cancellation of two nearly equal projections.
+    denom = depth * jnp.maximum(end_depth, cfg.x_min)
+    du = -fx * (disp[..., 1] * depth - left * disp[..., 0]) / denom
+    dv = -fy * (disp[..., 2] * depth - up * disp[..., 0]) / denom
+    length = jnp.sqrt(du * du + dv * dv)
+    has_direction = length > _MIN_DIRECTION_PIXELS
+    safe_length = jnp.where(has_direction, length, 1.0)
+    green = jnp.where(has_direction, (du / safe_length + 1.0) * 0.5, 0.5)
+    blue = jnp.where(has_direction, (dv / safe_length + 1.0) * 0.5, 0.5)
+    colour = jnp.stack([scaled, green, blue], axis=-1)
+
+    radius = cfg.r_min + (cfg.r_max - cfg.r_min) * scaled**cfg.gamma
+    depth_weight = jnp.where(active, jnp.exp(-depth / cfg.tau_depth), 0.0)
+    # Centres far outside the image only need to stay far outside: clip before the int cast.
+    margin = 2.0 * cfg.window_radius + 2.0
+    u = jnp.clip(jnp.floor(u + 0.5), -margin, cfg.width + margin)
+    v = jnp.clip(jnp.floor(v + 0.5), -margin, cfg.height + margin)
+    return u.astype(jnp.int32), v.astype(jnp.int32), radius, colour, depth_weight
+
+
+def _render_windows(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig):
+    """Renders ``B`` frames with one scatter: ``(B, H, W, 3)``.
+
+    Scatter of per-contact windows: each contact's ``K x K`` window (``K = 2 floor(r_max) + 1``)
+    of weighted colours and weights is added into a ``(B, H + 2k, W + 2k, 4)`` accumulator,
+    padded by ``k = floor(r_max)`` on every side, by one windowed scatter-add (XLA's
+    ``update_window_dims``): ``B*N`` window updates of contiguous rows rather than ``B*N*K^2``
+    single-pixel updates, and ``B*N*K^2`` work instead of the ``B*H*W*N`` of a dense per-pixel sum
+    (about 250x fewer at 256x256, N=64). A window's start is clamped into the padded image and
+    its weights are computed from the true centre, so a splat that overhangs the border keeps its
+    in-image pixels exactly and spills the rest into the padding, which is cropped. Besides the
+    scatter the only full-image passes are the accumulator's zero-fill and the fused crop and
+    normalisation, so the cost stays near the output's bytes. Exact: the paper's sums, added in
+    another order (float32 round-off only).
+    """
+    batch = points_BN3.shape[0]
+    n = points_BN3.shape[1]
+    height, width = cfg.height, cfg.width
+    k = cfg.window_radius
+    size = 2 * k + 1
+    u, v, radius, colour, depth_weight = _contact_attributes(points_BN3, forces_BN3, valid_BN, camera, cfg)
+
+    # Window starts in padded coordinates (centre c -> c + k, start c + k - k = c), clamped so
+    # the window lies inside the padded accumulator.
+    row0 = jnp.clip(v, 0, height - 1)
+    col0 = jnp.clip(u, 0, width - 1)
+    offsets = jnp.arange(size, dtype=jnp.int32) - k
+    # Offset of each window pixel from the contact's centre: (B, N, K) per axis.
+    dv = (row0 - v)[..., None] + offsets
+    du = (col0 - u)[..., None] + offsets
+    dist2 = (dv[..., :, None] ** 2 + du[..., None, :] ** 2).astype(jnp.float32)  # (B, N, K, K)
+    r2 = (radius * radius)[..., None, None]
+    # exp(-d^2 / (2 sigma^2)) with sigma = r / 3, inside the disc d^2 <= r^2.
+    weight = jnp.where(dist2 <= r2, jnp.exp(-4.5 * dist2 / r2), 0.0) * depth_weight[..., None, None]
+    updates = jnp.concatenate([weight[..., None] * colour[:, :, None, None, :], weight[..., None]], axis=-1)
+
+    frame = jnp.broadcast_to(jnp.arange(batch, dtype=jnp.int32)[:, None], (batch, n))
+    starts = jnp.stack([frame, row0, col0], axis=-1).reshape(batch * n, 3)
+    acc = jnp.zeros((batch, height + 2 * k, width + 2 * k, 4), jnp.float32)
+    dims = jax.lax.ScatterDimensionNumbers(
+        update_window_dims=(1, 2, 3), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0, 1, 2)
+    )
+    acc = jax.lax.scatter_add(acc, starts, updates.reshape(batch * n, size, size, 4), dims,
+                              indices_are_sorted=True, unique_indices=False)
+    acc = acc[:, k : k + height, k : k + width]
+    total = acc[..., 3:]
+    return jnp.where(total > 0, acc[..., :3] / jnp.where(total > 0, total, 1.0), 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "frames_per_scatter"))
+def _render_batch(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig, frames_per_scatter):
+    """``(B, H, W, 3)``, rendering ``frames_per_scatter`` frames per scatter (``None``: all ``B``).
+
+    On a GPU one scatter over the whole batch keeps every core busy. On a CPU the accumulator of a
+    large batch falls out of the caches (a 64-frame batch ran 4x slower per frame than single
+    frames), so frames go through a ``lax.map`` a few at a time, each one's accumulator hot in
+    cache while its output is written once.
+    """
+    batch = points_BN3.shape[0]
+    if frames_per_scatter is None or batch <= frames_per_scatter:
+        return _render_windows(points_BN3, forces_BN3, valid_BN, camera, cfg)
+    chunk = frames_per_scatter
+    pad = (-batch) % chunk
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]) if pad else x
+        return x.reshape((-1, chunk) + x.shape[1:])
+
+    args = jax.tree_util.tree_map(split, (points_BN3, forces_BN3, valid_BN, camera))
+    images = jax.lax.map(lambda a: _render_windows(*a, cfg), args)
+    return images.reshape((-1,) + images.shape[2:])[:batch]
+
+
+def _default_frames_per_scatter():
+    return 1 if jax.default_backend() == "cpu" else None
+
+
+def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig = SplatConfig(), *,
+                         frames_per_scatter: int | None | str = "auto"):
+    """Renders the depth-weighted Gaussian contact splat image of the paper's Sec. 3.1.
+
+    Args:
+      points: ``(..., N, 3)`` world contact positions (m).
+      forces: ``(..., N, 3)`` world contact forces (N).
+      valid: ``(..., N)`` bool; padded or inactive contacts are ``False``. Inside jit, contacts
+        with non-finite position or force count as invalid; call :func:`check_contacts` outside
+        jit to get an error instead.
+      camera: a :class:`Camera` whose leaves have the leading axes ``(...)`` of the contacts
+        (or none, to share one camera).
+      cfg: a :class:`SplatConfig` (static).
+      frames_per_scatter: frames per scatter-add; ``None`` renders the whole batch in one,
+        ``"auto"`` picks 1 on the CPU (cache-resident accumulators) and ``None`` elsewhere.
+
+    Returns:
+      ``(..., H, W, 3)`` float32 image in ``[0, 1]``: red = clipped force magnitude, green/blue =
+      projected force direction, 0 where no contact reaches.
+
+    Jit-compiled (``cfg`` static) and vmappable; any leading axes are flattened into one batch
+    for a single scatter.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    forces = jnp.asarray(forces, jnp.float32)
+    valid = jnp.asarray(valid, bool)
+    if points.ndim < 2 or points.shape[-1] != 3 or forces.shape != points.shape:
+        raise ValueError(f"points and forces must both have shape (..., N, 3); got {points.shape}, {forces.shape}")
+    if valid.shape != points.shape[:-1]:
+        raise ValueError(f"valid must have shape {points.shape[:-1]}, got {valid.shape}")
+    lead = points.shape[:-2]
+    n = points.shape[-2]
+    camera = Camera(*(jnp.asarray(leaf, jnp.float32) for leaf in camera))
+    if camera.position.shape[:-1] != lead:
+        if camera.position.shape[:-1] != ():
+            raise ValueError(
+                f"camera leading axes {camera.position.shape[:-1]} do not match the contacts' {lead}"
+            )
+        camera = Camera(
+            jnp.broadcast_to(camera.position, lead + (3,)),
+            jnp.broadcast_to(camera.R_cw, lead + (3, 3)),
+            *(jnp.broadcast_to(leaf, lead) for leaf in camera[2:]),
+        )
+    size = int(np.prod(lead, dtype=np.int64))
+    flat_camera = Camera(
+        camera.position.reshape(size, 3),
+        camera.R_cw.reshape(size, 3, 3),
+        *(leaf.reshape(size) for leaf in camera[2:]),
+    )
+    images = _render_batch(
+        points.reshape(size, n, 3), forces.reshape(size, n, 3), valid.reshape(size, n), flat_camera, cfg,
+        _default_frames_per_scatter() if frames_per_scatter == "auto" else frames_per_scatter,
+    )
+    return images.reshape(lead + (cfg.height, cfg.width, 3))

@@ -1,0 +1,140 @@
+"""Small training helpers shared by every trainer (tokenizer, world model).
+
+- ``MetricsLogger``: one JSON object per line (``{"step": ..., "time": ..., **metrics}``).
+- ``build_checkpoint_manager`` / ``save_checkpoint`` / ``restore_checkpoint`` /
+  ``restore_or_initialize``: one orbax ``CheckpointManager`` holding a ``TrainState``-like pytree
+  ``{"params", "opt_state", "step", "extra"}`` (``extra``: any pytree of arrays, e.g. a data
+  iterator's position or a PRNG key as raw uint32) plus a JSON ``meta`` item.
+- ``progress_bar``: a tqdm bar that can resume at a step and is quiet off a terminal if asked.
+- ``save_config`` / ``load_config``: the run's config as JSON beside the weights.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any, Callable, Mapping, Optional, Tuple
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from tqdm.auto import tqdm
+
+CONFIG_NAME = "config.json"
+
+
+def _to_json(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_json(v) for v in value]
+    if isinstance(value, (np.ndarray, jax.Array)):
+        value = np.asarray(value)
+        return value.item() if value.ndim == 0 else value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class MetricsLogger:
+    """Appends ``{"step", "time", **metrics}`` lines to a JSONL file (arrays become numbers)."""
+
+    def __init__(self, path: str):
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        self.path = path
+        self._file = open(path, "a", encoding="utf-8")
+
+    def log(self, step: int, metrics: Mapping[str, Any]) -> dict:
+        record = {"step": int(step), "time": time.time(), **_to_json(dict(metrics))}
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        return record
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> "MetricsLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_metrics(path: str) -> list:
+    """All records of a JSONL metrics file."""
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def build_checkpoint_manager(directory: str, max_to_keep: Optional[int] = 3,
+                             save_interval_steps: int = 1, async_save: bool = False) -> ocp.CheckpointManager:
+    """An orbax CheckpointManager at ``directory`` (created; relative paths are made absolute)."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, save_interval_steps=save_interval_steps,
+                                           create=True, enable_async_checkpointing=async_save)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+
+def make_state(params, opt_state, step: int = 0, extra: Any = None) -> dict:
+    """The checkpointed pytree. ``step`` is stored as an int64 array; ``extra`` defaults to ``{}``."""
+    return {"params": params, "opt_state": opt_state, "step": np.asarray(step, np.int64),
+            "extra": {} if extra is None else extra}
+
+
+def save_checkpoint(manager: ocp.CheckpointManager, state: Mapping[str, Any],
+                    meta: Optional[Mapping[str, Any]] = None, force: bool = False) -> bool:
+    """Saves ``state`` (from ``make_state``) at its step and an optional JSON ``meta`` dict;
+    returns whether a checkpoint was written (the manager's interval may skip it)."""
+    step = int(np.asarray(state["step"]))
+    saved = manager.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave(dict(state)), meta=ocp.args.JsonSave(_to_json(dict(meta or {})))),
+        force=force)
+    return bool(saved)
+
+
+def restore_checkpoint(manager: ocp.CheckpointManager, template: Mapping[str, Any],
+                       step: Optional[int] = None) -> Tuple[dict, dict]:
+    """Restores ``(state, meta)`` at ``step`` (default: the latest) into the structure of
+    ``template`` (a state from ``make_state``, e.g. freshly initialized; optax states keep their
+    types). Raises FileNotFoundError if there is no checkpoint."""
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {manager.directory}")
+    restored = manager.restore(step, args=ocp.args.Composite(
+        state=ocp.args.StandardRestore(dict(template)), meta=ocp.args.JsonRestore()))
+    return dict(restored["state"]), dict(restored["meta"] or {})
+
+
+def restore_or_initialize(manager: ocp.CheckpointManager, init_fn: Callable[[], Mapping[str, Any]],
+                          resume: bool = True) -> Tuple[dict, dict, bool]:
+    """``(state, meta, resumed)``: the latest checkpoint if ``resume`` and one exists, else
+    ``init_fn()`` (also the restore template)."""
+    state = dict(init_fn())
+    if resume and manager.latest_step() is not None:
+        restored, meta = restore_checkpoint(manager, state)
+        return restored, meta, True
+    return state, {}, False
+
+
+def progress_bar(total: int, initial: int = 0, desc: str = "train", disable: Optional[bool] = None, **kwargs):
+    """A tqdm bar over ``total`` steps starting at ``initial``; ``disable=None`` hides it when
+    stderr is not a terminal and ``mininterval`` is then irrelevant."""
+    return tqdm(total=total, initial=initial, desc=desc, disable=disable, dynamic_ncols=True,
+                mininterval=kwargs.pop("mininterval", 1.0), **kwargs)
+
+
+def save_config(directory: str, config: Mapping[str, Any], name: str = CONFIG_NAME) -> str:
+    """Writes ``config`` as indented JSON to ``directory/name`` and returns the path."""
+    os.makedirs(directory, exist_ok=True)
+    path = os.path.join(directory, name)
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(_to_json(dict(config)), f, indent=2, sort_keys=True)
+        f.write("\n")
+    return path
+
+
+def load_config(directory: str, name: str = CONFIG_NAME) -> dict:
+    """Reads the JSON config written by :func:`save_config`."""
+    with open(os.path.join(directory, name), encoding="utf-8") as f:
+        return json.load(f)

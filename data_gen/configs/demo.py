@@ -1,0 +1,24 @@
+"""``make data``: the four scenarios at 64x64 on a 2-core CPU in minutes."""
+
+CONFIG = {
+    # SimConfig preset the `sim` section starts from: "demo" (SimConfig.demo()) or "paper".
+    "sim_preset": "demo",
+    # Episodes generated per scenario; they go into ceil(episodes / episodes_per_archive) archives.
+    "episodes_per_scenario": 8,
+    # Episodes per <scenario>_<NN>.zip (the last archive of a scenario may hold fewer).
+    "episodes_per_archive": 4,
+    # Environments simulated together (SimConfig.batch_size) = episodes per record_episodes call;
+    # a call never spans two archives. Host memory per call ~ batch_size x one episode's arrays.
+    "batch_size": 4,
+    # Config seed: episode seeds are derive_seed(seed, scenario, episode index) (SHA-256).
+    "seed": 0,
+    # Episode arrays in the zip: "deflate" (images compress well) or "stored" (memory-mappable).
+    "compression": "deflate",
+    # zlib level for "deflate" (1: fast; 6-9 gain little on rendered images).
+    "compress_level": 1,
+    # Run the validator over the output folder at the end and print its summary.
+    "validate": True,
+    # SimConfig overrides on top of the preset (every SimConfig field, `splat` as a sub-section,
+    # can be --set, e.g. --set sim.frames_per_episode=32; batch_size is the top-level key).
+    "sim": {},
+}

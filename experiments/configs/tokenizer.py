@@ -1,0 +1,64 @@
+"""Config dicts of ``experiments.train_tokenizer`` / ``experiments.eval_tokenizer``.
+
+Every key can be overridden with ``--set section.key=value`` (see ``chronodreamer_jax.config``).
+
+Sections:
+  model: the ``TokenizerConfig`` fields (architecture; see ``chronodreamer_jax.tokenizer.model``).
+  loss:  the ``LossConfig`` fields: ``l1``, ``l2`` weights of the pixel losses (images in [0, 1]),
+         ``grad`` weight of the image-gradient L1 (sharper edges), ``entropy`` (bool) switches on
+         the paper's entropy regularizer with weight ``entropy_weight``, ``alpha_sample``,
+         ``alpha_batch`` and soft-assignment ``entropy_temperature``.
+  optim: AdamW: peak ``lr`` reached after ``warmup_steps`` of linear warmup, then cosine decay to
+         ``lr * min_lr_ratio`` at the last step; ``weight_decay``, ``b1``, ``b2``, global-norm
+         gradient clipping ``grad_clip`` (0 = off).
+  train: ``steps`` (total optimizer steps), ``batch_size``, ``seed`` (parameter init),
+         ``log_every`` (JSONL + progress bar), ``eval_every`` (held-out PSNR, 0 = off),
+         ``ckpt_every`` and ``max_to_keep`` (orbax), ``time_limit_s`` (stop, save and exit after
+         this much training time; 0 = no limit).
+  data:  ``source`` "synthetic" (``chronodreamer_jax.tokenizer.synthetic``) or "npy" (``--data``),
+         ``num_rgb`` / ``num_splat`` synthetic training frames (pre-rendered once), ``seed`` of
+         the training frames, ``eval_seed`` and ``num_eval`` for held-out frames of each kind,
+         ``splat_fraction`` of each batch drawn from splat frames (one tokenizer serves both),
+         ``flip``: random horizontal flips.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+from chronodreamer_jax.tokenizer.losses import LossConfig
+from chronodreamer_jax.tokenizer.model import TokenizerConfig
+
+_LOSS = dataclasses.asdict(LossConfig()) | {"grad": 0.5}
+
+SMALL = {
+    "model": TokenizerConfig.small().to_dict(),
+    "loss": dict(_LOSS),
+    "optim": {"lr": 1e-3, "warmup_steps": 100, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
+              "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
+    "train": {"steps": 3000, "batch_size": 16, "seed": 0, "log_every": 20, "eval_every": 250,
+              "ckpt_every": 250, "max_to_keep": 2, "time_limit_s": 0.0},
+    "data": {"source": "synthetic", "num_rgb": 2048, "num_splat": 2048, "seed": 0, "eval_seed": 1000,
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True},
+}
+
+PAPER = {
+    "model": TokenizerConfig.paper().to_dict(),
+    "loss": dict(_LOSS),
+    "optim": {"lr": 2e-4, "warmup_steps": 1000, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
+              "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
+    "train": {"steps": 100_000, "batch_size": 16, "seed": 0, "log_every": 50, "eval_every": 2000,
+              "ckpt_every": 2000, "max_to_keep": 3, "time_limit_s": 0.0},
+    "data": {"source": "synthetic", "num_rgb": 4096, "num_splat": 4096, "seed": 0, "eval_seed": 1000,
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True},
+}
+
+CONFIGS = {"small": SMALL, "paper": PAPER}
+
+
+def get_config(name: str) -> dict:
+    """A deep copy of the named config dict. Raises ValueError for an unknown name."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown tokenizer config {name!r}; known: {sorted(CONFIGS)}")
+    return copy.deepcopy(CONFIGS[name])

@@ -1,0 +1,186 @@
+"""Trains the FSQ image tokenizer on synthetic frames or a ``.npy`` of uint8 frames.
+
+    python -m experiments.train_tokenizer --config small|paper [--set key=value ...]
+        [--data frames.npy] [--out runs/tokenizer_small] [--resume]
+
+Writes into ``--out``: ``config.json`` (the full config; ``model`` is the TokenizerConfig),
+``metrics.jsonl`` (training loss terms every ``train.log_every`` steps, held-out PSNR per frame
+kind every ``train.eval_every``), ``checkpoints/`` (orbax: params, optimizer state, step).
+``--resume`` continues from the latest checkpoint (batches depend only on (seed, step), so a
+resumed run sees the batches an uninterrupted one would have seen).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from chronodreamer_jax import train_utils
+from chronodreamer_jax.config import apply_overrides
+from chronodreamer_jax.tokenizer import model as tok
+from chronodreamer_jax.tokenizer import synthetic
+from chronodreamer_jax.tokenizer.checkpoint import CHECKPOINT_DIR
+from chronodreamer_jax.tokenizer.losses import LossConfig, tokenizer_loss
+from chronodreamer_jax.tokenizer.metrics import psnr
+from experiments.configs.tokenizer import get_config
+
+
+def build_config(name: str, overrides: Sequence[str] = ()) -> dict:
+    return apply_overrides(get_config(name), overrides)
+
+
+class FrameData:
+    """Training and held-out frames, uint8 ``(N, H, W, 3)`` per kind ("rgb", "splat")."""
+
+    def __init__(self, train: dict, held_out: dict, splat_fraction: float, flip: bool, seed: int):
+        self.train, self.held_out = train, held_out
+        self.splat_fraction, self.flip, self.seed = splat_fraction, flip, seed
+        if not any(len(v) for v in train.values()):
+            raise ValueError("no training frames")
+
+    def batch(self, step: int, batch_size: int) -> np.ndarray:
+        """The batch of ``step`` (deterministic in (seed, step)), float32 in [0, 1]."""
+        rng = np.random.default_rng([self.seed, step, 7])
+        n_splat = int(round(batch_size * self.splat_fraction)) if len(self.train.get("splat", ())) else 0
+        if not len(self.train.get("rgb", ())):
+            n_splat = batch_size
+        parts = []
+        for kind, n in (("rgb", batch_size - n_splat), ("splat", n_splat)):
+            if n:
+                frames = self.train[kind]
+                parts.append(frames[np.sort(rng.integers(0, len(frames), size=n))])
+        x = np.concatenate(parts).astype(np.float32) / 255.0
+        if self.flip:
+            flips = rng.uniform(size=len(x)) < 0.5
+            x[flips] = x[flips, :, ::-1]
+        return x
+
+
+def build_data(config: dict, data_path: Optional[str]) -> FrameData:
+    d, size = config["data"], config["model"]["image_size"]
+    if data_path is not None or d["source"] == "npy":
+        if data_path is None:
+            raise ValueError("data.source is 'npy' but no --data path was given")
+        frames = np.load(data_path, mmap_mode="r")
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"--data must hold uint8 frames (N, H, W, 3), got {frames.dtype} {frames.shape}")
+        if frames.shape[1:3] != (size, size):
+            raise ValueError(f"--data frames are {frames.shape[1]}x{frames.shape[2]}, the config wants "
+                             f"{size}x{size} (set model.image_size)")
+        n_eval = min(d["num_eval"], len(frames) // 10)
+        frames = np.asarray(frames)
+        train, held = {"rgb": frames[: len(frames) - n_eval]}, {"rgb": frames[len(frames) - n_eval:]}
+        return FrameData(train, held, 0.0, d["flip"], d["seed"])
+    train = {"rgb": synthetic.rgb_frames(d["num_rgb"], size, d["seed"]),
+             "splat": synthetic.splat_frames(d["num_splat"], size, d["seed"])}
+    held = {"rgb": synthetic.rgb_frames(d["num_eval"], size, d["eval_seed"]),
+            "splat": synthetic.splat_frames(d["num_eval"], size, d["eval_seed"])}
+    return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"])
+
+
+def build_optimizer(optim: dict, total_steps: int) -> optax.GradientTransformation:
+    warmup = max(1, min(optim["warmup_steps"], total_steps - 1))
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0, peak_value=optim["lr"], warmup_steps=warmup,
+        decay_steps=max(total_steps, warmup + 1), end_value=optim["lr"] * optim["min_lr_ratio"])
+    chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
+    chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
+    return optax.chain(*chain)
+
+
+def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optimizer):
+    def train_step(params, opt_state, images):
+        (_, metrics), grads = jax.value_and_grad(tokenizer_loss, has_aux=True)(params, cfg, loss_cfg, images)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return optax.apply_updates(params, updates), opt_state, metrics
+    return jax.jit(train_step, donate_argnums=(0, 1))
+
+
+def evaluate_psnr(params, cfg: tok.TokenizerConfig, data: FrameData, batch_size: int = 32) -> dict:
+    """Mean PSNR (dB) of decode(encode(x)) on the held-out frames of each kind."""
+    out = {}
+    for kind, frames in data.held_out.items():
+        vals = []
+        for i in range(0, len(frames), batch_size):
+            x = np.asarray(frames[i:i + batch_size])
+            recon = tok.decode(params, cfg, tok.encode(params, cfg, x))
+            vals.append(np.asarray(psnr(recon, x.astype(np.float32) / 255.0)))
+        if vals:
+            out[f"eval_psnr_{kind}"] = float(np.mean(np.concatenate(vals)))
+    return out
+
+
+def main(args) -> dict:
+    config = build_config(args.config, args.set or [])
+    out = args.out or os.path.join("runs", f"tokenizer_{args.config}")
+    cfg = tok.TokenizerConfig.from_dict(config["model"])
+    loss_cfg = LossConfig.from_dict(config["loss"])
+    tr = config["train"]
+    data = build_data(config, args.data)
+    if args.data is not None:
+        config["data"]["source"] = "npy"
+    train_utils.save_config(out, config)
+    optimizer = build_optimizer(config["optim"], tr["steps"])
+
+    def init_state():
+        params = tok.init(jax.random.PRNGKey(tr["seed"]), cfg)
+        return train_utils.make_state(params, optimizer.init(params), 0)
+
+    manager = train_utils.build_checkpoint_manager(os.path.join(out, CHECKPOINT_DIR), tr["max_to_keep"])
+    state, _, resumed = train_utils.restore_or_initialize(manager, init_state, resume=args.resume)
+    params, opt_state, start = state["params"], state["opt_state"], int(state["step"])
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
+    print(f"tokenizer {args.config}: {n_params / 1e6:.2f}M params, {cfg.image_size}px -> {cfg.token_grid} tokens, "
+          f"{'resumed at step ' + str(start) if resumed else 'from scratch'}; out {out}", flush=True)
+    train_step = build_train_step(cfg, loss_cfg, optimizer)
+    logger = train_utils.MetricsLogger(os.path.join(out, "metrics.jsonl"))
+    bar = train_utils.progress_bar(tr["steps"], initial=start, desc=f"tokenizer/{args.config}")
+    t0, step, last = time.time(), start, {}
+    try:
+        while step < tr["steps"]:
+            params, opt_state, metrics = train_step(params, opt_state, jnp.asarray(data.batch(step, tr["batch_size"])))
+            step += 1
+            bar.update(1)
+            done = step == tr["steps"] or (tr["time_limit_s"] > 0 and time.time() - t0 >= tr["time_limit_s"])
+            if step % tr["log_every"] == 0 or done:
+                last = {k: float(v) for k, v in metrics.items()}
+                if tr["eval_every"] and (step % tr["eval_every"] == 0 or done):
+                    last.update(evaluate_psnr(params, cfg, data))
+                last["elapsed_s"] = time.time() - t0
+                logger.log(step, last)
+                bar.set_postfix(loss=f"{last['loss']:.4f}", psnr=f"{last['psnr']:.1f}")
+            if step % tr["ckpt_every"] == 0 or done:
+                train_utils.save_checkpoint(manager, train_utils.make_state(params, opt_state, step),
+                                            meta={"config": args.config}, force=True)
+            if done:
+                break
+    finally:
+        bar.close()
+        logger.close()
+        manager.wait_until_finished()
+        manager.close()
+    summary = {"steps": step, "resumed_from": start if resumed else None, "train_time_s": time.time() - t0, **last}
+    print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}, flush=True)
+    return summary
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="small", help="config name in experiments/configs/tokenizer.py")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+    parser.add_argument("--data", default=None, help=".npy file of uint8 frames (N, H, W, 3); default synthetic")
+    parser.add_argument("--out", default=None, help="run directory (default runs/tokenizer_<config>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    main(parse_args())
