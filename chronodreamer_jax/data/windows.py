@@ -1,0 +1,297 @@
+"""Training windows over the token files: T-frame windows that never cross an episode boundary.
+
+A :class:`TokenStream` is one archive's frames in concatenated order (video and contact-splat
+tokens as memory maps, actions, joint angles, segment ids, per-frame contact flags). The
+:class:`WindowLoader` turns a list of streams into batches of
+``{"video_tokens" (B,T,S), "contact_tokens" (B,T,S), "actions" (B,T,3), "joints" (B,T,J)}``:
+
+* Batch ``k`` is a pure function of ``(seed, k)``: sample position ``p = k*B + i`` lies in epoch
+  ``p // M`` (M windows), whose order is a permutation drawn from ``(seed, epoch)``. The loader's
+  state is the next batch number alone, so a resumed run sees exactly the batches it would have.
+* Contact-aware sampling (``contact_oversample = w > 1``): each epoch draws its M windows with
+  replacement, a window whose future frames hold a contact ``w`` times as likely as one without
+  (the paper blames its post-contact blur on contact being scarce in its data).
+* Background prefetch: a thread keeps ``prefetch`` batches ready; the time the consumer spends
+  blocked waiting is accumulated in ``wait_seconds`` (logged by the trainer per step).
+* Multi-host: process ``i`` of ``n`` takes rows ``i::n`` of every global batch.
+
+Dimension keys: F = frames of a stream, S = tokens per frame, T = window frames, B = batch,
+J = joint channels, M = windows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+import time
+from typing import Iterator, Sequence
+
+import numpy as np
+
+
+class TokenDataError(ValueError):
+    """Training data that cannot be used: names the file and the problem."""
+
+
+@dataclasses.dataclass
+class TokenStream:
+    """One archive's frames in order (all arrays share the leading F axis).
+
+    Attributes:
+      name: where it came from (an archive path), used in error messages.
+      video: ``(F, S)`` video token ids (uint32 memory map or array).
+      contact: ``(F, S)`` contact-splat token ids.
+      actions: ``(F, A)`` executed joystick commands.
+      joints: ``(F, J)`` joint angles.
+      segment_ids: ``(F,)`` episode id of each frame (windows stay inside one id).
+      contact_frames: ``(F,)`` bool, frames with arm-object contact (for contact-aware sampling).
+    """
+
+    name: str
+    video: np.ndarray
+    contact: np.ndarray
+    actions: np.ndarray
+    joints: np.ndarray
+    segment_ids: np.ndarray
+    contact_frames: np.ndarray
+
+    def validate(self, vocab_size: int, tokens_per_frame: int | None = None, check_ids: bool = True) -> None:
+        """Raises :class:`TokenDataError` naming ``self.name`` on mismatched sizes or bad ids."""
+        frames = len(self.segment_ids)
+        for field in ("video", "contact", "actions", "joints", "contact_frames"):
+            n = len(getattr(self, field))
+            if n != frames:
+                raise TokenDataError(f"{self.name}: {field} has {n} frames but segment_ids has {frames}")
+        if self.video.ndim != 2 or self.contact.shape != self.video.shape:
+            raise TokenDataError(f"{self.name}: video {self.video.shape} and contact {self.contact.shape} must both be (F, S)")
+        if tokens_per_frame is not None and self.video.shape[1] != tokens_per_frame:
+            raise TokenDataError(f"{self.name}: {self.video.shape[1]} tokens per frame, the model expects {tokens_per_frame}")
+        if check_ids:
+            for field in ("video", "contact"):
+                top = int(np.max(getattr(self, field))) if frames else 0
+                if top >= vocab_size:
+                    raise TokenDataError(f"{self.name}: {field} token id {top} out of range (vocabulary {vocab_size})")
+
+
+def window_starts(segment_ids: np.ndarray, num_frames: int) -> np.ndarray:
+    """Start frames of every window of ``num_frames`` consecutive frames inside one segment."""
+    seg = np.asarray(segment_ids)
+    frames = len(seg)
+    if frames < num_frames:
+        return np.zeros((0,), np.int64)
+    starts = np.arange(frames - num_frames + 1)
+    # A window stays in one segment iff no segment change happens between its first and last frame.
+    change = np.concatenate([[0], np.cumsum(seg[1:] != seg[:-1])])
+    return starts[change[starts] == change[starts + num_frames - 1]]
+
+
+@dataclasses.dataclass(frozen=True)
+class LoaderConfig:
+    """Window loader settings.
+
+    Attributes:
+      batch_size: global batch B (rows over all processes).
+      num_frames: window length T.
+      history_frames: T_h; contact-aware sampling looks at frames ``T_h..T-1`` of each window.
+      seed: shuffling seed.
+      contact_oversample: weight of windows with future contact (1 = uniform shuffling).
+      prefetch: batches prepared ahead by the background thread (0 = synchronous).
+    """
+
+    batch_size: int = 8
+    num_frames: int = 16
+    history_frames: int = 8
+    seed: int = 0
+    contact_oversample: float = 1.0
+    prefetch: int = 2
+
+    def __post_init__(self):
+        if self.batch_size < 1 or self.num_frames < 1:
+            raise ValueError("batch_size and num_frames must be >= 1")
+        if not 0 <= self.history_frames < self.num_frames:
+            raise ValueError(f"history_frames must be in [0, num_frames), got {self.history_frames}")
+        if self.contact_oversample < 1:
+            raise ValueError(f"contact_oversample must be >= 1, got {self.contact_oversample}")
+
+
+class WindowLoader:
+    """Deterministic, resumable batches of token windows (see the module docstring)."""
+
+    def __init__(self, streams: Sequence[TokenStream], cfg: LoaderConfig, *, process_index: int = 0,
+                 process_count: int = 1):
+        if not streams:
+            raise TokenDataError("no token streams to load from")
+        if cfg.batch_size % process_count:
+            raise ValueError(f"batch_size {cfg.batch_size} is not divisible by {process_count} processes")
+        self.streams = list(streams)
+        self.cfg = cfg
+        self.process_index, self.process_count = process_index, process_count
+        index = []
+        for s, stream in enumerate(self.streams):
+            starts = window_starts(stream.segment_ids, cfg.num_frames)
+            index.append(np.stack([np.full(len(starts), s), starts], axis=1))
+        self.index = np.concatenate(index).astype(np.int64)
+        if len(self.index) == 0:
+            raise TokenDataError(f"no window of {cfg.num_frames} frames fits inside any episode of "
+                                 f"{[st.name for st in self.streams]}")
+        self.future_contact = np.array([
+            bool(np.any(self.streams[s].contact_frames[t + cfg.history_frames : t + cfg.num_frames]))
+            for s, t in self.index
+        ])
+        self.next_batch = 0
+        self.wait_seconds = 0.0
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._epoch_cache: dict[int, np.ndarray] = {}
+
+    @property
+    def num_windows(self) -> int:
+        return len(self.index)
+
+    @property
+    def future_contact_fraction(self) -> float:
+        return float(self.future_contact.mean())
+
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """The window order of ``epoch``: ``(M,)`` indices into ``self.index``."""
+        if epoch not in self._epoch_cache:
+            rng = np.random.default_rng([self.cfg.seed, epoch])
+            m = self.num_windows
+            if self.cfg.contact_oversample > 1 and self.future_contact.any() and not self.future_contact.all():
+                weights = np.where(self.future_contact, self.cfg.contact_oversample, 1.0)
+                order = rng.choice(m, size=m, replace=True, p=weights / weights.sum())
+            else:
+                order = rng.permutation(m)
+            self._epoch_cache = {epoch: order}  # one epoch at a time is all a batch straddles
+            return order
+        return self._epoch_cache[epoch]
+
+    def batch_windows(self, k: int) -> np.ndarray:
+        """``(B_local, 2)`` (stream, start) pairs of batch ``k`` for this process."""
+        m, b = self.num_windows, self.cfg.batch_size
+        positions = np.arange(k * b, (k + 1) * b)[self.process_index :: self.process_count]
+        picks = np.empty(len(positions), np.int64)
+        for epoch in np.unique(positions // m):
+            sel = positions // m == epoch
+            picks[sel] = self.epoch_order(int(epoch))[positions[sel] % m]
+        return self.index[picks]
+
+    def make_batch(self, k: int) -> dict:
+        t = self.cfg.num_frames
+        rows = self.batch_windows(k)
+        out = {"video_tokens": [], "contact_tokens": [], "actions": [], "joints": []}
+        for s, start in rows:
+            st = self.streams[s]
+            out["video_tokens"].append(np.asarray(st.video[start : start + t], np.int32))
+            out["contact_tokens"].append(np.asarray(st.contact[start : start + t], np.int32))
+            out["actions"].append(np.asarray(st.actions[start : start + t], np.float32))
+            out["joints"].append(np.asarray(st.joints[start : start + t], np.float32))
+        return {key: np.stack(v) for key, v in out.items()}
+
+    # ---- state and iteration --------------------------------------------------------------
+
+    def state(self) -> dict:
+        """What a checkpoint stores: the number of the next batch to hand out."""
+        return {"next_batch": int(self.next_batch)}
+
+    def restore(self, state: dict) -> None:
+        self.close()
+        self.next_batch = int(state["next_batch"])
+
+    def _producer(self, first: int) -> None:
+        k = first
+        while not self._stop.is_set():
+            batch = self.make_batch(k)
+            while not self._stop.is_set():
+                try:
+                    self._queue.put((k, batch), timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            k += 1
+
+    def __iter__(self) -> Iterator[dict]:
+        return self
+
+    def __next__(self) -> dict:
+        if self.cfg.prefetch <= 0:
+            t0 = time.perf_counter()
+            batch = self.make_batch(self.next_batch)
+            self.wait_seconds += time.perf_counter() - t0
+            self.next_batch += 1
+            return batch
+        if self._thread is None:
+            self._stop.clear()
+            self._queue = queue.Queue(maxsize=self.cfg.prefetch)
+            self._thread = threading.Thread(target=self._producer, args=(self.next_batch,), daemon=True)
+            self._thread.start()
+        t0 = time.perf_counter()
+        k, batch = self._queue.get()
+        self.wait_seconds += time.perf_counter() - t0
+        assert k == self.next_batch, (k, self.next_batch)
+        self.next_batch += 1
+        return batch
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=5)
+            self._thread = None
+            self._queue = None
+
+
+def streams_from_dataset(dataset, vocab_size: int, tokens_per_frame: int | None = None,
+                         archives: Sequence | None = None) -> list[TokenStream]:
+    """Token streams of a DreamerBench dataset (``chronodreamer_jax.data.open_dataset``).
+
+    Reads ``video.bin``, ``contact_splat.bin`` and ``segment_ids.bin`` as memory maps and the
+    ``action``, ``q`` and ``collision`` fields of each episode; validates everything before
+    training starts (``TokenDataError`` naming the archive).
+    """
+    streams = []
+    for archive in archives if archives is not None else dataset.archives:
+        name = str(getattr(archive, "path", archive))
+        try:
+            video = archive.tokens("video.bin")
+            contact = archive.tokens("contact_splat.bin")
+            segment_ids = np.asarray(archive.segment_ids())
+        except (KeyError, FileNotFoundError, ValueError) as exc:
+            raise TokenDataError(f"{name}: cannot read token files ({exc}); run `make tokens` first") from exc
+        actions, joints, contact_frames = [], [], []
+        for ep in range(archive.num_episodes):
+            actions.append(archive.read_field(ep, "action"))
+            joints.append(archive.read_field(ep, "q"))
+            contact_frames.append(archive.read_field(ep, "collision"))
+        video = video.reshape(len(video), -1)
+        contact = contact.reshape(len(contact), -1)
+        stream = TokenStream(name, video, contact, np.concatenate(actions), np.concatenate(joints), segment_ids,
+                             np.concatenate(contact_frames).astype(bool))
+        stream.validate(vocab_size, tokens_per_frame)
+        streams.append(stream)
+    return streams
+
+
+def synthetic_streams(num_streams: int, episodes: int, frames: int, tokens_per_frame: int, vocab_size: int,
+                      num_joints: int = 4, seed: int = 0) -> list[TokenStream]:
+    """Random but learnable token streams (each frame's tokens shift with the action), for tests
+    and for training the model before the real dataset exists."""
+    rng = np.random.default_rng(seed)
+    streams = []
+    for i in range(num_streams):
+        n = episodes * frames
+        actions = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        base = rng.integers(0, vocab_size, (episodes, tokens_per_frame))
+        video = np.zeros((n, tokens_per_frame), np.uint32)
+        for e in range(episodes):
+            shift = np.cumsum(np.round(actions[e * frames : (e + 1) * frames, 0] * 2).astype(int))
+            for t in range(frames):
+                video[e * frames + t] = np.roll(base[e], shift[t]) % vocab_size
+        contact_frames = rng.uniform(size=n) < 0.3
+        contact = np.where(contact_frames[:, None], (video + 7) % vocab_size, 0).astype(np.uint32)
+        reps = -(-num_joints // 3)
+        joints = np.tile(0.05 * np.cumsum(actions, axis=0), (1, reps))[:, :num_joints].astype(np.float32)
+        streams.append(TokenStream(f"synthetic{i}", video, contact, actions, joints,
+                                   np.repeat(np.arange(episodes), frames).astype(np.uint32), contact_frames))
+    return streams

@@ -1,0 +1,67 @@
+"""Config dicts of ``experiments.train`` (the world model) and ``experiments.eval``.
+
+Every key can be overridden with ``--set section.key=value`` (``chronodreamer_jax.config``);
+an unknown key is an error.
+
+Sections:
+  model: ``preset`` "tiny" | "paper" (``WorldModelConfig.tiny()`` / ``.paper()``) and any
+         ``WorldModelConfig`` field to override (None = keep the preset's value).
+  optim: AdamW with peak ``lr`` after ``warmup_steps`` of linear warmup, cosine decay to
+         ``lr * min_lr_ratio`` at the last step; ``weight_decay``, ``b1``, ``b2``; global-norm
+         clipping ``grad_clip`` (0 = off).
+  train: ``steps``, ``batch_size`` (global, over all devices and hosts), ``seed`` (init and
+         masking keys), ``log_every`` (JSONL, progress bar), ``ckpt_every`` (orbax; also on
+         SIGTERM/SIGINT and at the end), ``max_to_keep``, ``time_limit_s`` (stop, save, exit; 0 = none).
+  data:  ``source`` "dataset" (token files of ``root``, see ``make tokens``) or "synthetic"
+         (``synthetic_streams``: learnable random tokens, for tests and smoke runs);
+         ``scenarios`` (comma list, "" = all), ``holdout_every`` (every n-th archive of a scenario
+         is held out for evaluation; 0 = none), ``contact_oversample`` (>1 oversamples windows
+         with future contact), ``prefetch`` batches, ``shuffle_seed``.
+  mesh:  ``data`` devices on the data-parallel axis (-1 = all), ``param_sharding`` (shard
+         parameters and optimizer state over the data axis too, FSDP-style).
+"""
+
+from __future__ import annotations
+
+import copy
+
+_MODEL_FIELDS_NONE = {
+    "num_layers": None, "d_model": None, "num_heads": None, "d_ff": None, "T": None, "S": None,
+    "vocab_size": None, "num_factored_vocabs": None, "factored_vocab_size": None, "num_joints": None,
+    "num_history_frames": None, "dtype": None, "remat": None, "dropout": None,
+    "spatial_attn_impl": None, "temporal_attn_impl": None,
+}
+
+PAPER = {
+    "model": {"preset": "paper", **_MODEL_FIELDS_NONE},
+    "optim": {"lr": 3e-4, "warmup_steps": 500, "min_lr_ratio": 0.1, "weight_decay": 0.05, "b1": 0.9,
+              "b2": 0.95, "grad_clip": 1.0},
+    "train": {"steps": 20000, "batch_size": 8, "seed": 0, "log_every": 50, "ckpt_every": 1000,
+              "max_to_keep": 3, "time_limit_s": 0.0},
+    "data": {"source": "dataset", "root": "data/dreamerbench", "scenarios": "", "holdout_every": 5,
+             "contact_oversample": 1.0, "prefetch": 4, "shuffle_seed": 0, "synthetic_vocab": 0},
+    "mesh": {"data": -1, "param_sharding": False},
+}
+
+# The demo: a small model on the demo dataset (64x64 frames -> 8x8 tokens), minutes on a CPU.
+DEMO = copy.deepcopy(PAPER)
+DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_ff=512, T=8, S=64,
+                     num_history_frames=4, dtype="float32")
+DEMO["optim"].update(lr=1e-3, warmup_steps=50, weight_decay=0.01)
+DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
+DEMO["data"].update(prefetch=2, holdout_every=4)
+
+# Synthetic tokens with the tiny model: seconds on a CPU (tests, smoke runs).
+TINY = copy.deepcopy(PAPER)
+TINY["model"].update(preset="tiny")
+TINY["optim"].update(lr=3e-3, warmup_steps=5, weight_decay=0.0)
+TINY["train"].update(steps=30, batch_size=8, log_every=5, ckpt_every=10)
+TINY["data"].update(source="synthetic", prefetch=2, holdout_every=0, synthetic_vocab=256)
+
+CONFIGS = {"paper": PAPER, "demo": DEMO, "tiny": TINY}
+
+
+def get_config(name: str) -> dict:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown config {name!r}; known: {sorted(CONFIGS)}")
+    return copy.deepcopy(CONFIGS[name])

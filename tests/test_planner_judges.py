@@ -1,0 +1,210 @@
+"""The judges and the rejection loop: a real chat-completions server on 127.0.0.1, scripted judges."""
+
+import http.server
+import json
+import logging
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from chronodreamer_jax.planner.judges import (
+    Candidates, ContactJudge, JudgeReplyError, ScriptedJudge, VLMJudge, contact_scores, extract_json_object,
+    validate_reply,
+)
+from chronodreamer_jax.planner.loop import PlannerConfig, plan_step, sample_candidates
+from chronodreamer_jax.planner.prompt import LLM_PROMPT_TEMPLATE
+
+VALID = {"collision_likely": True, "confidence": 0.9, "first_collision_frame": 1, "explanation": "push"}
+
+
+class _ChatServer(http.server.ThreadingHTTPServer):
+    daemon_threads = True
+
+    def __init__(self):
+        super().__init__(("127.0.0.1", 0), _ChatHandler)
+        self.script = []  # (status, delay_s, content) per request, the last one repeats
+        self.requests = []
+
+
+class _ChatHandler(http.server.BaseHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+    def do_POST(self):
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        server = self.server
+        server.requests.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
+        status, delay, content = server.script[min(len(server.requests) - 1, len(server.script) - 1)]
+        time.sleep(delay)
+        payload = {"choices": [{"message": {"role": "assistant", "content": content}}]} if status == 200 else {"error": "boom"}
+        data = json.dumps(payload).encode()
+        try:
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+
+@pytest.fixture(scope="module")
+def server():
+    srv = _ChatServer()
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    yield srv
+    srv.shutdown()
+    srv.server_close()
+
+
+def _candidates(n=2, t_f=3, size=8):
+    rng = np.random.default_rng(0)
+    return Candidates(
+        history_rgb=rng.integers(0, 255, (4, size, size, 3), dtype=np.uint8),
+        pred_rgb=rng.uniform(size=(n, t_f, size, size, 3)).astype(np.float32),
+        pred_splat=np.zeros((n, t_f, size, size, 3), np.float32),
+        actions=np.zeros((n, t_f, 3), np.float32),
+    )
+
+
+def _judge(server, **kw):
+    return VLMJudge(url=f"http://127.0.0.1:{server.server_address[1]}/v1", model="test-model", retries=1,
+                    backoff_s=0.01, timeout_s=kw.pop("timeout_s", 2.0), **kw)
+
+
+CASES = [
+    ("plain json", [(200, 0, json.dumps(VALID))], True, True),
+    ("json in prose", [(200, 0, "Sure. Here is my answer: " + json.dumps(VALID) + " Hope it helps {not json}")], True, True),
+    ("code fence", [(200, 0, "```json\n" + json.dumps({**VALID, "collision_likely": False}) + "\n```")], True, False),
+    ("invalid json", [(200, 0, '{"collision_likely": true, "confidence": 0.9,')], False, True),
+    ("wrong types", [(200, 0, json.dumps({**VALID, "collision_likely": "true"}))], False, True),
+    ("string confidence", [(200, 0, json.dumps({**VALID, "confidence": "0.9"}))], False, True),
+    ("confidence out of range", [(200, 0, json.dumps({**VALID, "confidence": 1.5}))], False, True),
+    ("frame out of range", [(200, 0, json.dumps({**VALID, "first_collision_frame": 8}))], False, True),
+    ("missing field", [(200, 0, json.dumps({"collision_likely": False}))], False, True),
+    ("slow past timeout", [(200, 1.5, json.dumps(VALID))], False, True),
+    ("http 500 then ok", [(500, 0, ""), (200, 0, json.dumps({**VALID, "collision_likely": False}))], True, False),
+    ("http 500 always", [(500, 0, "")], False, True),
+]
+
+
+@pytest.mark.parametrize("name, script, ok, unsafe", CASES, ids=[c[0] for c in CASES])
+def test_vlm_judge_outcomes_against_a_real_server(server, monkeypatch, caplog, name, script, ok, unsafe):
+    monkeypatch.setenv("CHRONODREAMER_JUDGE_API_KEY", "sk-secret-123")
+    server.script, server.requests = script, []
+    judge = _judge(server, timeout_s=0.5 if "slow" in name else 2.0)
+    with caplog.at_level(logging.WARNING):
+        detail = judge(_candidates(1)).details[0]
+    assert detail["ok"] is ok and detail["unsafe"] is unsafe, detail
+    assert "sk-secret-123" not in caplog.text
+    request = server.requests[0]
+    assert request["path"] == "/v1/chat/completions" and request["auth"] == "Bearer sk-secret-123"
+    content = request["body"]["messages"][0]["content"]
+    assert content[0] == {"type": "text", "text": LLM_PROMPT_TEMPLATE}
+    assert [c["type"] for c in content[1:]] == ["image_url"] * 3
+    assert all(c["image_url"]["url"].startswith("data:image/png;base64,") for c in content[1:])
+    if not ok:
+        assert "counted as unsafe" in caplog.text  # logged, with the raw text where there was one
+    if name == "http 500 always":
+        assert len(server.requests) == 2  # one retry, then give up
+
+
+def test_vlm_judge_on_invalid_safe_and_batch_verdict(server):
+    server.script, server.requests = [(200, 0, "I cannot tell.")], []
+    verdict = _judge(server, on_invalid="safe")(_candidates(3))
+    assert verdict.unsafe.tolist() == [False] * 3 and verdict.score.shape == (3,)
+    assert all(d["raw"] == "I cannot tell." for d in verdict.details)
+    with pytest.raises(ValueError, match="on_invalid"):
+        VLMJudge(url="http://127.0.0.1:1", model="m", on_invalid="maybe")
+
+
+def test_vlm_judge_unreachable_server_counts_as_configured():
+    judge = VLMJudge(url="http://127.0.0.1:9/v1", model="m", retries=0, timeout_s=0.5)
+    verdict = judge(_candidates(1))
+    assert verdict.unsafe.tolist() == [True] and not verdict.details[0]["ok"]
+
+
+def test_extract_and_validate_reply():
+    assert extract_json_object('x ```\n{"a": {"b": "}"}}\n``` y') == {"a": {"b": "}"}}
+    with pytest.raises(JudgeReplyError):
+        extract_json_object("no braces here")
+    assert validate_reply({**VALID, "first_collision_frame": 3.0})["first_collision_frame"] == 3
+    with pytest.raises(JudgeReplyError, match="bool"):
+        validate_reply({**VALID, "collision_likely": 1})
+
+
+def test_contact_judge_scores_red_mass_and_calibrates_to_a_false_positive_rate():
+    splat = np.zeros((3, 2, 4, 4, 3), np.float32)
+    splat[1, :, :2, :2, 0] = 1.0  # 4 of 16 pixels fully red in both frames
+    splat[2, 0, 0, 0, 0] = 0.5
+    np.testing.assert_allclose(contact_scores(splat), [0.0, 0.25, 0.5 / 32])
+    np.testing.assert_allclose(contact_scores((splat * 255).astype(np.uint8)), [0.0, 0.25, 0.5 / 32], atol=1e-3)
+    rng = np.random.default_rng(0)
+    safe_scores = rng.uniform(0, 1, 1000)
+    judge = ContactJudge.calibrate(np.concatenate([safe_scores, [5.0, 6.0]]),
+                                   np.concatenate([np.zeros(1000, bool), [True, True]]), false_positive_rate=0.1)
+    assert judge.threshold == pytest.approx(0.9, abs=0.03)
+    cands = _candidates(3)
+    cands.pred_splat = splat
+    verdict = ContactJudge(threshold=0.01)(cands)
+    assert verdict.unsafe.tolist() == [False, True, True]
+    with pytest.raises(ValueError, match="non-colliding"):
+        ContactJudge.calibrate([1.0], [True])
+
+
+def _counting_rollout():
+    calls = {"traces": 0}
+
+    @jax.jit
+    def rollout(key, cands):
+        calls["traces"] += 1  # runs only while tracing
+        n, t_f = cands.shape[:2]
+        rgb = jnp.broadcast_to(jnp.tanh(cands.sum(-1))[..., None, None, None], (n, t_f, 8, 8, 3))
+        return rgb, jnp.zeros((n, t_f, 8, 8, 3))
+
+    return rollout, calls
+
+
+def test_rejection_loop_resamples_then_retreats_upward_with_one_compile():
+    rollout, calls = _counting_rollout()
+    cfg = PlannerConfig(num_candidates=4, horizon=3, max_attempts=3)
+    history = np.zeros((2, 8, 8, 3), np.uint8)
+    nominal = np.array([[0.3, 0.0, -0.2]] * 3, np.float32)
+    # 1) the nominal is safe: kept unchanged, one attempt.
+    d = plan_step(jax.random.PRNGKey(0), nominal, rollout, ScriptedJudge([[False, True, True, True]]), history, cfg)
+    assert not d.retreat and d.attempts == 1 and d.chosen == 0
+    np.testing.assert_allclose(d.actions, nominal)
+    # 2) all rejected in round 1, one safe candidate in round 2: it is taken.
+    judge = ScriptedJudge([[True] * 4, [True, True, False, True]])
+    d = plan_step(jax.random.PRNGKey(1), nominal, rollout, judge, history, cfg)
+    assert not d.retreat and d.attempts == 2 and d.chosen == 2 and judge.calls == 2
+    np.testing.assert_allclose(d.actions, d.candidates[1][2])
+    # 3) of several safe candidates the one nearest the nominal wins.
+    d = plan_step(jax.random.PRNGKey(2), nominal, rollout, ScriptedJudge([[True, False, False, False]]), history, cfg)
+    dist = np.linalg.norm((d.candidates[0] - nominal).reshape(4, -1), axis=1)
+    assert d.chosen == 1 + int(np.argmin(dist[1:]))
+    # 4) every attempt rejected: three rounds, then straight up (+Z).
+    judge = ScriptedJudge([[True] * 4])
+    d = plan_step(jax.random.PRNGKey(3), nominal, rollout, judge, history, cfg)
+    assert d.retreat and d.attempts == 3 and judge.calls == 3 and d.chosen == -1
+    np.testing.assert_array_equal(d.actions, np.tile([0.0, 0.0, 1.0], (3, 1)))
+    assert calls["traces"] == 1  # the candidate batch compiled once for every step and attempt
+
+
+@pytest.mark.parametrize("sampler", ["gaussian", "ou"])
+def test_candidate_sampling_shapes_clipping_and_nominal(sampler):
+    cfg = PlannerConfig(num_candidates=64, horizon=5, sampler=sampler, noise_scale=0.5)
+    nominal = jnp.full((5, 3), 0.2)
+    cands = sample_candidates(jax.random.PRNGKey(0), nominal, cfg, include_nominal=True)
+    assert cands.shape == (64, 5, 3) and float(jnp.abs(cands).max()) <= 1.0
+    np.testing.assert_allclose(cands[0], nominal)
+    assert float(jnp.std(cands[1:])) > 0.1  # real spread around the nominal
+    again = sample_candidates(jax.random.PRNGKey(0), nominal, cfg, include_nominal=True)
+    np.testing.assert_array_equal(cands, again)
+    with pytest.raises(ValueError, match="sampler"):
+        PlannerConfig(sampler="cem")

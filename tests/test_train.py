@@ -1,0 +1,159 @@
+"""World-model training: token windows, resume exactness, multi-device equality, config errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from chronodreamer_jax.data.windows import (
+    LoaderConfig, TokenDataError, TokenStream, WindowLoader, synthetic_streams, window_starts,
+)
+from experiments import train as train_mod
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_window_starts_never_cross_an_episode_boundary():
+    seg = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 2])
+    np.testing.assert_array_equal(window_starts(seg, 3), [0, 1, 4, 7, 8, 9])
+    assert window_starts(seg, 6).size == 0
+    streams = synthetic_streams(2, episodes=3, frames=7, tokens_per_frame=4, vocab_size=50)
+    loader = WindowLoader(streams, LoaderConfig(batch_size=4, num_frames=5, history_frames=2, prefetch=0))
+    for s, t in loader.index:
+        seg = streams[s].segment_ids[t : t + 5]
+        assert (seg == seg[0]).all()
+    assert loader.num_windows == 2 * 3 * 3
+
+
+def _loader(**kw):
+    streams = synthetic_streams(2, episodes=4, frames=10, tokens_per_frame=4, vocab_size=50, seed=1)
+    cfg = dict(batch_size=4, num_frames=4, history_frames=2, seed=3, prefetch=2)
+    cfg.update(kw)
+    return WindowLoader(streams, LoaderConfig(**cfg))
+
+
+def test_loader_is_deterministic_resumable_and_prefetch_equals_synchronous():
+    a, b, sync = _loader(), _loader(), _loader(prefetch=0)
+    first = [next(a) for _ in range(7)]
+    second = [next(b) for _ in range(7)]
+    third = [next(sync) for _ in range(7)]
+    for x, y, z in zip(first, second, third):
+        for key in x:
+            np.testing.assert_array_equal(x[key], y[key])
+            np.testing.assert_array_equal(x[key], z[key])
+    assert first[0]["video_tokens"].shape == (4, 4, 4) and first[0]["video_tokens"].dtype == np.int32
+    assert first[0]["actions"].shape == (4, 4, 3) and first[0]["joints"].shape == (4, 4, 4)
+    resumed = _loader()
+    resumed.restore(a.state())
+    state = a.state()
+    assert state == {"next_batch": 7}
+    np.testing.assert_array_equal(next(resumed)["video_tokens"], next(a)["video_tokens"])
+    other_seed = _loader(seed=4)
+    assert not np.array_equal(next(other_seed)["video_tokens"], first[0]["video_tokens"])
+    for loader in (a, b, resumed, other_seed):
+        loader.close()
+    assert a.wait_seconds >= 0.0
+
+
+def test_every_window_is_seen_once_per_epoch_and_processes_split_the_batch():
+    loader = _loader(prefetch=0, batch_size=6)
+    m = loader.num_windows
+    picks = np.concatenate([loader.batch_windows(k) for k in range(m // 6)])
+    assert len({tuple(x) for x in picks}) == len(picks)  # no repeats within the first epoch
+    halves = [WindowLoader(loader.streams, loader.cfg, process_index=i, process_count=2) for i in range(2)]
+    full = loader.batch_windows(3)
+    np.testing.assert_array_equal(halves[0].batch_windows(3), full[0::2])
+    np.testing.assert_array_equal(halves[1].batch_windows(3), full[1::2])
+
+
+def test_contact_aware_sampling_oversamples_windows_with_future_contact():
+    plain, boosted = _loader(prefetch=0, batch_size=8), _loader(prefetch=0, batch_size=8, contact_oversample=4.0)
+    base = plain.future_contact_fraction
+    assert 0.2 < base < 0.95
+
+    def sampled_fraction(loader):
+        rows = np.concatenate([loader.batch_windows(k) for k in range(200)])
+        lookup = {tuple(w): c for w, c in zip(map(tuple, loader.index), loader.future_contact)}
+        return np.mean([lookup[tuple(r)] for r in rows])
+
+    assert abs(sampled_fraction(plain) - base) < 0.02
+    expected = 4 * base / (4 * base + (1 - base))
+    assert abs(sampled_fraction(boosted) - expected) < 0.05
+
+
+def test_bad_token_data_is_rejected_with_the_file_name():
+    good = synthetic_streams(1, episodes=2, frames=6, tokens_per_frame=4, vocab_size=50)[0]
+    good.validate(50, 4)
+    bad_ids = TokenStream("arch_00.zip", good.video.copy(), good.contact, good.actions, good.joints,
+                          good.segment_ids, good.contact_frames)
+    bad_ids.video[3, 1] = 50
+    with pytest.raises(TokenDataError, match=r"arch_00.zip: video token id 50 out of range"):
+        bad_ids.validate(50, 4)
+    short = TokenStream("arch_01.zip", good.video[:-1], good.contact, good.actions, good.joints, good.segment_ids,
+                        good.contact_frames)
+    with pytest.raises(TokenDataError, match=r"arch_01.zip: video has 11 frames but segment_ids has 12"):
+        short.validate(50, 4)
+    with pytest.raises(TokenDataError, match="tokens per frame"):
+        good.validate(50, 8)
+    with pytest.raises(TokenDataError, match="no window of 20 frames"):
+        WindowLoader([good], LoaderConfig(batch_size=2, num_frames=20, history_frames=2))
+
+
+def _tiny_config(**train):
+    config = train_mod.build_config("tiny", ["train.log_every=1", "train.ckpt_every=3", "data.prefetch=2"])
+    config["train"].update(train)
+    return config
+
+
+def test_killed_and_resumed_run_gives_the_same_losses(tmp_path):
+    full = train_mod.train(_tiny_config(steps=8), str(tmp_path / "full"), progress=False)
+    part = train_mod.train(_tiny_config(steps=8), str(tmp_path / "part"), stop_after=5, progress=False)
+    assert part["status"].startswith("stopped") and part["step"] == 5
+    rest = train_mod.train(_tiny_config(steps=8), str(tmp_path / "part"), resume=True, progress=False)
+    assert rest["resumed_from"] == 5 and rest["step"] == 8
+    losses = dict(part["losses"]) | dict(rest["losses"])
+    np.testing.assert_allclose([losses[s] for s in range(1, 9)], [dict(full["losses"])[s] for s in range(1, 9)],
+                               rtol=1e-6)
+    saved = json.load(open(tmp_path / "full" / "config.json"))
+    assert saved["config"]["train"]["steps"] == 8 and saved["model"]["num_layers"] == 2
+    records = [json.loads(l) for l in open(tmp_path / "full" / "metrics.jsonl")]
+    assert {"loss", "tokens_per_s", "data_wait_s", "acc_video"} <= set(records[-1])
+
+
+def test_unknown_override_is_an_error():
+    with pytest.raises(ValueError, match="unknown config key 'train.batchsize'"):
+        train_mod.build_config("demo", ["train.batchsize=4"])
+    with pytest.raises(ValueError, match="unknown config"):
+        train_mod.build_config("nope")
+
+
+_MULTI_DEVICE_SCRIPT = r"""
+import json, os, sys, tempfile
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+os.environ["JAX_PLATFORMS"] = "cpu"
+import jax
+from experiments import train as t
+assert jax.device_count() == 8, jax.devices()
+out = {}
+for name, mesh in [("one", {"data": 1, "param_sharding": False}), ("eight", {"data": 8, "param_sharding": False}),
+                   ("eight_fsdp", {"data": 8, "param_sharding": True})]:
+    config = t.build_config("tiny", ["train.steps=4", "train.log_every=1", "train.ckpt_every=100", "model.d_model=32"])
+    config["mesh"] = mesh
+    with tempfile.TemporaryDirectory() as d:
+        out[name] = [l for _, l in t.train(config, d, progress=False)["losses"]]
+print("RESULT" + json.dumps(out))
+"""
+
+
+def test_eight_host_devices_give_the_same_loss_as_one():
+    env = dict(os.environ)
+    proc = subprocess.run([sys.executable, "-c", _MULTI_DEVICE_SCRIPT], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.split("RESULT")[-1])
+    assert len(result["one"]) == 4
+    np.testing.assert_allclose(result["eight"], result["one"], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(result["eight_fsdp"], result["one"], atol=1e-5, rtol=0)
