@@ -1,0 +1,66 @@
+"""World-model rollouts of N candidate action sequences in one compiled call.
+
+The history (``T_h`` tokenized ego frames, joint angles, executed actions) is shared; the N
+candidates become the batch of one cached MaskGIT ``generate`` call, and the predicted video and
+contact tokens are decoded to images by the tokenizer inside the same jit. The history arrays
+are arguments, not constants, so one compile serves every planning step.
+
+Dimension keys: N = candidates, T_h = history frames, T_f = future frames, S = tokens per frame,
+J = joints, A = action dimension, H, W = image size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from chronodreamer_jax import model as wm
+from chronodreamer_jax import tokenizer as tok
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutModels:
+    """The trained pieces a rollout needs (parameters are pytrees; configs are static)."""
+
+    wm_params: dict
+    wm_cfg: wm.WorldModelConfig
+    tok_params: dict
+    tok_cfg: tok.TokenizerConfig
+
+    def __hash__(self):  # parameters are not hashable; identity is what matters for caching
+        return id(self)
+
+
+def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int = 2, temperature: float = 0.0,
+                 unmask_mode: str = "random"):
+    """A jitted ``rollout(key, history_tokens (T_h,S), history_joints (T_h,J), history_actions (T_h,A),
+    candidates (N,T_f,A)) -> (pred_rgb (N,T_f,H,W,3), pred_splat (N,T_f,H,W,3), pred_joints (N,T_f,J))``
+    with images in ``[0, 1]``, plus ``encode_history(frames (T_h,H,W,3) uint8) -> (T_h,S)``."""
+    cfg = models.wm_cfg
+    side = int(round(cfg.S ** 0.5))
+    if side * side != cfg.S:
+        raise ValueError(f"world model S={cfg.S} is not a square token grid")
+
+    @jax.jit
+    def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA):
+        n = candidates_NFA.shape[0]
+        t_h = history_tokens_HS.shape[0]
+        actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
+                                   candidates_NFA], axis=1)
+        out = wm.generate(models.wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
+                          jnp.broadcast_to(history_joints_HJ, (n, t_h, cfg.num_joints)), actions, key,
+                          num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
+                          unmask_mode=unmask_mode, cached=True)
+        flat = n * num_frames
+        rgb = tok.decode(models.tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side))
+        splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
+        shape = (n, num_frames) + rgb.shape[1:]
+        return rgb.reshape(shape), splat.reshape(shape), out["joints"]
+
+    @jax.jit
+    def encode_history(frames_HHW3):
+        return tok.encode(models.tok_params, models.tok_cfg, frames_HHW3).reshape(frames_HHW3.shape[0], -1)
+
+    return rollout, encode_history

@@ -1,0 +1,235 @@
+"""Evaluate a trained world model: ``python -m experiments.eval --checkpoint RUN [--tokenizer RUN]``.
+
+On the held-out archives of the training run (its ``data.holdout_every`` rule), per scenario,
+each number beside its copy-last-frame baseline:
+
+* teacher-forced masked-token accuracy and cross-entropy, video and contact (training masks);
+* rollouts with ``generate`` (prompt ``T_h`` frames, ``T - T_h`` future frames, cached, greedy)
+  decoded with the tokenizer: PSNR / SSIM of the future ego RGB against the simulator's frames,
+  before and from the first contact; per-frame contact-event precision / recall / F1 from the
+  decoded splats (red-mass threshold fitted on the training archives' true splats) against the
+  simulator's arm-object contact flag; joint-angle RMSE;
+* figures: per scenario a PNG grid (prompt, predicted RGB, true RGB, predicted and true contact
+  splats) and a GIF (prediction beside the truth).
+
+Writes ``eval.json`` and the figures under ``--out`` (default ``RUN/eval``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import chronodreamer_jax  # noqa: F401  (CPU XLA flag before jax starts)
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from chronodreamer_jax import evaluation as ev
+from chronodreamer_jax import model as wm
+from chronodreamer_jax import tokenizer as tok
+from chronodreamer_jax import train_utils, viz
+from chronodreamer_jax.data import open_dataset
+from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
+from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
+from chronodreamer_jax.tokenizer.metrics import psnr, ssim
+
+
+def load_world_model(run_dir: str, step: int | None = None):
+    """``(params, model_cfg, config, step)`` of a training run folder (``experiments.train``)."""
+    saved = train_utils.load_config(run_dir)
+    model_cfg = wm.WorldModelConfig(**saved["model"])
+    manager = train_utils.build_checkpoint_manager(os.path.join(run_dir, "checkpoints"), max_to_keep=None)
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no world-model checkpoint under {run_dir}")
+    restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    manager.close()
+    return restored["state"]["params"], model_cfg, saved["config"], int(step)
+
+
+def split_archives(dataset, config: dict):
+    """The training run's (train, held-out) archives: every ``holdout_every``-th of a scenario."""
+    every = config["data"]["holdout_every"]
+    wanted = [s for s in config["data"]["scenarios"].split(",") if s] or list(dataset.scenarios)
+    train, held = [], []
+    for scenario in wanted:
+        for i, archive in enumerate(dataset.archives_of(scenario)):
+            (held if every and i % every == every - 1 else train).append(archive)
+    return train, held
+
+
+def _episode_frames(archive, field: str, frames: np.ndarray) -> np.ndarray:
+    """``field`` at archive frame indices ``frames`` (concatenated order)."""
+    seg = np.asarray(archive.segment_ids())
+    starts = {int(e): int(np.argmax(seg == e)) for e in np.unique(seg[frames])}
+    cache = {}
+    out = []
+    for f in frames:
+        e = int(seg[f])
+        if e not in cache:
+            cache[e] = archive.read_field(e, field)
+        out.append(cache[e][f - starts[e]])
+    return np.stack(out)
+
+
+def _summ(values) -> float:
+    values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else float("nan")
+
+
+def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 8, batch_size: int = 8,
+             maskgit_steps: int = 2, seed: int = 0) -> dict:
+    params, cfg, config, step = load_world_model(run_dir)
+    tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
+    dataset = open_dataset(config["data"]["root"])
+    train_archives, held_archives = split_archives(dataset, config)
+    if not held_archives:
+        raise ValueError(f"{run_dir}: the run holds out no archive (data.holdout_every=0); nothing to evaluate on")
+    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
+
+    # Contact-event threshold from the true splats of training archives.
+    train_scores, train_flags = [], []
+    for archive in train_archives[:8]:
+        train_scores.append(ev.contact_event_scores(archive.frames("contact_splat")))
+        train_flags.append(archive.frames("collision"))
+    threshold = ev.best_threshold(np.concatenate(train_scores), np.concatenate(train_flags))
+
+    decode = jax.jit(lambda t: tok.decode(tok_params, tok_cfg, t))
+    h, w = int(np.sqrt(cfg.S)), int(np.sqrt(cfg.S))
+    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": threshold, "scenarios": {}}
+    os.makedirs(out_dir, exist_ok=True)
+    key = jax.random.PRNGKey(seed)
+    by_scenario = {}
+    for archive in held_archives:
+        by_scenario.setdefault(archive.scenario, []).append(archive)
+    for scenario, archives in sorted(by_scenario.items()):
+        streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
+        tf_sums: dict = {}
+        windows = []  # (stream index, start) of non-overlapping windows, in order
+        for s, stream in enumerate(streams):
+            last = -cfg.T
+            for t in window_starts(stream.segment_ids, cfg.T):
+                if t >= last + cfg.T:
+                    windows.append((s, int(t)))
+                    last = t
+        if not windows:
+            continue
+
+        def batch_of(rows):
+            def take(name, dtype):
+                return np.stack([np.asarray(getattr(streams[s], name)[t : t + cfg.T], dtype) for s, t in rows])
+
+            return {"video_tokens": take("video", np.int32), "contact_tokens": take("contact", np.int32),
+                    "actions": take("actions", np.float32), "joints": take("joints", np.float32)}
+
+        for i in range(0, len(windows), batch_size):
+            rows = windows[i : i + batch_size]
+            rows = rows + [rows[-1]] * (batch_size - len(rows))  # one compiled shape
+            key, sub = jax.random.split(key)
+            sums = jax.device_get(ev.teacher_forced_metrics(params, cfg, batch_of(rows), sub))
+            for k, v in sums.items():
+                tf_sums[k] = tf_sums.get(k, 0.0) + float(v)
+        m = max(tf_sums["masked"], 1.0)
+        teacher = {"video_acc": tf_sums["video_correct"] / m, "video_acc_copy_last": tf_sums["video_copy_correct"] / m,
+                   "contact_acc": tf_sums["contact_correct"] / m,
+                   "contact_acc_copy_last": tf_sums["contact_copy_correct"] / m,
+                   "video_ce": tf_sums["video_nll"] / m, "contact_ce": tf_sums["contact_nll"] / m,
+                   "windows": len(windows)}
+
+        # Rollouts.
+        rows = windows[:max_rollouts]
+        rows_padded = rows + [rows[-1]] * (batch_size - len(rows)) if len(rows) < batch_size else rows
+        b = batch_of(rows_padded)
+        key, sub = jax.random.split(key)
+        gen = jax.device_get(wm.generate(params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h],
+                                         b["actions"], sub, num_frames=t_f, maskgit_steps=maskgit_steps,
+                                         temperature=0.0, cached=True))
+        n = len(rows)
+        decoded = np.asarray(decode(gen["video_tokens"][:n].reshape(n * t_f, h, w)))
+        pred_rgb = decoded.reshape((n, t_f) + decoded.shape[1:])
+        pred_splat = np.asarray(decode(gen["contact_tokens"][:n].reshape(n * t_f, h, w))).reshape(pred_rgb.shape)
+        true_rgb, true_splat, true_collision, prompt_rgb = [], [], [], []
+        for s, t in rows:
+            archive = archives[s]
+            frames = np.arange(t, t + cfg.T)
+            rgb = _episode_frames(archive, "rgb_ego", frames)
+            prompt_rgb.append(rgb[:t_h])
+            true_rgb.append(rgb[t_h:].astype(np.float32) / 255.0)
+            true_splat.append(_episode_frames(archive, "contact_splat", frames)[t_h:].astype(np.float32) / 255.0)
+            true_collision.append(_episode_frames(archive, "collision", frames))
+        true_rgb, true_splat = np.stack(true_rgb), np.stack(true_splat)
+        true_collision = np.stack(true_collision)
+        future_collision = true_collision[:, t_h:]
+        last_rgb = np.repeat(np.stack(prompt_rgb)[:, -1:].astype(np.float32) / 255.0, t_f, axis=1)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+        p_pred = np.asarray(psnr(flat(pred_rgb), flat(true_rgb))).reshape(n, t_f)
+        p_copy = np.asarray(psnr(flat(last_rgb), flat(true_rgb))).reshape(n, t_f)
+        win = min(11, true_rgb.shape[2])
+        s_pred = np.asarray(ssim(flat(pred_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
+        s_copy = np.asarray(ssim(flat(last_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
+        after = ev.first_contact_split(future_collision)
+        pred_events = ev.contact_event_scores(pred_splat) > threshold
+        copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
+        joints_true = b["joints"][:n, t_h:]
+        rmse = float(np.sqrt(np.mean((gen["joints"][:n] - joints_true) ** 2)))
+        rmse_copy = float(np.sqrt(np.mean((b["joints"][:n, t_h - 1 : t_h] - joints_true) ** 2)))
+        rollout = {
+            "rollouts": n, "future_frames": t_f,
+            "psnr_before_contact": _summ(p_pred[~after]), "psnr_before_contact_copy_last": _summ(p_copy[~after]),
+            "psnr_after_contact": _summ(p_pred[after]), "psnr_after_contact_copy_last": _summ(p_copy[after]),
+            "ssim": _summ(s_pred), "ssim_copy_last": _summ(s_copy),
+            "contact_event": ev.precision_recall_f1(pred_events, future_collision),
+            "contact_event_copy_last": ev.precision_recall_f1(copy_events, future_collision),
+            "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy,
+        }
+        results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout}
+
+        grid = [list(prompt_rgb[0]), list(pred_rgb[0]), list(true_rgb[0]), list(pred_splat[0]), list(true_splat[0])]
+        viz.save_png(os.path.join(out_dir, f"{scenario}_rollout.png"), viz.image_grid(grid))
+        side = np.concatenate([pred_rgb[0], true_rgb[0], pred_splat[0], true_splat[0]], axis=2)
+        viz.save_gif(os.path.join(out_dir, f"{scenario}_rollout.gif"), side, fps=4)
+
+    with open(os.path.join(out_dir, "eval.json"), "w") as fh:
+        json.dump(results, fh, indent=2)
+    dataset.close()
+    return results
+
+
+def results_table(results: dict) -> str:
+    """A markdown table of the headline numbers (model / copy-last-frame)."""
+    lines = ["| scenario | video acc (TF) | contact acc (TF) | PSNR pre-contact | PSNR post-contact | SSIM | contact F1 | joint RMSE |",
+             "|---|---|---|---|---|---|---|---|"]
+    for scenario, r in results["scenarios"].items():
+        t, o = r["teacher_forced"], r["rollout"]
+        lines.append(
+            f"| {scenario} | {t['video_acc']:.3f} / {t['video_acc_copy_last']:.3f} | "
+            f"{t['contact_acc']:.3f} / {t['contact_acc_copy_last']:.3f} | "
+            f"{o['psnr_before_contact']:.2f} / {o['psnr_before_contact_copy_last']:.2f} | "
+            f"{o['psnr_after_contact']:.2f} / {o['psnr_after_contact_copy_last']:.2f} | "
+            f"{o['ssim']:.3f} / {o['ssim_copy_last']:.3f} | "
+            f"{o['contact_event']['f1']:.3f} / {o['contact_event_copy_last']['f1']:.3f} | "
+            f"{o['joint_rmse']:.4f} / {o['joint_rmse_copy_last']:.4f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, help="world-model training run folder")
+    parser.add_argument("--tokenizer", default="runs/tokenizer_small", help="tokenizer training run folder")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--max-rollouts", type=int, default=8)
+    parser.add_argument("--maskgit-steps", type=int, default=2)
+    args = parser.parse_args(argv)
+    out_dir = args.out or os.path.join(args.checkpoint, "eval")
+    results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,
+                       maskgit_steps=args.maskgit_steps)
+    print(results_table(results))
+    print(f"(model / copy-last-frame) written to {os.path.join(out_dir, 'eval.json')}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""World-model rollouts of candidate batches: shapes, determinism, one compile across steps."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax import model as wm
+from chronodreamer_jax import tokenizer as tok
+from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
+
+
+def _models():
+    # A 4-level FSQ (256 codes = 16^2) matches the tiny world model's factorized vocabulary.
+    tok_cfg = tok.TokenizerConfig(image_size=32, base_channels=8, channel_multipliers=(1, 1), num_res_blocks=1,
+                                  num_mid_blocks=1, norm_groups=4, levels=(4, 4, 4, 4))
+    wm_cfg = wm.WorldModelConfig.tiny(T=5, num_history_frames=2)
+    return RolloutModels(wm.init(jax.random.PRNGKey(0), wm_cfg), wm_cfg, tok.init(jax.random.PRNGKey(1), tok_cfg),
+                         tok_cfg)
+
+
+def test_rollout_shapes_determinism_and_single_compile():
+    models = _models()
+    rollout, encode_history = make_rollout(models, num_frames=3, maskgit_steps=2)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
+    hist = encode_history(frames)
+    assert hist.shape == (2, 16) and int(hist.max()) < 256
+    joints = jnp.zeros((2, 4))
+    past = jnp.zeros((2, 3))
+    cands = jnp.asarray(rng.uniform(-1, 1, (6, 3, 3)), jnp.float32)
+    rgb, splat, pred_joints = rollout(jax.random.PRNGKey(2), hist, joints, past, cands)
+    assert rgb.shape == (6, 3, 32, 32, 3) and splat.shape == rgb.shape and pred_joints.shape == (6, 3, 4)
+    assert float(rgb.min()) >= 0.0 and float(rgb.max()) <= 1.0
+    again = rollout(jax.random.PRNGKey(2), hist, joints, past, cands)
+    np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(rgb))
+    # A later planning step: new history and candidates, same shapes -> no new compile.
+    before = rollout._cache_size()
+    rollout(jax.random.PRNGKey(3), encode_history(frames[::-1]), joints + 0.1, past + 0.2, cands * 0.5)
+    assert rollout._cache_size() == before == 1
