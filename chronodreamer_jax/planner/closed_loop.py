@@ -1,0 +1,244 @@
+"""Closed-loop evaluation of the planner in MJX, and the oracle judge.
+
+The operator is the paper's OU joystick: each world-model period it proposes ``T_f`` nominal
+commands (an OU continuation from its current state). With the gate off those are executed; with
+the gate on, :func:`~chronodreamer_jax.planner.loop.plan_step` may replace them by a safe
+candidate or a retreat. The executed command moves the end-effector target (``p <- clip_P(p +
+v_scale u dt)``), IK turns it into joint targets and MJX steps the physics, exactly as in data
+generation. Per frame the simulator's own contacts say whether the arm touches an object: the
+ground truth of the collision rate. The :class:`OracleJudge` replays candidates from the true
+simulator state (a vmapped ``lax.scan`` over candidates and frames) for the judges' precision,
+recall and AUROC.
+
+Dimension keys: N = candidates, T_f = planned frames, T_h = history frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from chronodreamer_jax.planner.judges import Candidates, Verdict
+from chronodreamer_jax.planner.loop import PlannerConfig, plan_step
+from chronodreamer_jax.sim import episode as ep
+from chronodreamer_jax.sim import scenes
+from chronodreamer_jax.sim.config import SimConfig
+from chronodreamer_jax.sim.contacts import extract_contacts
+from chronodreamer_jax.sim.ik import solve_ik
+from chronodreamer_jax.sim.joystick import joystick_step, update_target
+
+
+class StepRecord(NamedTuple):
+    qpos: jax.Array  # (nq,)
+    q: jax.Array  # (4,) arm joints
+    tip: jax.Array  # (3,) tool tip, world
+    collision: jax.Array  # () arm-object contact
+    finite: jax.Array  # () state finite
+
+
+def _ou_params(cfg: SimConfig, params: ep.EpisodeParams):
+    return ep.ou_params(cfg, params.workspace_lo, params.workspace_hi, params.ou_mu)
+
+
+def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.EpisodeParams, carry: ep.FrameCarry,
+                 command):
+    """One frame driven by a given joystick ``command`` (3,): target update, IK, substeps."""
+    ou = _ou_params(cfg, params)
+    target = update_target(carry.target, command, ou)
+    q_target, _ = solve_ik(target, carry.q_target, cfg.ik_iterations, cfg.ik_damping, cfg.ik_nullspace_gain)
+    d = carry.d.replace(ctrl=q_target)
+    d = jax.lax.fori_loop(0, cfg.substeps_per_frame, lambda _, dd: mjx.step(m, dd), d)
+    d = mjx.forward(m, d)
+    con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts, cfg.slip_speed,
+                           cfg.separating_speed)
+    finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+    record = StepRecord(d.qpos, d.qpos[scenes.ARM_QPOS], d.site_xpos[scene.tip_site], con.collision, finite)
+    return carry._replace(d=d, target=target, q_target=q_target), record
+
+
+@dataclasses.dataclass
+class SimFunctions:
+    """The jitted simulator pieces of one scenario, compiled once and reused by every seed.
+
+    Everything that steps physics goes through one vmapped step over ``batch`` environments: the
+    oracle replays ``batch`` candidates with it, and the real environment is its row 0 (the other
+    rows repeat it). One MJX compile per scenario instead of three: on a 2-core CPU a compile of
+    the MJX step costs 15-60 s, a batch of 8 environments costs little more than one per frame.
+    """
+
+    scene: ep.Scene
+    batch: int
+    init_fn: object  # raw_key (2,) uint32 -> (params, carry) before settling
+    step_batch: object  # (params, carries (batch), commands (batch, 3)) -> (carries, StepRecord (batch))
+    nominal: object  # (params, carry, key, ou_x) -> (commands (T_f, 3), OU states after each (T_f, 3))
+    settle_frames: int
+
+    def _tile(self, tree):
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (self.batch,) + jnp.shape(x)), tree)
+
+    def init(self, raw_key):
+        params, carry = self.init_fn(raw_key)
+        for _ in range(self.settle_frames):
+            carry, _ = self.step(params, carry, jnp.zeros(3))
+        return params, carry
+
+    def step(self, params, carry, command):
+        """The real environment: one frame with ``command`` -> ``(carry, StepRecord)``."""
+        carries, recs = self.step_batch(params, self._tile(carry), jnp.broadcast_to(command, (self.batch, 3)))
+        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+        return first(carries), first(recs)
+
+    def replay(self, params, carry, candidates_NFA):
+        """``(N <= batch, T_f, 3)`` candidates from the true state -> ``(N,)`` arm-object contact."""
+        candidates_NFA = np.asarray(candidates_NFA, np.float32)
+        n = len(candidates_NFA)
+        if n > self.batch:
+            raise ValueError(f"replay of {n} candidates with a batch of {self.batch}")
+        padded = np.concatenate([candidates_NFA, np.repeat(candidates_NFA[:1], self.batch - n, 0)])
+        carries = self._tile(carry)
+        hit = np.zeros(self.batch, bool)
+        for f in range(padded.shape[1]):
+            carries, recs = self.step_batch(params, carries, jnp.asarray(padded[:, f]))
+            hit |= np.asarray(recs.collision)
+        return hit[:n]
+
+
+@functools.lru_cache(maxsize=None)
+def sim_functions(scenario: str, cfg: SimConfig, horizon: int, batch: int = 8) -> SimFunctions:
+    scene = ep.make_scene(scenario, cfg)
+
+    @jax.jit
+    def init(raw_key):
+        params, carry, _ = ep.init_episode(scene, cfg, jax.random.wrap_key_data(raw_key, impl="threefry2x32"))
+        return params, carry
+
+    @jax.jit
+    def step_batch(params, carries, commands):
+        m = ep.episode_model(scene, params)
+        return jax.vmap(lambda c, u: command_step(scene, cfg, m, params, c, u))(carries, commands)
+
+    @jax.jit
+    def nominal(params, carry, key, ou_x):
+        """The operator's next ``horizon`` OU joystick commands from its state ``ou_x``."""
+        ou = _ou_params(cfg, params)
+
+        def body(c, k):
+            x, p = c
+            x, command, p = joystick_step(k, x, p, ou)
+            return (x, p), (command, x)
+
+        keys = jax.random.split(key, horizon)
+        _, (commands, xs) = jax.lax.scan(body, (ou_x, carry.target), keys)
+        return commands, xs
+
+    return SimFunctions(scene, batch, init, step_batch, nominal, cfg.settle_frames)
+
+
+@dataclasses.dataclass
+class OracleJudge:
+    """Evaluation only: a candidate is unsafe iff replaying it in MJX from the true state makes
+    the arm touch an object. Set ``state`` (``(params, carry)``) before each call."""
+
+    sim: SimFunctions
+    state: tuple | None = None
+
+    def __call__(self, candidates: Candidates) -> Verdict:
+        if self.state is None or candidates.actions is None:
+            raise ValueError("OracleJudge needs the simulator state and the candidates' actions")
+        collided = self.sim.replay(*self.state, candidates.actions)
+        return Verdict(unsafe=collided, score=collided.astype(np.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopConfig:
+    """One closed-loop run.
+
+    Attributes:
+      frames: controlled frames after the warm-up.
+      warmup_frames: frames of nominal commands before planning starts (>= T_h for a history).
+      execute_frames: frames of a plan executed before replanning (<= T_f).
+      gate: plan with the judge (True) or execute the nominal commands (False).
+      oracle_labels: also replay every judged candidate with the oracle (judge precision/recall).
+    """
+
+    frames: int = 24
+    warmup_frames: int = 4
+    execute_frames: int = 2
+    gate: bool = True
+    oracle_labels: bool = True
+
+
+def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factory, judge, planner_cfg: PlannerConfig,
+                loop_cfg: ClosedLoopConfig, history_frames: int, renderer, key=None) -> dict:
+    """One seed in closed loop; returns per-frame flags, distances, decisions and judge labels.
+
+    Args:
+      rollout_factory: ``(history_rgb (T_h,H,W,3) uint8, history_joints (T_h,J), history_actions
+        (T_h,3)) -> rollout(key, candidates)`` for :func:`plan_step` (e.g. from
+        ``planner.rollout.make_rollout``).
+      renderer: a ``sim.render.EpisodeRenderer`` with the ego camera.
+    """
+    key = jax.random.PRNGKey(seed) if key is None else key
+    params, carry = sim.init(jnp.asarray(ep.seed_key(seed)))
+    ou_x = carry.ou_x
+    rgb_hist, q_hist, a_hist = [], [], []
+    collisions, tips, latencies, retreats, judged = [], [], [], 0, []
+    plan, plan_pos = None, 0
+    total = loop_cfg.warmup_frames + loop_cfg.frames
+    for frame in range(total):
+        if plan is None or plan_pos >= len(plan):
+            key, k_nom, k_plan = jax.random.split(key, 3)
+            nominal, ou_states = sim.nominal(params, carry, k_nom, ou_x)
+            nominal = np.asarray(nominal)
+            if isinstance(judge, OracleJudge):
+                judge.state = (params, carry)
+            if loop_cfg.gate and frame >= loop_cfg.warmup_frames:
+                rollout = rollout_factory(np.stack(rgb_hist[-history_frames:]), np.stack(q_hist[-history_frames:]),
+                                          np.stack(a_hist[-history_frames:]))
+                t0 = time.perf_counter()
+                decision = plan_step(k_plan, nominal, rollout, judge, np.stack(rgb_hist[-history_frames:]), planner_cfg)
+                latencies.append(time.perf_counter() - t0)
+                if loop_cfg.oracle_labels:
+                    for cands, verdict in zip(decision.candidates, decision.verdicts):
+                        labels = sim.replay(params, carry, cands)
+                        judged.append({"score": np.asarray(verdict.score).tolist(),
+                                       "unsafe": np.asarray(verdict.unsafe).tolist(), "oracle": labels.tolist()})
+                if decision.retreat:
+                    retreats += 1
+                    plan = np.asarray(decision.actions)[: planner_cfg.retreat_frames]
+                    if len(plan) < planner_cfg.retreat_frames:
+                        plan = np.concatenate([plan, np.repeat(plan[-1:], planner_cfg.retreat_frames - len(plan), 0)])
+                else:
+                    plan = np.asarray(decision.actions)[: loop_cfg.execute_frames]
+            else:
+                plan = nominal[: loop_cfg.execute_frames]
+            plan_pos = 0
+        # The operator's OU state advances along its forecast whatever is executed.
+        ou_x = ou_states[min(plan_pos, len(ou_states) - 1)]
+        command = jnp.asarray(plan[plan_pos], jnp.float32)
+        plan_pos += 1
+        carry, rec = sim.step(params, carry, command)
+        rgb = renderer.render(np.asarray(rec.qpos)[None])["ego"][0]
+        rgb_hist.append(rgb)
+        q_hist.append(np.asarray(rec.q))
+        a_hist.append(np.asarray(command))
+        if frame >= loop_cfg.warmup_frames:
+            collisions.append(bool(rec.collision))
+            tips.append(np.asarray(rec.tip))
+        if not bool(rec.finite):
+            raise FloatingPointError(f"seed {seed}: simulation diverged at frame {frame}")
+        rgb_hist, q_hist, a_hist = rgb_hist[-history_frames:], q_hist[-history_frames:], a_hist[-history_frames:]
+    tips = np.stack(tips)
+    return {
+        "seed": seed, "gate": loop_cfg.gate, "collision_frames": int(np.sum(collisions)),
+        "frames": len(collisions), "collision_rate": float(np.mean(collisions)), "retreats": retreats,
+        "progress_m": float(np.sum(np.linalg.norm(np.diff(tips, axis=0), axis=1))),
+        "plan_latency_s": latencies, "judged": judged,
+    }

@@ -1,0 +1,225 @@
+"""Closed-loop planner evaluation: ``python -m experiments.plan --checkpoint RUN --tokenizer RUN ...``.
+
+Per scenario and seed, the same episode runs twice in MJX: with the gate off (the OU joystick's
+commands are executed) and on (each world-model period the planner rolls out N candidates with
+the world model, the judge rejects unsafe ones, up to 3 rounds, then a retreat upward). Reported:
+arm-object collision rate from the simulator's contacts, retreats, task progress (distance the
+tool travelled), planning latency, and each judged candidate's verdict against the oracle (MJX
+replay from the true state): precision, recall and AUROC of the judge.
+
+Judges: ``contact`` (default; its threshold is calibrated on held-out dataset windows to
+``--fpr``), ``vlm`` (``--judge-url``, ``--judge-model``, key from ``$CHRONODREAMER_JUDGE_API_KEY``),
+``oracle``. Writes ``plan.json`` and ``plan.png`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import chronodreamer_jax  # noqa: F401  (CPU XLA flag before jax starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax import evaluation as ev
+from chronodreamer_jax import viz
+from chronodreamer_jax.data import open_dataset
+from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
+from chronodreamer_jax.planner.closed_loop import ClosedLoopConfig, OracleJudge, run_episode, sim_functions
+from chronodreamer_jax.planner.judges import ContactJudge, VLMJudge, contact_scores
+from chronodreamer_jax.planner.loop import PlannerConfig
+from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
+from chronodreamer_jax.sim import SCENARIOS, SimConfig
+from chronodreamer_jax.sim.render import EpisodeRenderer
+from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
+from experiments.eval import _episode_frames, load_world_model, split_archives
+
+
+def sim_config_of(dataset, scenario: str) -> SimConfig:
+    """The simulator settings the dataset was generated with (its metadata), for the closed loop."""
+    meta = dataset.archives_of(scenario)[0].metadata
+    sim = dict(meta.get("sim_config") or meta.get("sim") or {})
+    base = SimConfig()
+    fields = {f.name for f in dataclasses.fields(SimConfig)}
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in sim.items() if k in fields and k != "splat"}
+    if "splat" in sim and isinstance(sim["splat"], dict):
+        from chronodreamer_jax.splat import SplatConfig
+
+        kwargs["splat"] = SplatConfig(**sim["splat"])
+    return dataclasses.replace(base, **kwargs)
+
+
+def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float, max_windows: int = 32,
+                            seed: int = 0) -> tuple[ContactJudge, dict]:
+    """Threshold of the contact judge from predicted splats of held-out windows (their recorded
+    actions) against "the arm touches an object in the future frames"."""
+    cfg = models.wm_cfg
+    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
+    _, held = split_archives(dataset, config)
+    held = held or dataset.archives
+    scores, labels = [], []
+    key = jax.random.PRNGKey(seed)
+    for archive in held:
+        stream = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, [archive])[0]
+        starts = window_starts(stream.segment_ids, cfg.T)[:: max(1, cfg.T // 2)]
+        for t in starts[: max(1, max_windows // len(held))]:
+            key, sub = jax.random.split(key)
+            frames = np.arange(t, t + cfg.T)
+            collided = _episode_frames(archive, "collision", frames)[t_h:].any()
+            _, splat, _ = rollout(sub, jnp.asarray(stream.video[t : t + t_h], jnp.int32),
+                                  jnp.asarray(stream.joints[t : t + t_h]), jnp.asarray(stream.actions[t : t + t_h]),
+                                  jnp.asarray(stream.actions[t + t_h : t + cfg.T])[None])
+            scores.append(float(contact_scores(np.asarray(splat))[0]))
+            labels.append(bool(collided))
+    scores, labels = np.asarray(scores), np.asarray(labels)
+    if (~labels).sum() == 0:
+        judge = ContactJudge(threshold=float(np.max(scores)))
+    else:
+        judge = ContactJudge.calibrate(scores, labels, fpr)
+    info = {"windows": len(scores), "positives": int(labels.sum()), "threshold": judge.threshold,
+            "auroc": ev.auroc(scores, labels), "target_fpr": fpr}
+    return judge, info
+
+
+def judge_metrics(judged: list) -> dict:
+    scores = np.concatenate([np.asarray(j["score"]) for j in judged]) if judged else np.zeros(0)
+    unsafe = np.concatenate([np.asarray(j["unsafe"]) for j in judged]) if judged else np.zeros(0, bool)
+    oracle = np.concatenate([np.asarray(j["oracle"]) for j in judged]) if judged else np.zeros(0, bool)
+    prf = ev.precision_recall_f1(unsafe, oracle)
+    return {"candidates": int(len(oracle)), "oracle_unsafe": int(oracle.sum()), "precision": prf["precision"],
+            "recall": prf["recall"], "f1": prf["f1"], "auroc": ev.auroc(scores, oracle)}
+
+
+def plot_results(results: dict, path: str) -> str:
+    """A bar chart (collision rate, gate off vs on, per scenario) drawn with numpy into a PNG."""
+    scenarios = list(results["scenarios"])
+    height, bar_w, gap = 120, 18, 14
+    width = max(1, len(scenarios)) * (2 * bar_w + gap) + gap
+    img = np.full((height + 10, width, 3), 255, np.uint8)
+    for i, s in enumerate(scenarios):
+        r = results["scenarios"][s]
+        for j, (gate, colour) in enumerate((("off", (200, 60, 60)), ("on", (60, 140, 60)))):
+            rate = r[f"collision_rate_gate_{gate}"]
+            h = int(round(rate * height))
+            x = gap + i * (2 * bar_w + gap) + j * bar_w
+            img[height - h : height, x : x + bar_w - 2] = colour
+        img[height : height + 2, gap + i * (2 * bar_w + gap) : gap + i * (2 * bar_w + gap) + 2 * bar_w] = 0
+    return viz.save_png(path, np.repeat(np.repeat(img, 2, 0), 2, 1))
+
+
+def run(args) -> dict:
+    params, wm_cfg, config, step = load_world_model(args.checkpoint)
+    tok_params, tok_cfg, _ = load_tokenizer(args.tokenizer)
+    models = RolloutModels(params, wm_cfg, tok_params, tok_cfg)
+    t_h, t_f = wm_cfg.num_history_frames, wm_cfg.T - wm_cfg.num_history_frames
+    planner_cfg = PlannerConfig(num_candidates=args.candidates, horizon=t_f, sampler=args.sampler)
+    rollout, encode_history = make_rollout(models, num_frames=t_f, maskgit_steps=args.maskgit_steps)
+    dataset = open_dataset(config["data"]["root"])
+    scenarios = [s for s in args.scenarios.split(",") if s] or list(dataset.scenarios)
+    unknown = sorted(set(scenarios) - set(SCENARIOS))
+    if unknown:
+        raise ValueError(f"unknown scenarios {unknown}; known: {SCENARIOS}")
+    results = {"checkpoint_step": step, "judge": args.judge, "planner": dataclasses.asdict(planner_cfg),
+               "scenarios": {}}
+    if args.judge == "contact":
+        judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr)
+        results["calibration"] = calib
+        print(f"contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out windows "
+              f"(AUROC {calib['auroc']:.3f})", flush=True)
+    elif args.judge == "vlm":
+        judge = VLMJudge(url=args.judge_url, model=args.judge_model)
+    elif args.judge != "oracle":
+        raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
+
+    def rollout_factory(rgb_hist, q_hist, a_hist):
+        tokens = encode_history(jnp.asarray(rgb_hist))
+        joints, actions = jnp.asarray(q_hist, jnp.float32), jnp.asarray(a_hist, jnp.float32)
+        return lambda key, cands: rollout(key, tokens, joints, actions, cands)[:2]
+
+    for scenario in scenarios:
+        sim_cfg = sim_config_of(dataset, scenario)
+        sim = sim_functions(scenario, sim_cfg, t_f, args.candidates)
+        scenario_judge = OracleJudge(sim) if args.judge == "oracle" else judge
+        runs = {"off": [], "on": []}
+        with EpisodeRenderer(sim.scene.mj_model, sim_cfg.image_size, cameras=("ego",)) as renderer:
+            for seed in range(args.seed, args.seed + args.episodes):
+                for gate in ("off", "on"):
+                    loop_cfg = ClosedLoopConfig(frames=args.frames, warmup_frames=max(t_h, args.warmup),
+                                                execute_frames=args.execute, gate=gate == "on")
+                    t0 = time.perf_counter()
+                    out = run_episode(sim, sim_cfg, 1000 + seed, rollout_factory, scenario_judge, planner_cfg,
+                                      loop_cfg, t_h, renderer, key=jax.random.PRNGKey(seed))
+                    out["wall_s"] = time.perf_counter() - t0
+                    runs[gate].append(out)
+                    print(f"{scenario} seed {seed} gate {gate}: collision rate {out['collision_rate']:.3f}, "
+                          f"retreats {out['retreats']}, progress {out['progress_m']:.3f} m", flush=True)
+        off_rate = float(np.mean([r["collision_rate"] for r in runs["off"]]))
+        on_rate = float(np.mean([r["collision_rate"] for r in runs["on"]]))
+        latencies = [x for r in runs["on"] for x in r["plan_latency_s"]]
+        results["scenarios"][scenario] = {
+            "collision_rate_gate_off": off_rate, "collision_rate_gate_on": on_rate,
+            "collision_reduction": (1 - on_rate / off_rate) if off_rate > 0 else float("nan"),
+            "retreats_per_episode": float(np.mean([r["retreats"] for r in runs["on"]])),
+            "progress_m_gate_off": float(np.mean([r["progress_m"] for r in runs["off"]])),
+            "progress_m_gate_on": float(np.mean([r["progress_m"] for r in runs["on"]])),
+            "plan_latency_ms_median": 1e3 * float(np.median(latencies[1:] or latencies)) if latencies else float("nan"),
+            "judge_vs_oracle": judge_metrics([j for r in runs["on"] for j in r["judged"]]),
+            "episodes": args.episodes, "frames": args.frames,
+            "runs": [{k: v for k, v in r.items() if k != "judged"} for g in runs.values() for r in g],
+        }
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "plan.json"), "w") as fh:
+        json.dump(results, fh, indent=2)
+    plot_results(results, os.path.join(args.out, "plan.png"))
+    dataset.close()
+    return results
+
+
+def results_table(results: dict) -> str:
+    lines = ["| scenario | collision rate off | on | reduction | retreats/ep | progress off / on (m) | "
+             "judge P / R / AUROC | plan ms |", "|---|---|---|---|---|---|---|---|"]
+    for s, r in results["scenarios"].items():
+        j = r["judge_vs_oracle"]
+        lines.append(f"| {s} | {r['collision_rate_gate_off']:.3f} | {r['collision_rate_gate_on']:.3f} | "
+                     f"{100 * r['collision_reduction']:.0f}% | {r['retreats_per_episode']:.1f} | "
+                     f"{r['progress_m_gate_off']:.3f} / {r['progress_m_gate_on']:.3f} | "
+                     f"{j['precision']:.2f} / {j['recall']:.2f} / {j['auroc']:.2f} | {r['plan_latency_ms_median']:.0f} |")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", default="runs/train_demo", help="world-model training run folder")
+    parser.add_argument("--tokenizer", default="runs/tokenizer_small", help="tokenizer training run folder")
+    parser.add_argument("--scenario", "--scenarios", dest="scenarios", default="", help="comma list (default: all)")
+    parser.add_argument("--judge", default="contact", help="contact | vlm | oracle")
+    parser.add_argument("--judge-url", default=None)
+    parser.add_argument("--judge-model", default=None)
+    parser.add_argument("--fpr", type=float, default=0.2, help="contact judge: target false-positive rate")
+    parser.add_argument("--episodes", type=int, default=2, help="seeds per scenario")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=24, help="controlled frames per episode")
+    parser.add_argument("--warmup", type=int, default=0, help="frames before planning (at least T_h)")
+    parser.add_argument("--execute", type=int, default=2, help="frames of each plan executed before replanning")
+    parser.add_argument("--candidates", type=int, default=8)
+    parser.add_argument("--sampler", default="gaussian", help="gaussian | ou")
+    parser.add_argument("--maskgit-steps", type=int, default=2)
+    parser.add_argument("--out", default="runs/plan")
+    args = parser.parse_args(argv)
+    if args.judge == "vlm" and not (args.judge_url and args.judge_model):
+        parser.error("--judge vlm needs --judge-url and --judge-model")
+    return args
+
+
+def main(argv=None):
+    results = run(parse_args(argv))
+    print(results_table(results))
+    return results
+
+
+if __name__ == "__main__":
+    main()
