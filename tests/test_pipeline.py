@@ -1,0 +1,100 @@
+"""The chain data -> token files -> world-model training -> evaluation, on a small fake dataset."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+import data_gen.__main__ as data_cli
+from chronodreamer_jax import tokenizer as tok
+from chronodreamer_jax import train_utils
+from chronodreamer_jax.data import open_dataset
+from chronodreamer_jax.data.windows import TokenDataError, streams_from_dataset
+from experiments import eval as eval_mod
+from experiments import make_tokens
+from experiments import train as train_mod
+from tests.test_data_fakes import FakeBackend
+
+# 16x16 frames -> 2x2 tokens; 4 FSQ levels of 4 = 256 codes = the tiny world model's 16^2 vocabulary.
+TOK_CFG = tok.TokenizerConfig(image_size=16, base_channels=8, channel_multipliers=(1, 1), num_res_blocks=1,
+                              num_mid_blocks=1, norm_groups=4, levels=(4, 4, 4, 4))
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    data = root / "data"
+    argv = ["--out", str(data), "--scenarios", "flashlight-box", "--no-progress",
+            "--set", "episodes_per_scenario=4", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
+            "--set", "sim.frames_per_episode=10", "--set", "sim.image_size=16"]
+    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    tok_run = root / "tokenizer"
+    params = tok.init(jax.random.PRNGKey(0), TOK_CFG)
+    train_utils.save_config(str(tok_run), {"model": TOK_CFG.to_dict()})
+    manager = train_utils.build_checkpoint_manager(str(tok_run / "checkpoints"))
+    train_utils.save_checkpoint(manager, train_utils.make_state(params, optax.adam(1e-3).init(params), 3), force=True)
+    manager.wait_until_finished()
+    manager.close()
+    return root, data, tok_run, params
+
+
+def test_make_tokens_writes_token_files_and_resumes(pipeline):
+    root, data, tok_run, params = pipeline
+    summaries = make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
+    assert len(summaries) == 2 and not any(s.get("skipped") for s in summaries)
+    ds = open_dataset(data)
+    archive = ds.archives[0]
+    video = archive.tokens("video.bin")
+    assert isinstance(video, np.memmap) and video.shape == (20, 2, 2) and video.dtype == np.uint32
+    expected = np.asarray(tok.encode(params, TOK_CFG, archive.frames("rgb_ego")))
+    np.testing.assert_array_equal(video, expected)
+    np.testing.assert_array_equal(archive.tokens("contact_splat.bin"),
+                                  np.asarray(tok.encode(params, TOK_CFG, archive.frames("contact_splat"))))
+    np.testing.assert_array_equal(archive.segment_ids(), np.repeat([0, 1], 10))
+    meta = archive.metadata
+    assert meta["tokens_per_frame"] == 4 and meta["codebook_size"] == 256 and meta["tokenizer"]["step"] == 3
+    ds.close()
+    again = make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
+    assert all(s.get("skipped") for s in again)  # same tokenizer: nothing to redo
+
+
+def _wm_config(data):
+    config = train_mod.build_config("tiny", [
+        "data.source=dataset", f"data.root={data}", "data.holdout_every=2", "data.prefetch=1",
+        "model.S=4", "train.steps=6", "train.log_every=2", "train.ckpt_every=3"])
+    return config
+
+
+def test_train_on_token_files_then_evaluate(pipeline):
+    root, data, tok_run, _ = pipeline
+    make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
+    run = root / "wm"
+    summary = train_mod.train(_wm_config(data), str(run), progress=False)
+    assert summary["status"] == "finished" and summary["step"] == 6
+    assert summary["held_out_archives"] and summary["held_out_archives"][0].endswith("flashlight_box_01.zip")
+    assert all(np.isfinite(l) for _, l in summary["losses"])
+    results = eval_mod.evaluate(str(run), str(tok_run), str(run / "eval"), max_rollouts=2, batch_size=2)
+    r = results["scenarios"]["flashlight-box"]
+    for key in ("video_acc", "video_acc_copy_last", "contact_acc", "contact_acc_copy_last"):
+        assert 0.0 <= r["teacher_forced"][key] <= 1.0
+    roll = r["rollout"]
+    assert roll["rollouts"] == 2 and roll["future_frames"] == 2
+    assert np.isfinite(roll["ssim"]) and np.isfinite(roll["joint_rmse"])
+    assert {"precision", "recall", "f1"} <= set(roll["contact_event"])
+    for name in ("eval.json", "flashlight-box_rollout.png", "flashlight-box_rollout.gif"):
+        assert (run / "eval" / name).exists()
+    assert "| flashlight-box |" in eval_mod.results_table(results)
+    json.loads((run / "eval" / "eval.json").read_text())
+
+
+def test_training_refuses_a_dataset_without_tokens(tmp_path):
+    data = tmp_path / "data"
+    argv = ["--out", str(data), "--scenarios", "flashlight-box", "--no-progress",
+            "--set", "episodes_per_scenario=2", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
+            "--set", "sim.frames_per_episode=6", "--set", "sim.image_size=16"]
+    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    with pytest.raises(TokenDataError, match=r"flashlight_box_00.zip: cannot read token files"):
+        streams_from_dataset(open_dataset(data), 256, 4)
