@@ -7,6 +7,7 @@
   iterator's position or a PRNG key as raw uint32) plus a JSON ``meta`` item.
 - ``progress_bar``: a tqdm bar that can resume at a step and is quiet off a terminal if asked.
 - ``save_config`` / ``load_config``: the run's config as JSON beside the weights.
+- ``build_optimizer``: AdamW with linear warmup, cosine decay and global-norm clipping.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any, Callable, Mapping, Optional, Tuple
 
 import jax
 import numpy as np
+import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
@@ -103,14 +105,28 @@ def restore_checkpoint(manager: ocp.CheckpointManager, template: Mapping[str, An
         raise FileNotFoundError(f"no checkpoint in {manager.directory}")
     restored = manager.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(dict(template)), meta=ocp.args.JsonRestore()))
-    return dict(restored["state"]), dict(restored["meta"] or {})
+    # Match the template's leaf types exactly (dtype, weak type, device array vs numpy), so a
+    # jitted step compiled for fresh state is not compiled again for restored state.
+    state = jax.tree_util.tree_map(_like, dict(template), dict(restored["state"]))
+    return state, dict(restored["meta"] or {})
+
+
+def _like(template, value):
+    if isinstance(template, jax.Array):
+        return jax.device_put(jax.numpy.asarray(value, dtype=template.dtype), template.sharding)
+    if isinstance(template, np.ndarray):
+        return np.asarray(value, dtype=template.dtype)
+    return value
 
 
 def restore_or_initialize(manager: ocp.CheckpointManager, init_fn: Callable[[], Mapping[str, Any]],
-                          resume: bool = True) -> Tuple[dict, dict, bool]:
+                          resume: bool = True, device=None) -> Tuple[dict, dict, bool]:
     """``(state, meta, resumed)``: the latest checkpoint if ``resume`` and one exists, else
-    ``init_fn()`` (also the restore template)."""
-    state = dict(init_fn())
+    ``init_fn()`` (also the restore template).
+
+    Both paths return arrays committed to ``device`` (default: the first device), so a jitted
+    step sees the same argument placement for fresh and restored state and compiles once."""
+    state = jax.device_put(dict(init_fn()), jax.devices()[0] if device is None else device)
     if resume and manager.latest_step() is not None:
         restored, meta = restore_checkpoint(manager, state)
         return restored, meta, True
@@ -118,8 +134,10 @@ def restore_or_initialize(manager: ocp.CheckpointManager, init_fn: Callable[[], 
 
 
 def progress_bar(total: int, initial: int = 0, desc: str = "train", disable: Optional[bool] = None, **kwargs):
-    """A tqdm bar over ``total`` steps starting at ``initial``; ``disable=None`` hides it when
-    stderr is not a terminal and ``mininterval`` is then irrelevant."""
+    """A tqdm bar over ``total`` steps starting at ``initial`` (a resumed run's step).
+
+    ``disable=None`` (tqdm's convention) hides the bar when stderr is not a terminal, so log files
+    of background runs stay clean; the JSONL metrics carry the same numbers."""
     return tqdm(total=total, initial=initial, desc=desc, disable=disable, dynamic_ncols=True,
                 mininterval=kwargs.pop("mininterval", 1.0), **kwargs)
 
@@ -138,3 +156,16 @@ def load_config(directory: str, name: str = CONFIG_NAME) -> dict:
     """Reads the JSON config written by :func:`save_config`."""
     with open(os.path.join(directory, name), encoding="utf-8") as f:
         return json.load(f)
+
+
+def build_optimizer(optim: Mapping[str, Any], total_steps: int) -> optax.GradientTransformation:
+    """AdamW at peak ``lr`` after ``warmup_steps`` of linear warmup, cosine decay to ``lr *
+    min_lr_ratio`` at ``total_steps``; global-norm clipping at ``grad_clip`` (0 = off).
+    ``optim`` holds ``lr, warmup_steps, min_lr_ratio, weight_decay, b1, b2, grad_clip``."""
+    warmup = max(1, min(optim["warmup_steps"], total_steps - 1))
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0, peak_value=optim["lr"], warmup_steps=warmup,
+        decay_steps=max(total_steps, warmup + 1), end_value=optim["lr"] * optim["min_lr_ratio"])
+    chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
+    chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
+    return optax.chain(*chain)

@@ -1,9 +1,13 @@
-"""`make demo`: the main job on a small CPU default.
+"""`make demo`: the whole pipeline on a small CPU default, end to end.
 
-Runs what the pipeline has so far: contact splats of a scripted contact sequence (a tool presses
-on a table, slides, and a second contact appears and fades), written as a PNG strip and a GIF
-under ``runs/demo/``. Later stages (data, tokenizer, world model, planner) join this job as they
-land.
+Stages (each writes under the run folder, default ``runs/demo``):
+  1. contact splats of a scripted contact sequence (a PNG strip and a GIF);
+  2. a small DreamerBench dataset simulated in MJX (``data_gen``, demo config, all four scenarios);
+  3. the ``small`` FSQ tokenizer trained on its ego RGB and contact splats, then the token files;
+  4. the demo world model trained on the tokens, and its evaluation against copy-last-frame;
+  5. a short closed-loop planner evaluation (contact judge, gate on and off on the same seeds).
+A ``summary.json`` gathers every stage's numbers; the paths of the pictures are printed.
+``--stages`` runs a subset (e.g. ``--stages splats``), ``--quick`` shrinks every stage further.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ import numpy as np
 
 from chronodreamer_jax import viz
 from chronodreamer_jax.splat import Camera, SplatConfig, camera_from_mujoco, render_contact_splat
+
+STAGES = ("splats", "data", "tokenizer", "world_model", "plan")
 
 
 def scripted_contacts(num_frames: int, max_contacts: int = 4):
@@ -74,17 +80,109 @@ def run_splat_demo(out_dir: str, num_frames: int = 12, size: int = 96) -> dict:
                 lit_fraction_per_frame=[round(float(x), 4) for x in lit])
 
 
+def _timed(summary: dict, name: str, fn):
+    t0 = time.perf_counter()
+    print(f"\n=== {name} ===", flush=True)
+    result = fn()
+    summary[name] = result if isinstance(result, dict) else {"result": result}
+    summary[name]["seconds"] = round(time.perf_counter() - t0, 1)
+    print(f"=== {name}: {summary[name]['seconds']} s ===", flush=True)
+    return result
+
+
+def run_pipeline(out: str, stages, quick: bool = False) -> dict:
+    summary: dict = {}
+    data_root = os.path.join(out, "data")
+    tok_run = os.path.join(out, "tokenizer")
+    wm_run = os.path.join(out, "world_model")
+    if "splats" in stages:
+        _timed(summary, "splats", lambda: run_splat_demo(out))
+    if "data" in stages:
+        import data_gen.__main__ as data_cli
+
+        episodes = 4 if quick else 8
+        argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
+                "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}"]
+
+        def data_stage():
+            code = data_cli.main(argv)
+            if code != 0:
+                raise RuntimeError(f"data generation failed (exit {code})")
+            from data_gen import validate
+
+            report = validate.validate_dataset(data_root)
+            return {"root": data_root, "ok": bool(report.ok)}
+
+        _timed(summary, "data", data_stage)
+    if "tokenizer" in stages:
+        from experiments import eval_tokenizer, make_tokens, train_tokenizer
+
+        steps = 200 if quick else 700
+
+        def tokenizer_stage():
+            args = train_tokenizer.parse_args(["--config", "small", "--out", tok_run, "--set", "data.source=dataset",
+                                               "--set", f"data.root={data_root}", "--set", f"train.steps={steps}",
+                                               "--set", "train.eval_every=0"])
+            result = train_tokenizer.main(args)
+            tokens = make_tokens.tokenize_dataset(data_root, tok_run)
+            return {"train": result, "archives_tokenized": len(tokens)}
+
+        _timed(summary, "tokenizer", tokenizer_stage)
+    if "world_model" in stages:
+        from experiments import eval as eval_mod
+        from experiments import train as train_mod
+
+        steps = 150 if quick else 600
+
+        def world_model_stage():
+            config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}"])
+            result = train_mod.train(config, wm_run)
+            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"))
+            print(eval_mod.results_table(evaluation))
+            return {"train": {k: v for k, v in result.items() if k != "losses"},
+                    "final_loss": result["losses"][-1][1] if result["losses"] else None, "eval": evaluation}
+
+        _timed(summary, "world_model", world_model_stage)
+    if "plan" in stages:
+        from experiments import plan as plan_mod
+
+        def plan_stage():
+            args = plan_mod.parse_args(["--checkpoint", wm_run, "--tokenizer", tok_run, "--scenario", "flashlight-box",
+                                        "--episodes", "1" if quick else "2", "--frames", "12" if quick else "20",
+                                        "--out", os.path.join(out, "plan")])
+            results = plan_mod.run(args)
+            print(plan_mod.results_table(results))
+            return results
+
+        _timed(summary, "plan", plan_stage)
+    return summary
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/demo", help="run folder")
+    parser.add_argument("--stages", default=",".join(STAGES), help=f"comma list of {', '.join(STAGES)}")
+    parser.add_argument("--quick", action="store_true", help="smaller data and fewer steps")
     args = parser.parse_args(argv)
+    stages = [s for s in args.stages.split(",") if s]
+    unknown = sorted(set(stages) - set(STAGES))
+    if unknown:
+        parser.error(f"unknown stages {unknown}; known: {', '.join(STAGES)}")
     os.makedirs(args.out, exist_ok=True)
-    summary = {"splats": run_splat_demo(args.out)}
+    t0 = time.perf_counter()
+    summary = run_pipeline(args.out, stages, args.quick)
+    summary["total_seconds"] = round(time.perf_counter() - t0, 1)
     path = os.path.join(args.out, "summary.json")
     with open(path, "w") as fh:
-        json.dump(summary, fh, indent=2)
-    print(f"contact splats: {summary['splats']['png']} and {summary['splats']['gif']}")
-    print(f"summary: {path}")
+        json.dump(summary, fh, indent=2, default=str)
+    print("\nwritten:")
+    for root, _, files in sorted(os.walk(args.out)):
+        if "checkpoints" in root or os.path.basename(root) == "data":
+            continue
+        for name in sorted(files):
+            if name.endswith((".png", ".gif", ".json")) and "checkpoints" not in root:
+                print(f"  {os.path.join(root, name)}")
+    print(f"summary: {path} (total {summary['total_seconds']} s)")
     return summary
 
 

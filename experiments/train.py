@@ -51,15 +51,6 @@ def build_model_config(config: dict) -> wm.WorldModelConfig:
     return getattr(wm.WorldModelConfig, preset)(**overrides)
 
 
-def build_optimizer(optim: dict, total_steps: int) -> optax.GradientTransformation:
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=optim["lr"], warmup_steps=min(optim["warmup_steps"], max(total_steps - 1, 1)),
-        decay_steps=max(total_steps, 2), end_value=optim["lr"] * optim["min_lr_ratio"])
-    chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
-    chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
-    return optax.chain(*chain)
-
-
 def build_mesh(mesh_cfg: dict, devices=None) -> Mesh:
     devices = list(jax.devices() if devices is None else devices)
     n = len(devices) if mesh_cfg["data"] in (-1, None) else int(mesh_cfg["data"])
@@ -205,7 +196,7 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
     mesh = build_mesh(config["mesh"], devices)
     process_index, process_count = jax.process_index(), jax.process_count()
     loader, held_out = build_data(config, model_cfg, process_index, process_count)
-    optimizer = build_optimizer(config["optim"], total_steps)
+    optimizer = train_utils.build_optimizer(config["optim"], total_steps)
     seed = config["train"]["seed"]
 
     def init_state():

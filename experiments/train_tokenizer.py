@@ -13,6 +13,7 @@ resumed run sees the batches an uninterrupted one would have seen).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 from typing import Optional, Sequence
@@ -63,8 +64,40 @@ class FrameData:
         return x
 
 
+def dataset_frames(root: str, holdout_every: int, num_eval: int, seed: int):
+    """Ego RGB and contact-splat frames of a DreamerBench dataset: ``(train, held_out)`` dicts of
+    uint8 ``(N, H, W, 3)``; every ``holdout_every``-th archive of each scenario is held out (the
+    world model's trainer holds out the same ones)."""
+    from chronodreamer_jax.data import open_dataset
+
+    dataset = open_dataset(root)
+    parts = {"train": {"rgb": [], "splat": []}, "held": {"rgb": [], "splat": []}}
+    for scenario in dataset.scenarios:
+        for i, archive in enumerate(dataset.archives_of(scenario)):
+            split = "held" if holdout_every and i % holdout_every == holdout_every - 1 else "train"
+            parts[split]["rgb"].append(archive.frames("rgb_ego"))
+            parts[split]["splat"].append(archive.frames("contact_splat"))
+    dataset.close()
+    rng = np.random.default_rng(seed)
+    out = []
+    for split in ("train", "held"):
+        frames = {k: np.concatenate(v) if v else np.zeros((0, 1, 1, 3), np.uint8) for k, v in parts[split].items()}
+        if split == "held":
+            frames = {k: v[np.sort(rng.permutation(len(v))[:num_eval])] for k, v in frames.items()}
+        out.append(frames)
+    if not len(out[0]["rgb"]):
+        raise ValueError(f"{root}: no training archives (holdout_every={holdout_every})")
+    return out[0], out[1]
+
+
 def build_data(config: dict, data_path: Optional[str]) -> FrameData:
     d, size = config["data"], config["model"]["image_size"]
+    if d["source"] == "dataset":
+        train, held = dataset_frames(d["root"], d["holdout_every"], d["num_eval"], d["seed"])
+        if train["rgb"].shape[1:3] != (size, size):
+            raise ValueError(f"{d['root']}: frames are {train['rgb'].shape[1]}x{train['rgb'].shape[2]}, the config "
+                             f"wants {size}x{size} (set model.image_size)")
+        return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"])
     if data_path is not None or d["source"] == "npy":
         if data_path is None:
             raise ValueError("data.source is 'npy' but no --data path was given")
@@ -85,23 +118,23 @@ def build_data(config: dict, data_path: Optional[str]) -> FrameData:
     return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"])
 
 
-def build_optimizer(optim: dict, total_steps: int) -> optax.GradientTransformation:
-    warmup = max(1, min(optim["warmup_steps"], total_steps - 1))
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=optim["lr"], warmup_steps=warmup,
-        decay_steps=max(total_steps, warmup + 1), end_value=optim["lr"] * optim["min_lr_ratio"])
-    chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
-    chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
-    return optax.chain(*chain)
+def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optim: dict, total_steps: int):
+    """``(optimizer, jitted step(params, opt_state, images) -> (params, opt_state, metrics))``.
+
+    Cached on its (hashable) arguments, so runs in one process with one setup share a compile."""
+    return _build_train_step(cfg, loss_cfg, tuple(sorted(optim.items())), total_steps)
 
 
-def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optimizer):
+@functools.lru_cache(maxsize=8)
+def _build_train_step(cfg, loss_cfg, optim_items, total_steps):
+    optimizer = train_utils.build_optimizer(dict(optim_items), total_steps)
+
     def train_step(params, opt_state, images):
         (_, metrics), grads = jax.value_and_grad(tokenizer_loss, has_aux=True)(params, cfg, loss_cfg, images)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return optax.apply_updates(params, updates), opt_state, metrics
-    return jax.jit(train_step, donate_argnums=(0, 1))
+    return optimizer, jax.jit(train_step, donate_argnums=(0, 1))
 
 
 def evaluate_psnr(params, cfg: tok.TokenizerConfig, data: FrameData, batch_size: int = 32) -> dict:
@@ -124,23 +157,27 @@ def main(args) -> dict:
     cfg = tok.TokenizerConfig.from_dict(config["model"])
     loss_cfg = LossConfig.from_dict(config["loss"])
     tr = config["train"]
+    manager = train_utils.build_checkpoint_manager(os.path.join(out, CHECKPOINT_DIR), tr["max_to_keep"])
+    if not args.resume and manager.latest_step() is not None:
+        latest = manager.latest_step()
+        manager.close()
+        raise ValueError(f"{out} already has checkpoints (latest step {latest}); "
+                         "pass --resume to continue or choose another --out")
     data = build_data(config, args.data)
     if args.data is not None:
         config["data"]["source"] = "npy"
-    train_utils.save_config(out, config)
-    optimizer = build_optimizer(config["optim"], tr["steps"])
+    optimizer, train_step = build_train_step(cfg, loss_cfg, config["optim"], tr["steps"])
 
     def init_state():
         params = tok.init(jax.random.PRNGKey(tr["seed"]), cfg)
         return train_utils.make_state(params, optimizer.init(params), 0)
 
-    manager = train_utils.build_checkpoint_manager(os.path.join(out, CHECKPOINT_DIR), tr["max_to_keep"])
+    train_utils.save_config(out, config)
     state, _, resumed = train_utils.restore_or_initialize(manager, init_state, resume=args.resume)
     params, opt_state, start = state["params"], state["opt_state"], int(state["step"])
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
     print(f"tokenizer {args.config}: {n_params / 1e6:.2f}M params, {cfg.image_size}px -> {cfg.token_grid} tokens, "
           f"{'resumed at step ' + str(start) if resumed else 'from scratch'}; out {out}", flush=True)
-    train_step = build_train_step(cfg, loss_cfg, optimizer)
     logger = train_utils.MetricsLogger(os.path.join(out, "metrics.jsonl"))
     bar = train_utils.progress_bar(tr["steps"], initial=start, desc=f"tokenizer/{args.config}")
     t0, step, last = time.time(), start, {}

@@ -98,3 +98,15 @@ def test_training_refuses_a_dataset_without_tokens(tmp_path):
     assert data_cli.main(argv, backend=FakeBackend()) == 0
     with pytest.raises(TokenDataError, match=r"flashlight_box_00.zip: cannot read token files"):
         streams_from_dataset(open_dataset(data), 256, 4)
+
+
+def test_tokenizer_trains_on_dataset_frames_with_the_same_holdout(pipeline):
+    from experiments.train_tokenizer import dataset_frames
+
+    _, data, _, _ = pipeline
+    train, held = dataset_frames(str(data), holdout_every=2, num_eval=5, seed=0)
+    assert train["rgb"].shape == (20, 16, 16, 3) and train["splat"].shape == (20, 16, 16, 3)
+    assert held["rgb"].shape == (5, 16, 16, 3) and train["rgb"].dtype == np.uint8
+    ds = open_dataset(data)
+    np.testing.assert_array_equal(train["rgb"], ds.archives[0].frames("rgb_ego"))  # archive 01 is held out
+    ds.close()

@@ -13,8 +13,10 @@ taken at the step that unmasks it; joints come from the frame's control token at
 
 ``cached=False`` recomputes the whole (Th + Tf)-frame sequence at every step. ``cached=True``
 keeps each layer's temporal keys/values of finished frames: spatial attention stays inside a frame
-and temporal attention is causal, so a finished frame's activations never change; each step
-then runs one frame, and a finished frame is run once more with its final tokens to fill the cache.
+and temporal attention is causal, so a finished frame's activations never change. The prompt
+frames but the last are run once (prefill); then, per future frame t, one 2-frame pass runs frame
+t-1 with its final tokens (filling the cache) together with the all-masked frame t (step 0's
+logits), and steps 1..N-1 run frame t alone: N frame-passes per frame instead of N full sequences.
 """
 
 from __future__ import annotations
@@ -39,19 +41,28 @@ def masked_counts(num_tokens: int, steps: int) -> np.ndarray:
     return np.clip(n, 0, num_tokens - 1)
 
 
-def _sample(key, logits, temperature: float):
+def _sample(u, logits, temperature: float):
+    """Argmax at temperature 0, else a Gumbel-max draw from softmax(logits / temperature).
+
+    ``u``: uniforms shaped like ``logits`` (one random draw per step serves every sample: each
+    ``jax.random`` call is a separately compiled generator).
+    """
     if temperature == 0:
         return jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    return jax.random.categorical(key, logits / temperature, axis=-1).astype(jnp.int32)
+    gumbel = -jnp.log(-jnp.log(jnp.clip(u, 1e-12, 1.0 - 1e-7)))
+    return jnp.argmax(logits / temperature + gumbel, axis=-1).astype(jnp.int32)
 
 
 def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, steps: int,
-                         temperature: float, unmask_mode: str, return_logits: bool = False):
+                         temperature: float, unmask_mode: str, return_logits: bool = False,
+                         first_outputs=None):
     """Decodes one frame with ``steps`` MaskGIT iterations (``lax.scan``).
 
     ``logits_fn(tokens_BS)`` -> (video_logits (B,S,K,V), contact_logits (B,S,K,V), joints (B,J)),
-    with masked positions holding ``cfg.mask_id``. Returns a dict of video_tokens (B,S), contact_tokens
-    (B,S), joints (B,J) and, with ``return_logits``, video_logits / contact_logits (B,S,K,V).
+    with masked positions holding ``cfg.mask_id``. ``first_outputs``: that triple for the all-masked
+    frame of step 0, when the caller already has it (then ``logits_fn`` serves steps 1..N-1 only).
+    Returns a dict of video_tokens (B,S), contact_tokens (B,S), joints (B,J) and, with
+    ``return_logits``, video_logits / contact_logits (B,S,K,V).
     """
     S, K, Vf = cfg.S, cfg.num_factored_vocabs, cfg.factored_vocab_size
     state = {
@@ -64,21 +75,29 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         state["video_logits"] = jnp.zeros((batch, S, K, Vf), f32)
         state["contact_logits"] = jnp.zeros((batch, S, K, Vf), f32)
 
-    def step(state, xs):
+    def step(state, xs, model_outputs=None):
         i, n_masked = xs
-        k_video, k_contact, k_order = jax.random.split(jax.random.fold_in(key, i), 3)
-        video_BSKV, contact_BSKV, joints_BJ = logits_fn(state["tokens"])
-        factors_BSK = _sample(k_video, video_BSKV, temperature)
+        video_BSKV, contact_BSKV, joints_BJ = logits_fn(state["tokens"]) if model_outputs is None else model_outputs
+        step_key = jax.random.fold_in(key, i)
+        u_video = u_contact = u_order = None  # temperature 0 + greedy: no random numbers at all
+        if temperature > 0:
+            u = jax.random.uniform(step_key, (batch, S, 2 * K * Vf + 1))
+            u_video = u[..., :K * Vf].reshape(batch, S, K, Vf)
+            u_contact = u[..., K * Vf:2 * K * Vf].reshape(batch, S, K, Vf)
+            u_order = u[..., -1]
+        elif unmask_mode == "random":
+            u_order = jax.random.uniform(step_key, (batch, S))
+        factors_BSK = _sample(u_video, video_BSKV, temperature)
         logp_BSK = jnp.take_along_axis(jax.nn.log_softmax(video_BSKV, axis=-1), factors_BSK[..., None], -1)[..., 0]
         if unmask_mode == "greedy":
             score_BS = logp_BSK.sum(-1)  # log of the product over factors of the chosen probabilities
         else:
-            score_BS = jax.random.uniform(k_order, (batch, S))
+            score_BS = u_order
         score_BS = jnp.where(state["masked"], score_BS, jnp.inf)  # finished tokens never re-mask
         rank_BS = jnp.argsort(jnp.argsort(score_BS, axis=-1, stable=True), axis=-1, stable=True)
         still_masked = rank_BS < n_masked
         newly = state["masked"] & ~still_masked
-        contact_ids = tr.unfactorize(_sample(k_contact, contact_BSKV, temperature), cfg)
+        contact_ids = tr.unfactorize(_sample(u_contact, contact_BSKV, temperature), cfg)
         new = dict(state)
         new["tokens"] = jnp.where(newly, tr.unfactorize(factors_BSK, cfg), state["tokens"])
         new["contact"] = jnp.where(newly, contact_ids, state["contact"])
@@ -90,7 +109,12 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         return new, None
 
     counts = jnp.asarray(masked_counts(S, steps))
-    state, _ = jax.lax.scan(step, state, (jnp.arange(steps), counts))
+    first = 0
+    if first_outputs is not None:
+        state, _ = step(state, (0, counts[0]), first_outputs)
+        first = 1
+    if steps > first:
+        state, _ = jax.lax.scan(step, state, (jnp.arange(first, steps), counts[first:]))
     out = {"video_tokens": state["tokens"], "contact_tokens": state["contact"], "joints": state["joints"]}
     if return_logits:
         out["video_logits"], out["contact_logits"] = state["video_logits"], state["contact_logits"]
@@ -136,13 +160,19 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
                                     joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False)
             cache = tr.write_cache(cache, kv, 0)
 
+        masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
+        two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
+
         def frame(carry, j):
             cache, prev_BS = carry
             t = Th + j
-            # Commit frame t-1 (final tokens) into the cache, then decode frame t against it.
-            _, kv = tr.decode_chunk(params, cfg, cache, prev_BS[:, None], frame_slice(actions_BTA, t - 1),
-                                    frame_slice(joints_BTJ, t - 1), t - 1, history_frames=Th, with_heads=False)
-            cache = tr.write_cache(cache, kv, t - 1)
+            # One 2-frame pass: frame t-1 with its final tokens (its keys/values go into the cache)
+            # and frame t fully masked (step 0's logits: that input does not depend on any sample).
+            chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
+            outputs, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
+                                          two_slice(joints_BTJ, t), t - 1, history_frames=Th)
+            cache = tr.write_cache(cache, {n: a[:, :, :1] for n, a in kv.items()}, t - 1)
+            first = jax.tree_util.tree_map(lambda a: a[:, 1:], outputs)
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
 
             def logits_fn(tokens_BS):
@@ -150,7 +180,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
                                              history_frames=Th)
                 return _frame_outputs(outputs)
 
-            out = decode(logits_fn, jax.random.fold_in(key, t))
+            out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first))
             return (cache, out["video_tokens"]), out
 
         _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1]), jnp.arange(num_frames))

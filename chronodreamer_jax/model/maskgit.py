@@ -19,6 +19,7 @@ L_video + w_contact L_contact + w_joint L_joint.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -26,43 +27,60 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax.model.config import WorldModelConfig
-from chronodreamer_jax.model.transformer import apply, check_tokens, factorize, unfactorize
+from chronodreamer_jax.model.transformer import check_inputs, check_tokens, factorize, heads, trunk, unfactorize
 
 f32 = jnp.float32
 
 
+# Random draws are batched into few calls: each ``jax.random`` call compiles a separate generator.
+def _corrupt_with(u_hit_BTSK, u_value_BTSK, cfg: WorldModelConfig, tokens_BTS, rate):
+    factors_BTSK = factorize(tokens_BTS, cfg)
+    random_ids = jnp.minimum((u_value_BTSK * cfg.factored_vocab_size).astype(jnp.int32), cfg.factored_vocab_size - 1)
+    return unfactorize(jnp.where(u_hit_BTSK < rate, random_ids, factors_BTSK), cfg)
+
+
 def corrupt_tokens(key, cfg: WorldModelConfig, tokens_BTS, rate):
     """Replaces each factor of each token by a uniform factor id with probability ``rate``."""
-    k_where, k_value = jax.random.split(key)
-    factors_BTSK = factorize(tokens_BTS, cfg)
-    hit = jax.random.bernoulli(k_where, rate, factors_BTSK.shape)
-    random_ids = jax.random.randint(k_value, factors_BTSK.shape, 0, cfg.factored_vocab_size)
-    return unfactorize(jnp.where(hit, random_ids, factors_BTSK), cfg)
+    u = jax.random.uniform(key, (*tokens_BTS.shape, cfg.num_factored_vocabs, 2))
+    return _corrupt_with(u[..., 0], u[..., 1], cfg, tokens_BTS, rate)
+
+
+def _mask_probabilities_from(u_BX, cfg: WorldModelConfig, num_frames: int, history_frames: int):
+    """Case mix from uniforms (B, T + 3): [case, u_1..u_T (case 1), t* draw, u (case 2)]."""
+    t_T = jnp.arange(num_frames)
+    case2_B = u_BX[:, 0] < cfg.non_mlm_prob
+    u_BT = u_BX[:, 1:num_frames + 1]
+    p1_BT = jnp.where(t_T[None] > 0, jnp.cos(0.5 * math.pi * u_BT), 0.0)
+    span = num_frames - history_frames
+    tstar_B1 = history_frames + jnp.minimum((u_BX[:, -2:-1] * span).astype(jnp.int32), span - 1)
+    p0_B1 = jnp.cos(0.5 * math.pi * u_BX[:, -1:])
+    ramp_BT = (t_T[None] - tstar_B1) / jnp.maximum(num_frames - 1 - tstar_B1, 1)
+    p2_BT = jnp.where(t_T[None] >= tstar_B1, p0_B1 + (1.0 - p0_B1) * ramp_BT, 0.0)
+    return jnp.where(case2_B[:, None], p2_BT, p1_BT), case2_B
 
 
 def mask_probabilities(key, cfg: WorldModelConfig, batch: int, num_frames: int, history_frames: int):
     """Per-sample, per-frame masking probabilities (B, T) and the case-2 flags (B,) (see module doc)."""
-    k_case, k_u1, k_tstar, k_u2 = jax.random.split(key, 4)
-    t_T = jnp.arange(num_frames)
-    case2_B = jax.random.bernoulli(k_case, cfg.non_mlm_prob, (batch,))
-    u_BT = jax.random.uniform(k_u1, (batch, num_frames))
-    p1_BT = jnp.where(t_T[None] > 0, jnp.cos(0.5 * math.pi * u_BT), 0.0)
-    tstar_B1 = jax.random.randint(k_tstar, (batch, 1), history_frames, num_frames)
-    p0_B1 = jnp.cos(0.5 * math.pi * jax.random.uniform(k_u2, (batch, 1)))
-    ramp_BT = (t_T[None] - tstar_B1) / jnp.maximum(num_frames - 1 - tstar_B1, 1)
-    p2_BT = jnp.where(t_T[None] >= tstar_B1, p0_B1 + (1.0 - p0_B1) * ramp_BT, 0.0)
-    return jnp.where(case2_B[:, None], p2_BT, p1_BT), case2_B
+    if not 1 <= history_frames < num_frames:
+        raise ValueError(f"history_frames={history_frames} must be in [1, T={num_frames})")
+    u_BX = jax.random.uniform(key, (batch, num_frames + 3))
+    return _mask_probabilities_from(u_BX, cfg, num_frames, history_frames)
 
 
 def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None):
     """The model's training input: corrupted, masked tokens (mask id V) and the mask (B, T, S) bool."""
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
     B, T, S = tokens_BTS.shape
-    k_rate, k_corrupt, k_prob, k_mask = jax.random.split(key, 4)
-    rate = cfg.max_corruption_rate * jax.random.uniform(k_rate, ())
-    corrupted_BTS = corrupt_tokens(k_corrupt, cfg, tokens_BTS, rate)
-    p_BT, _ = mask_probabilities(k_prob, cfg, B, T, history_frames)
-    mask_BTS = jax.random.uniform(k_mask, (B, T, S)) < p_BT[..., None]
+    if not 1 <= history_frames < T:
+        raise ValueError(f"history_frames={history_frames} must be in [1, T={T}) for a {T}-frame batch")
+    K = cfg.num_factored_vocabs
+    k_sample, k_token = jax.random.split(key)
+    u_sample = jax.random.uniform(k_sample, (B, T + 4))  # [rate u (row 0 only), case mix ...]
+    u_token = jax.random.uniform(k_token, (B, T, S, 2 * K + 1))  # [hit K, value K, mask]
+    rate = cfg.max_corruption_rate * u_sample[0, 0]  # r * u, u once per batch
+    corrupted_BTS = _corrupt_with(u_token[..., :K], u_token[..., K:2 * K], cfg, tokens_BTS, rate)
+    p_BT, _ = _mask_probabilities_from(u_sample[:, 1:], cfg, T, history_frames)
+    mask_BTS = u_token[..., -1] < p_BT[..., None]
     return jnp.where(mask_BTS, cfg.mask_id, corrupted_BTS), mask_BTS
 
 
@@ -115,9 +133,16 @@ def loss_fn(params, cfg: WorldModelConfig, batch, key, *, train: bool = True, hi
     "joints": (B,T,J)}, clean ids in [0, V). ``key`` draws the corruption, the masks and dropout.
     """
     check_batch(cfg, batch)
+    check_inputs(cfg, batch["video_tokens"], batch["actions"], batch["joints"])
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    batch = {k: jnp.asarray(batch[k]) for k in ("video_tokens", "contact_tokens", "actions", "joints")}
+    return _loss(params, batch, key, cfg=cfg, train=train, history_frames=history_frames)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "train", "history_frames"))
+def _loss(params, batch, key, *, cfg, train, history_frames):
     k_mask, k_dropout = jax.random.split(key)
-    inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, jnp.asarray(batch["video_tokens"]), history_frames)
-    outputs = apply(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
-                    history_frames=history_frames)
-    return masked_losses(outputs, batch, mask_BTS, cfg, history_frames)
+    inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, batch["video_tokens"], history_frames)
+    x_BTPD = trunk(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
+                   history_frames=history_frames)
+    return masked_losses(heads(params, cfg, x_BTPD), batch, mask_BTS, cfg, history_frames)

@@ -12,6 +12,7 @@ along a leading L axis and the blocks run under ``lax.scan`` (one block compiled
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -84,6 +85,27 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
     logits = jnp.where(allowed_QK, logits, -jnp.inf)
     probs = jax.nn.softmax(logits, axis=-1).astype(v_BKPHd.dtype)
     return jnp.einsum("bphqk,bkphd->bqphd", probs, v_BKPHd)
+
+
+def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float):
+    """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
+
+    One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
+    read, never copied with the chunk inserted, and its (B, P, H, T, d) layout makes the cache part a
+    plain batched matmul over (B, P, H).
+    """
+    C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
+    dt = q_BCPHd.dtype
+    q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
+    logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
+                              preferred_element_type=f32) * scale
+    logits_cache = jnp.where((jnp.arange(T) < t0)[None, :], logits_cache, -jnp.inf)
+    logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
+    logits_chunk = jnp.where(jnp.arange(C)[None, :] <= jnp.arange(C)[:, None], logits_chunk, -jnp.inf)
+    probs = jax.nn.softmax(jnp.concatenate([logits_cache, logits_chunk], axis=-1), axis=-1).astype(dt)
+    out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", probs[..., :T], v_cache_BPHTd.astype(dt))
+                 + jnp.einsum("bphqk,bkphd->bphqd", probs[..., T:], v_BCPHd))
+    return out_BPHCd.transpose(0, 3, 1, 2, 4)
 
 
 # ----------------------------------------------------------------------------- modules
@@ -196,7 +218,7 @@ class STBlock(nn.Module):
         x_BTPD = x_BTPD + self.temporal_out(o.reshape(B, T, P, D))
         return self._ffn(x_BTPD, train)
 
-    def decode(self, x_BCPD, k_cache_BTPHd, v_cache_BTPHd, t0):
+    def decode(self, x_BCPD, k_cache_BPHTd, v_cache_BPHTd, t0):
         """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
 
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
@@ -207,10 +229,7 @@ class STBlock(nn.Module):
         B, C, P, D = x_BCPD.shape
         x_BCPD = self._spatial(x_BCPD)
         q, k, v = self._temporal_qkv(x_BCPD)
-        keys = jax.lax.dynamic_update_slice_in_dim(k_cache_BTPHd.astype(k.dtype), k, t0, axis=1)
-        values = jax.lax.dynamic_update_slice_in_dim(v_cache_BTPHd.astype(v.dtype), v, t0, axis=1)
-        o = temporal_attention(q, keys, values, t0 + jnp.arange(C), jnp.arange(keys.shape[1]),
-                               scale=cfg.attn_scale)
+        o = cached_temporal_attention(q, k, v, k_cache_BPHTd, v_cache_BPHTd, t0, scale=cfg.attn_scale)
         x_BCPD = x_BCPD + self.temporal_out(o.reshape(B, C, P, D))
         return self._ffn(x_BCPD, False), (k, v)
 
@@ -240,14 +259,54 @@ class Heads(nn.Module):
 # ----------------------------------------------------------------------------- pure functions
 def init(key, cfg: WorldModelConfig) -> Params:
     """Fresh float32 parameters: {"embed": ..., "blocks": (leaves stacked along L), "heads": ...}."""
-    k_embed, k_blocks, k_heads = jax.random.split(key, 3)
+    if not isinstance(cfg, WorldModelConfig):
+        raise ValueError(f"cfg must be a WorldModelConfig, got {type(cfg).__name__}")
+    return _init(key, cfg)
+
+
+def param_shapes(cfg: WorldModelConfig) -> Params:
+    """The parameter tree as ``jax.ShapeDtypeStruct`` leaves (from the Flax modules, no compute)."""
     D, S = cfg.d_model, cfg.S
-    embed = Embedder(cfg).init(k_embed, jnp.zeros((1, 1, S), jnp.int32), jnp.zeros((1, 1, cfg.action_dim)),
-                               jnp.zeros((1, 1, cfg.num_joints)), 0, cfg.num_history_frames)["params"]
-    dummy = jnp.zeros((1, 1, 2, D), cfg.compute_dtype)
-    blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(jax.random.split(k_blocks, cfg.num_layers))
-    heads_p = Heads(cfg).init(k_heads, dummy)["params"]
-    return {"embed": embed, "blocks": blocks, "heads": heads_p}
+
+    def build(key):
+        k_embed, k_blocks, k_heads = jax.random.split(key, 3)
+        embed = Embedder(cfg).init(k_embed, jnp.zeros((1, 1, S), jnp.int32), jnp.zeros((1, 1, cfg.action_dim)),
+                                   jnp.zeros((1, 1, cfg.num_joints)), 0, cfg.num_history_frames)["params"]
+        dummy = jnp.zeros((1, 1, 2, D), cfg.compute_dtype)
+        blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(
+            jax.random.split(k_blocks, cfg.num_layers))
+        return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy)["params"]}
+
+    return jax.eval_shape(build, jax.random.key(0))
+
+
+_EMBEDDINGS = ("factor_embed", "mask_embed", "unknown_joint_embed", "pos_embed")
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _init(key, cfg: WorldModelConfig) -> Params:
+    # One normal draw sliced over all leaves (a random draw per leaf compiles ~0.25 s each on a CPU):
+    # LayerNorm scale 1 and biases 0; Dense kernels N(0, 1/fan_in) (LeCun); embeddings N(0, init_std^2).
+    shapes = param_shapes(cfg)
+    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+    sizes = [int(np.prod(leaf.shape)) for _, leaf in paths_leaves]
+    noise = jax.random.normal(key, (sum(sizes),), f32)
+    leaves, offset = [], 0
+    for (path, leaf), size in zip(paths_leaves, sizes):
+        name = getattr(path[-1], "key", str(path[-1]))
+        chunk = noise[offset:offset + size].reshape(leaf.shape)
+        offset += size
+        if name == "scale":
+            leaves.append(jnp.ones(leaf.shape, f32))
+        elif name == "bias":
+            leaves.append(jnp.zeros(leaf.shape, f32))
+        elif name == "kernel":
+            leaves.append(chunk / np.sqrt(leaf.shape[-2]))
+        elif name in _EMBEDDINGS:
+            leaves.append(chunk * cfg.init_std)
+        else:
+            raise AssertionError(f"no init rule for parameter {jax.tree_util.keystr(path)}")
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def count_params(params: Params) -> int:
@@ -357,15 +416,25 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
       {"video_logits": (B,T,S,K,V_f), "contact_logits": (B,T,S,K,V_f), "joints": (B,T,N_j)}, fp32.
     """
     check_inputs(cfg, video_tokens, actions, joints)
-    x_BTPD = trunk(params, cfg, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints),
-                   train=train, key=key, history_frames=history_frames)
+    if history_frames is not None and not (isinstance(history_frames, int) and 0 <= history_frames <= cfg.T):
+        raise ValueError(f"history_frames must be an int in [0, T={cfg.T}], got {history_frames!r}")
+    if train and cfg.dropout > 0 and key is None:
+        raise ValueError("apply(train=True) with dropout > 0 needs a PRNG key (key=...)")
+    return _apply(params, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints), key, cfg=cfg,
+                  train=train, history_frames=history_frames)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "train", "history_frames"))
+def _apply(params, video_tokens, actions, joints, key, *, cfg, train, history_frames):
+    x_BTPD = trunk(params, cfg, video_tokens, actions, joints, train=train, key=key,
+                   history_frames=history_frames)
     return heads(params, cfg, x_BTPD)
 
 
 # ----------------------------------------------------------------------------- cached decoding
 def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
-    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, T, P, H, d) in the compute dtype."""
-    shape = (cfg.num_layers, batch, num_frames, cfg.P, cfg.num_heads, cfg.head_dim)
+    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, P, H, T, d) in the compute dtype."""
+    shape = (cfg.num_layers, batch, cfg.P, cfg.num_heads, num_frames, cfg.head_dim)
     return {"k": jnp.zeros(shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
 
 
@@ -390,6 +459,7 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
 
 
 def write_cache(cache, chunk_kv, t0):
-    """Writes a chunk's keys/values (L, B, C, P, H, d) into the cache at frames [t0, t0 + C)."""
-    return {name: jax.lax.dynamic_update_slice_in_dim(cache[name], chunk_kv[name].astype(cache[name].dtype),
-                                                      t0, axis=2) for name in ("k", "v")}
+    """Writes a chunk's keys/values (L, B, C, P, H, d) into the (L, B, P, H, T, d) cache at [t0, t0 + C)."""
+    return {name: jax.lax.dynamic_update_slice_in_dim(
+        cache[name], chunk_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cache[name].dtype), t0, axis=4)
+        for name in ("k", "v")}

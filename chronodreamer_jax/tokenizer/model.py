@@ -227,11 +227,40 @@ class Tokenizer(nn.Module):
         return self.decoder(codes_BhwZ)
 
 
-def init(key, cfg: TokenizerConfig):
-    """Initial parameters ``{"encoder": ..., "decoder": ...}`` (float32)."""
+def param_shapes(cfg: TokenizerConfig):
+    """The parameter pytree as ``jax.ShapeDtypeStruct`` leaves (no compute)."""
     side = cfg.spatial_compression
-    variables = Tokenizer(cfg).init(key, jnp.zeros((1, side, side, 3), jnp.float32))
-    return variables["params"]
+    return jax.eval_shape(lambda k: Tokenizer(cfg).init(k, jnp.zeros((1, side, side, 3), jnp.float32)),
+                          jax.random.PRNGKey(0))["params"]
+
+
+def init(key, cfg: TokenizerConfig):
+    """Initial parameters ``{"encoder": ..., "decoder": ...}`` (float32), deterministic in ``key``.
+
+    The distributions are Flax's defaults (conv kernels LeCun-normal: truncated at 2 sigma, std
+    ``1/sqrt(fan_in)``; biases 0; GroupNorm scales 1), drawn with numpy from a seed taken from
+    ``key``: compiling the threefry sampling of ~100 parameter tensors takes minutes on the XLA
+    CPU backend, numpy takes milliseconds.
+    """
+    seed = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key)
+    rng = np.random.default_rng(seed.astype(np.uint32).ravel().tolist())
+    shapes = param_shapes(cfg)
+
+    def draw(path, leaf):
+        name = getattr(path[-1], "key", str(path[-1]))
+        if name == "kernel":
+            fan_in = int(np.prod(leaf.shape[:-1]))
+            std = 1.0 / np.sqrt(fan_in) / 0.87962566103423978  # truncated-normal std correction
+            values = np.clip(rng.standard_normal(leaf.shape), -2.0, 2.0)
+            while np.any(np.abs(values) >= 2.0):  # resample the tails: a true truncated normal
+                bad = np.abs(values) >= 2.0
+                values[bad] = rng.standard_normal(int(bad.sum()))
+            return jnp.asarray(values * std, jnp.float32)
+        if name == "scale":
+            return jnp.ones(leaf.shape, jnp.float32)
+        return jnp.zeros(leaf.shape, jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
 def reconstruct(params, cfg: TokenizerConfig, images01_BHW3):
@@ -241,8 +270,12 @@ def reconstruct(params, cfg: TokenizerConfig, images01_BHW3):
     return (recon + 1.0) * 0.5, z
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+def _concrete(x):
+    """``x`` as a numpy array, or None when it is a tracer (value checks are skipped under jit)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def _check_images(images, cfg: TokenizerConfig):
@@ -257,8 +290,8 @@ def _check_images(images, cfg: TokenizerConfig):
         return
     if dtype != np.float32:
         raise ValueError(f"encode: images must be uint8 (0..255) or float32 in [0, 1], got dtype {dtype}")
-    if _is_concrete(images):
-        arr = np.asarray(images)
+    arr = _concrete(images)
+    if arr is not None:
         if not np.all(np.isfinite(arr)):
             raise ValueError("encode: float32 images contain NaN or inf")
         if arr.size and (arr.min() < 0.0 or arr.max() > 1.0):
@@ -271,8 +304,8 @@ def _check_tokens(tokens, cfg: TokenizerConfig):
         raise ValueError(f"decode: expected tokens of shape (B, h, w), got {shape}")
     if not np.issubdtype(np.dtype(tokens.dtype), np.integer):
         raise ValueError(f"decode: tokens must be integers, got dtype {tokens.dtype}")
-    if _is_concrete(tokens):
-        arr = np.asarray(tokens)
+    arr = _concrete(tokens)
+    if arr is not None:
         if arr.size and (arr.min() < 0 or arr.max() >= cfg.codebook_size):
             raise ValueError(f"decode: token ids must lie in [0, {cfg.codebook_size}), got [{arr.min()}, {arr.max()}]")
 
@@ -310,4 +343,4 @@ def decode(params, cfg: TokenizerConfig, tokens_Bhw):
     """Token ids ``(B, h, w)`` (any int dtype, values in [0, 64000)) -> images ``(B, 8h, 8w, 3)``
     float32 in [0, 1]. Jit-compiled; raises ValueError on a wrong shape, dtype or id range."""
     _check_tokens(tokens_Bhw, cfg)
-    return _decode_jit(params, jnp.asarray(tokens_Bhw), cfg=cfg)
+    return _decode_jit(params, jnp.asarray(tokens_Bhw).astype(jnp.int32), cfg=cfg)

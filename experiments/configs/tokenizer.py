@@ -15,7 +15,9 @@ Sections:
          ``log_every`` (JSONL + progress bar), ``eval_every`` (held-out PSNR, 0 = off),
          ``ckpt_every`` and ``max_to_keep`` (orbax), ``time_limit_s`` (stop, save and exit after
          this much training time; 0 = no limit).
-  data:  ``source`` "synthetic" (``chronodreamer_jax.tokenizer.synthetic``) or "npy" (``--data``),
+  data:  ``source`` "synthetic" (``chronodreamer_jax.tokenizer.synthetic``), "npy" (``--data``) or
+         "dataset" (ego RGB and contact splats of the DreamerBench archives under ``root``;
+         every ``holdout_every``-th archive of a scenario is held out for evaluation),
          ``num_rgb`` / ``num_splat`` synthetic training frames (pre-rendered once), ``seed`` of
          the training frames, ``eval_seed`` and ``num_eval`` for held-out frames of each kind,
          ``splat_fraction`` of each batch drawn from splat frames (one tokenizer serves both),
@@ -37,10 +39,11 @@ SMALL = {
     "loss": dict(_LOSS),
     "optim": {"lr": 1e-3, "warmup_steps": 100, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
               "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
-    "train": {"steps": 3000, "batch_size": 16, "seed": 0, "log_every": 20, "eval_every": 250,
-              "ckpt_every": 250, "max_to_keep": 2, "time_limit_s": 0.0},
+    "train": {"steps": 800, "batch_size": 16, "seed": 0, "log_every": 20, "eval_every": 200,
+              "ckpt_every": 200, "max_to_keep": 2, "time_limit_s": 0.0},
     "data": {"source": "synthetic", "num_rgb": 2048, "num_splat": 2048, "seed": 0, "eval_seed": 1000,
-             "num_eval": 64, "splat_fraction": 0.5, "flip": True},
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "root": "data/dreamerbench",
+             "holdout_every": 4},
 }
 
 PAPER = {
@@ -51,7 +54,8 @@ PAPER = {
     "train": {"steps": 100_000, "batch_size": 16, "seed": 0, "log_every": 50, "eval_every": 2000,
               "ckpt_every": 2000, "max_to_keep": 3, "time_limit_s": 0.0},
     "data": {"source": "synthetic", "num_rgb": 4096, "num_splat": 4096, "seed": 0, "eval_seed": 1000,
-             "num_eval": 64, "splat_fraction": 0.5, "flip": True},
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "root": "data/dreamerbench",
+             "holdout_every": 5},
 }
 
 CONFIGS = {"small": SMALL, "paper": PAPER}

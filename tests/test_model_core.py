@@ -1,0 +1,206 @@
+"""World model architecture: config, factorization, shapes, causality, no leak of future joints."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from chronodreamer_jax.model import WorldModelConfig, apply, count_params, factorize, init, unfactorize
+from chronodreamer_jax.model import transformer as tr
+
+CFG = WorldModelConfig.tiny()  # T=4, S=16, L=2, D=32, V=16^2, T_h=2, fp32
+
+
+def _inputs(cfg, B=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return (rng.integers(0, cfg.vocab_size, (B, cfg.T, cfg.S)).astype(np.int32),
+            rng.normal(size=(B, cfg.T, cfg.action_dim)).astype(np.float32),
+            rng.normal(size=(B, cfg.T, cfg.num_joints)).astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init(jax.random.key(0), CFG)
+
+
+@pytest.fixture(scope="module")
+def fwd():
+    return lambda p, v, a, j: apply(p, CFG, v, a, j, train=False)  # jit-compiled inside apply
+
+
+def test_paper_config_fields_and_parameter_count():
+    cfg = WorldModelConfig.paper()
+    assert (cfg.num_layers, cfg.d_model, cfg.num_heads, cfg.d_ff, cfg.T, cfg.S) == (24, 256, 8, 1024, 16, 1024)
+    assert (cfg.vocab_size, cfg.num_factored_vocabs, cfg.factored_vocab_size) == (65536, 2, 256)
+    assert (cfg.num_joints, cfg.action_dim, cfg.dropout, cfg.qk_norm, cfg.use_mup) == (4, 3, 0.0, True, False)
+    assert cfg.head_dim == 32 and cfg.mask_id == 65536 and cfg.P == 1025
+    assert math.isclose(cfg.attn_scale, 1 / math.sqrt(32))
+    assert math.isclose(cfg.replace(use_mup=True).attn_scale, 8 / 32)
+    shapes = jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
+    n = count_params(shapes)
+    print(f"paper config: {n:,} parameters")
+    # 24 x 16 D^2 blocks + (1, T, S+1, D) positions + factored embeddings and heads: ~29.9M ("~30M").
+    assert 29.5e6 < n < 50e6
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(shapes))
+    assert shapes["embed"]["pos_embed"].shape == (1, 16, 1025, 256)
+    assert shapes["embed"]["factor_embed"].shape == (2, 256, 256)
+    assert shapes["blocks"]["spatial_qkv"]["kernel"].shape == (24, 256, 768)
+    assert hash(cfg) == hash(WorldModelConfig.paper())  # usable as a static jit argument
+
+
+@pytest.mark.parametrize("bad", [dict(vocab_size=100), dict(d_model=30), dict(num_history_frames=4),
+                                 dict(dtype="int8"), dict(temporal_attn_impl="flash"), dict(num_layers=0)])
+def test_invalid_config_raises(bad):
+    with pytest.raises(ValueError):
+        WorldModelConfig.tiny(**bad)
+
+
+def test_factorization_round_trip():
+    for cfg in (CFG, WorldModelConfig.paper()):
+        z = np.random.default_rng(1).integers(0, cfg.vocab_size, (3, 5, 7))
+        f = np.asarray(factorize(z, cfg))
+        assert f.shape == (3, 5, 7, cfg.num_factored_vocabs)
+        assert f.min() >= 0 and f.max() < cfg.factored_vocab_size
+        np.testing.assert_array_equal(f[..., 0], z % cfg.factored_vocab_size)  # z = z1 V_f + z0
+        np.testing.assert_array_equal(f[..., 1], z // cfg.factored_vocab_size)
+        np.testing.assert_array_equal(np.asarray(unfactorize(f, cfg)), z)
+    all_pairs = np.stack(np.meshgrid(np.arange(16), np.arange(16), indexing="ij"), -1).reshape(-1, 2)
+    np.testing.assert_array_equal(np.asarray(factorize(unfactorize(all_pairs, CFG), CFG)), all_pairs)
+    assert len(set(np.asarray(unfactorize(all_pairs, CFG)).tolist())) == CFG.vocab_size
+
+
+def test_embedding_is_sum_of_factor_embeddings_and_mask_embedding(params):
+    v, a, j = _inputs(CFG, B=1)
+    v[0, 0, :2] = [3 * 16 + 5, CFG.mask_id]
+    x = np.asarray(jax.jit(tr.embed, static_argnums=1)(params, CFG, v, a, j))
+    e = params["embed"]
+    pos = np.asarray(e["pos_embed"][0, 0])
+    np.testing.assert_allclose(x[0, 0, 1], e["factor_embed"][0, 5] + e["factor_embed"][1, 3] + pos[1], atol=1e-6)
+    np.testing.assert_allclose(x[0, 0, 2], e["mask_embed"] + pos[2], atol=1e-6)
+
+
+def test_output_shapes_and_dtypes(params, fwd):
+    v, a, j = _inputs(CFG, B=2)
+    out = fwd(params, v, a, j)
+    K, Vf = CFG.num_factored_vocabs, CFG.factored_vocab_size
+    assert out["video_logits"].shape == (2, CFG.T, CFG.S, K, Vf)
+    assert out["contact_logits"].shape == (2, CFG.T, CFG.S, K, Vf)
+    assert out["joints"].shape == (2, CFG.T, CFG.num_joints)
+    assert all(o.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(o))) for o in out.values())
+    # Shorter sequences (T' < T) use the first T' positional embeddings; the mask id is accepted.
+    v2 = np.full((1, 2, CFG.S), CFG.mask_id, np.int32)
+    short = apply(params, CFG, v2, a[:1, :2], j[:1, :2])
+    assert short["video_logits"].shape == (1, 2, CFG.S, K, Vf)
+
+
+def test_bf16_compute_with_fp32_params(params):
+    cfg = CFG.replace(dtype="bfloat16")
+    p = params  # the parameter tree does not depend on the compute dtype
+    shapes = jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(shapes))
+    assert jax.tree_util.tree_structure(shapes) == jax.tree_util.tree_structure(p)
+    v, a, j = _inputs(cfg)
+    out_bf16 = apply(p, cfg, v, a, j)
+    out_f32 = apply(p, CFG, v, a, j)
+    assert out_bf16["video_logits"].dtype == jnp.float32
+    x = jax.eval_shape(lambda p: tr.embed(p, cfg, v, a, j), p)
+    assert x.dtype == jnp.bfloat16
+    err = float(jnp.max(jnp.abs(out_bf16["video_logits"] - out_f32["video_logits"])))
+    assert 0 < err < 0.25  # bf16 really is used, and stays close to fp32
+
+
+@pytest.mark.parametrize("t", [1, 2, 3])
+@pytest.mark.parametrize("what", ["tokens", "actions", "joints"])
+def test_causality(params, fwd, t, what):
+    """Perturbing frame t changes no output at frames < t (and does change frame t)."""
+    v, a, j = _inputs(CFG)
+    base = fwd(params, v, a, j)
+    v2, a2, j2 = v.copy(), a.copy(), j.copy()
+    if what == "tokens":
+        v2[:, t] = (v2[:, t] + 7) % CFG.vocab_size
+        v2[:, t, :3] = CFG.mask_id
+    elif what == "actions":
+        a2[:, t] += 1.5
+    else:
+        j2[:, t] += 1.5
+    pert = fwd(params, v2, a2, j2)
+    for name in base:
+        np.testing.assert_allclose(pert[name][:, :t], base[name][:, :t], atol=1e-5, rtol=0)
+    changes = float(jnp.max(jnp.abs(pert["video_logits"][:, t] - base["video_logits"][:, t])))
+    if what == "joints" and t >= CFG.num_history_frames:
+        assert changes == 0.0  # future joints are never read
+    else:
+        assert changes > 1e-3
+
+
+def test_future_joints_do_not_leak(params, fwd):
+    v, a, j = _inputs(CFG)
+    base = fwd(params, v, a, j)
+    j2 = j.copy()
+    j2[:, CFG.num_history_frames:] = np.random.default_rng(5).normal(size=j2[:, CFG.num_history_frames:].shape) * 10
+    pert = fwd(params, v, a, j2)
+    for name in base:
+        np.testing.assert_array_equal(np.asarray(pert[name]), np.asarray(base[name]))
+    # Even NaN future joints are harmless (they are zeroed before the projection).
+    j2[:, CFG.num_history_frames:] = np.nan
+    nan_in = fwd(params, v, a, j2)
+    np.testing.assert_array_equal(np.asarray(nan_in["joints"]), np.asarray(base["joints"]))
+    # ``history_frames`` moves the boundary: with 1 history frame, frame 1's joints are unknown too.
+    j3 = j.copy()
+    j3[:, 1] += 3.0
+    o1 = apply(params, CFG, v, a, j, history_frames=1)
+    o3 = apply(params, CFG, v, a, j3, history_frames=1)
+    np.testing.assert_array_equal(np.asarray(o1["joints"]), np.asarray(o3["joints"]))
+
+
+def test_attention_implementations_agree(params):
+    v, a, j = _inputs(CFG)
+    ref = apply(params, CFG, v, a, j)["video_logits"]
+    for kw in (dict(spatial_attn_impl="einsum", temporal_attn_impl="xla"),
+               dict(scan_layers=False, remat=True, spatial_attn_impl="xla", temporal_attn_impl="auto")):
+        out = apply(params, CFG.replace(**kw), v, a, j)["video_logits"]
+        np.testing.assert_allclose(out, ref, atol=1e-5, err_msg=str(kw))
+
+
+def test_temporal_prenorm_flag_adds_a_norm(params):
+    p = jax.eval_shape(lambda k: init(k, CFG.replace(temporal_prenorm=True)), jax.random.key(0))
+    assert "temporal_norm" in p["blocks"] and "temporal_norm" not in params["blocks"]
+    assert p["blocks"]["temporal_norm"]["scale"].shape == (CFG.num_layers, CFG.d_model)
+
+
+def test_train_flops_helper():
+    from chronodreamer_jax.model import forward_flops, train_flops
+
+    cfg = WorldModelConfig.paper()
+    n = count_params(jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0)))
+    f = train_flops(cfg, 8, n)
+    assert f["tokens"] == 8 * 16 * 1024
+    attn = 3 * 24 * (4 * 8 * 16 * 1025**2 * 256 + 4 * 8 * 1025 * 16**2 * 256)
+    assert math.isclose(f["model_flops"], 6 * n * f["tokens"] + attn)
+    # The exact matmul count differs from 6N only by the embeddings (no matmul) and S+1 positions.
+    assert 0.8 < f["exact_flops"] / f["model_flops"] < 1.05
+    assert math.isclose(forward_flops(cfg, 2), 2 * forward_flops(cfg, 1))
+
+
+def test_bad_inputs_raise(params):
+    v, a, j = _inputs(CFG)
+    with pytest.raises(ValueError, match="video_tokens"):
+        apply(params, CFG, v[:, :, :8], a, j)
+    with pytest.raises(ValueError, match="video_tokens"):
+        apply(params, CFG, np.zeros((2, CFG.T + 1, CFG.S), np.int32), a, j)
+    with pytest.raises(ValueError, match="actions"):
+        apply(params, CFG, v, a[..., :2], j)
+    with pytest.raises(ValueError, match="joints"):
+        apply(params, CFG, v, a, j[:, :3])
+    with pytest.raises(ValueError, match="ids must lie"):
+        apply(params, CFG, np.where(v == v[0, 0, 0], CFG.mask_id + 1, v), a, j)
+    with pytest.raises(ValueError, match="ids must lie"):
+        apply(params, CFG, np.where(v == v[0, 0, 0], -1, v), a, j)
+    with pytest.raises(ValueError, match="integer"):
+        apply(params, CFG, v.astype(np.float32), a, j)
+    with pytest.raises(ValueError, match="history_frames"):
+        apply(params, CFG, v, a, j, history_frames=CFG.T + 1)
+    with pytest.raises(ValueError, match="WorldModelConfig"):
+        init(jax.random.key(0), {"T": 4})

@@ -1,0 +1,187 @@
+"""MaskGIT decoding: schedule, determinism, greedy unmasking, cached == uncached, shapes, vmap."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from chronodreamer_jax.model import WorldModelConfig, generate, init, masked_counts, maskgit_decode_frame
+
+CFG = WorldModelConfig.tiny()  # T=4, S=16, V=16^2, fp32
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init(jax.random.key(0), CFG)
+
+
+def _prompt(cfg, B=2, Th=2, Tf=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return (rng.integers(0, cfg.vocab_size, (B, Th, cfg.S)).astype(np.int32),
+            rng.normal(size=(B, Th, cfg.num_joints)).astype(np.float32),
+            rng.normal(size=(B, Th + Tf, cfg.action_dim)).astype(np.float32))
+
+
+def test_masked_counts_follow_cosine_schedule():
+    np.testing.assert_array_equal(masked_counts(16, 2), [12, 0])  # ceil(cos(pi/4) 16) = 12
+    np.testing.assert_array_equal(masked_counts(1024, 1), [0])
+    n = masked_counts(1024, 8)
+    expected = [math.ceil(math.cos(math.pi / 2 * (i + 1) / 8) * 1024 - 1e-6) for i in range(8)]
+    np.testing.assert_array_equal(n, expected)
+    assert n[-1] == 0 and np.all(np.diff(n) < 0)
+
+
+def _fake_logits_fn(cfg, B, first_BSKV, later_BSKV):
+    """Logits ``first`` while the whole frame is masked, ``later`` afterwards."""
+    def fn(tokens_BS):
+        all_masked = jnp.all(tokens_BS == cfg.mask_id, axis=-1)[:, None, None, None]
+        video = jnp.where(all_masked, first_BSKV, later_BSKV)
+        return video, video, jnp.zeros((B, cfg.num_joints))
+    return fn
+
+
+def test_greedy_unmasking_keeps_the_most_confident_tokens():
+    cfg, B, S, K, V = CFG, 3, CFG.S, CFG.num_factored_vocabs, CFG.factored_vocab_size
+    rng = np.random.default_rng(0)
+    first = rng.normal(size=(B, S, K, V)).astype(np.float32) * 3
+    later = np.zeros((B, S, K, V), np.float32)
+    later[..., 7] = 50.0  # after step 0 every still-masked token becomes factor id 7 / 7
+    out = jax.jit(lambda: maskgit_decode_frame(_fake_logits_fn(cfg, B, first, later), jax.random.key(0), cfg, B,
+                                               steps=2, temperature=0.0, unmask_mode="greedy",
+                                               return_logits=True))()
+    probs = np.exp(first) / np.exp(first).sum(-1, keepdims=True)
+    confidence = probs.max(-1).prod(-1)  # (B, S): product over factors of the chosen tokens' probabilities
+    argmax_ids = first.argmax(-1)[..., 0] + V * first.argmax(-1)[..., 1]
+    keep = S - masked_counts(S, 2)[0]  # 4 tokens fixed at step 0
+    tokens = np.asarray(out["video_tokens"])
+    for b in range(B):
+        top = set(np.argsort(-confidence[b])[:keep].tolist())
+        fixed_first = {s for s in range(S) if tokens[b, s] == argmax_ids[b, s] and tokens[b, s] != 7 * V + 7}
+        assert fixed_first == top
+        others = [s for s in range(S) if s not in top]
+        np.testing.assert_array_equal(tokens[b, others], 7 * V + 7)
+        # Logits are recorded at the step that unmasked each token.
+        np.testing.assert_allclose(np.asarray(out["video_logits"])[b, sorted(top)], first[b, sorted(top)])
+
+
+def test_random_unmasking_unmasks_the_scheduled_number():
+    cfg, B, S, K, V = CFG, 4, CFG.S, CFG.num_factored_vocabs, CFG.factored_vocab_size
+    first = np.zeros((B, S, K, V), np.float32)
+    first[..., 1] = 50.0
+    later = np.zeros((B, S, K, V), np.float32)
+    later[..., 2] = 50.0
+    out = jax.jit(lambda k: maskgit_decode_frame(_fake_logits_fn(cfg, B, first, later), k, cfg, B, steps=2,
+                                                 temperature=0.0, unmask_mode="random"))(jax.random.key(3))
+    tokens = np.asarray(out["video_tokens"])
+    first_id, later_id = 1 + V * 1, 2 + V * 2
+    assert np.all((tokens == first_id).sum(-1) == S - masked_counts(S, 2)[0])
+    assert np.all((tokens == later_id).sum(-1) == masked_counts(S, 2)[0])
+    assert len({tuple(np.flatnonzero(row == first_id)) for row in tokens}) > 1  # random positions
+
+
+def test_generate_shapes_dtypes_and_valid_tokens(params):
+    v, j, a = _prompt(CFG)
+    # Same static arguments as test_cached_equals_uncached[2-random-1.0]: one compile serves both.
+    out = generate(params, CFG, v, j, a, jax.random.key(0), num_frames=2, maskgit_steps=3, temperature=1.0,
+                   unmask_mode="random", cached=True, return_logits=True)
+    K, V = CFG.num_factored_vocabs, CFG.factored_vocab_size
+    assert out["video_tokens"].shape == (2, 2, CFG.S) and out["video_tokens"].dtype == jnp.int32
+    assert out["contact_tokens"].shape == (2, 2, CFG.S) and out["contact_tokens"].dtype == jnp.int32
+    assert out["joints"].shape == (2, 2, CFG.num_joints) and out["joints"].dtype == jnp.float32
+    assert out["video_logits"].shape == (2, 2, CFG.S, K, V) and out["contact_logits"].shape == (2, 2, CFG.S, K, V)
+    for name in ("video_tokens", "contact_tokens"):
+        assert int(out[name].min()) >= 0 and int(out[name].max()) < CFG.vocab_size  # no mask id left
+    assert bool(jnp.all(jnp.isfinite(out["video_logits"])))
+
+
+@pytest.mark.parametrize("Th,mode,temperature,steps", [(2, "random", 1.0, 3), (1, "greedy", 0.0, 3)])
+def test_cached_equals_uncached(params, Th, mode, temperature, steps):
+    """Same key -> same tokens; logits within 1e-4 (fp32). Covers the prefill (Th=2) and Th=1 paths."""
+    Tf = CFG.T - Th
+    v, j, a = _prompt(CFG, B=2, Th=Th, Tf=Tf, seed=Th)
+    kw = dict(num_frames=Tf, maskgit_steps=steps, temperature=temperature, unmask_mode=mode, return_logits=True)
+    plain = generate(params, CFG, v, j, a, jax.random.key(7), cached=False, **kw)
+    cached = generate(params, CFG, v, j, a, jax.random.key(7), cached=True, **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(cached[name]), np.asarray(plain[name]))
+    for name in ("video_logits", "contact_logits", "joints"):
+        np.testing.assert_allclose(np.asarray(cached[name]), np.asarray(plain[name]), atol=1e-4, rtol=0)
+    # Generated frames are distinct (the model really conditions on the changing context).
+    assert not np.array_equal(np.asarray(plain["video_tokens"][:, 0]), np.asarray(plain["video_tokens"][:, -1]))
+
+
+def test_temperature_zero_is_deterministic(params):
+    v, j, a = _prompt(CFG, B=2, Th=1, Tf=3, seed=1)
+    kw = dict(num_frames=3, maskgit_steps=3, temperature=0.0, unmask_mode="greedy", cached=True, return_logits=True)
+    a1 = generate(params, CFG, v, j, a, jax.random.key(0), **kw)
+    a2 = generate(params, CFG, v, j, a, jax.random.key(0), **kw)
+    b = generate(params, CFG, v, j, a, jax.random.key(123), **kw)  # greedy + argmax never reads the key
+    for name in ("video_tokens", "contact_tokens", "joints"):
+        np.testing.assert_array_equal(np.asarray(a1[name]), np.asarray(a2[name]))
+        np.testing.assert_array_equal(np.asarray(a1[name]), np.asarray(b[name]))
+
+
+def test_generation_is_causal_in_future_actions(params):
+    """The first generated frame does not depend on the actions of later frames."""
+    v, j, a = _prompt(CFG, B=2, Th=1, Tf=3, seed=1)
+    kw = dict(num_frames=3, maskgit_steps=3, temperature=0.0, unmask_mode="greedy", cached=True, return_logits=True)
+    base = generate(params, CFG, v, j, a, jax.random.key(0), **kw)
+    a2 = a.copy()
+    a2[:, 2:] += 2.0
+    pert = generate(params, CFG, v, j, a2, jax.random.key(0), **kw)
+    np.testing.assert_array_equal(np.asarray(pert["video_tokens"][:, 0]), np.asarray(base["video_tokens"][:, 0]))
+    np.testing.assert_allclose(np.asarray(pert["video_logits"][:, 0]), np.asarray(base["video_logits"][:, 0]),
+                               atol=1e-5)
+    assert not np.allclose(np.asarray(pert["video_logits"][:, 1:]), np.asarray(base["video_logits"][:, 1:]))
+
+
+def test_vmap_over_candidate_action_sequences(params):
+    v, j, _ = _prompt(CFG, B=2, Th=1, Tf=3)
+    cands = np.random.default_rng(9).normal(size=(3, 2, 4, CFG.action_dim)).astype(np.float32)
+    kw = dict(num_frames=3, maskgit_steps=3, temperature=0.0, unmask_mode="greedy", cached=True, return_logits=True)
+    batched = jax.vmap(lambda acts: generate(params, CFG, v, j, acts, jax.random.key(5), **kw))(cands)
+    assert batched["video_tokens"].shape == (3, 2, 3, CFG.S)
+    for c in range(3):
+        one = generate(params, CFG, v, j, cands[c], jax.random.key(5), **kw)
+        np.testing.assert_array_equal(np.asarray(batched["video_tokens"][c]), np.asarray(one["video_tokens"]))
+        np.testing.assert_allclose(np.asarray(batched["video_logits"][c]), np.asarray(one["video_logits"]), atol=1e-5)
+    assert not np.array_equal(np.asarray(batched["video_tokens"][0]), np.asarray(batched["video_tokens"][1]))
+
+
+def test_single_step_uses_the_given_first_outputs():
+    """steps=1 with precomputed step-0 outputs (the cached path's 2-frame pass): no model call."""
+    cfg, B, S, K, V = CFG, 2, CFG.S, CFG.num_factored_vocabs, CFG.factored_vocab_size
+    first = np.random.default_rng(1).normal(size=(B, S, K, V)).astype(np.float32)
+    joints = np.ones((B, cfg.num_joints), np.float32)
+
+    def never(tokens_BS):
+        raise AssertionError("logits_fn must not be called")
+
+    out = maskgit_decode_frame(never, jax.random.key(0), cfg, B, steps=1, temperature=0.0, unmask_mode="greedy",
+                               first_outputs=(first, first, joints))
+    am = first.argmax(-1)
+    np.testing.assert_array_equal(np.asarray(out["video_tokens"]), am[..., 0] + V * am[..., 1])
+    np.testing.assert_array_equal(np.asarray(out["joints"]), joints)
+
+
+def test_generate_rejects_bad_inputs(params):
+    v, j, a = _prompt(CFG)
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="exceed"):
+        generate(params, CFG, v, j, np.zeros((2, 5, 3), np.float32), key, num_frames=3)
+    with pytest.raises(ValueError, match="actions"):
+        generate(params, CFG, v, j, a[:, :3], key, num_frames=2)
+    with pytest.raises(ValueError, match="prompt_joints"):
+        generate(params, CFG, v, j[:, :1], a, key, num_frames=2)
+    with pytest.raises(ValueError, match="prompt_video"):
+        generate(params, CFG, v[:, :, :4], j, a, key, num_frames=2)
+    with pytest.raises(ValueError, match="ids must lie"):
+        generate(params, CFG, np.full_like(v, CFG.mask_id), j, a, key, num_frames=2)
+    with pytest.raises(ValueError, match="unmask_mode"):
+        generate(params, CFG, v, j, a, key, num_frames=2, unmask_mode="topk")
+    with pytest.raises(ValueError, match="temperature"):
+        generate(params, CFG, v, j, a, key, num_frames=2, temperature=-1.0)
+    with pytest.raises(ValueError, match="maskgit_steps"):
+        generate(params, CFG, v, j, a, key, num_frames=2, maskgit_steps=0)

@@ -1,0 +1,191 @@
+"""Tokenizer model: token grid and dtypes, input validation, training lowers the loss,
+checkpoints restore identical outputs, the training script runs and resumes."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from chronodreamer_jax import train_utils
+from chronodreamer_jax.tokenizer import TokenizerConfig, decode, encode, init
+from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
+from chronodreamer_jax.tokenizer.losses import LossConfig
+from chronodreamer_jax.tokenizer.metrics import psnr
+
+TINY = TokenizerConfig(image_size=16, base_channels=8, channel_multipliers=(1, 2), num_res_blocks=1,
+                       num_mid_blocks=1, norm_groups=4)
+TINY_SET = ["model.image_size=16", "model.base_channels=8", "model.channel_multipliers=(1, 2)",
+            "model.num_res_blocks=1", "model.num_mid_blocks=1", "model.norm_groups=4"]
+
+
+@pytest.fixture(scope="module")
+def params():
+    return init(jax.random.PRNGKey(0), TINY)
+
+
+def _images(n=4, size=16, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, size=(n, size, size, 3), dtype=np.uint8)
+
+
+def test_configs_and_downsampling():
+    paper, small = TokenizerConfig.paper(), TokenizerConfig.small()
+    assert paper.num_downsamples == 1 and paper.token_grid == (32, 32) and paper.codebook_size == 64_000
+    assert small.token_grid == (8, 8) and small.image_size == 64
+    assert paper.channel_multipliers == (1, 1, 2, 2, 4) and paper.base_channels == 128
+    assert TokenizerConfig.from_dict(json.loads(json.dumps(paper.to_dict()))) == paper
+    with pytest.raises(ValueError, match="norm_groups"):
+        TokenizerConfig(base_channels=24, norm_groups=32)
+    # The paper config maps 256x256 to a 32x32 grid (shapes only, no compute).
+    from chronodreamer_jax.tokenizer.model import _encode_impl, param_shapes
+    p = param_shapes(paper)
+    out = jax.eval_shape(lambda q, x: _encode_impl(q, x, paper), p, jax.ShapeDtypeStruct((1, 256, 256, 3), jnp.uint8))
+    assert out.shape == (1, 32, 32) and out.dtype == jnp.int32
+
+
+def test_encoder_grid_dtype_and_decode_range(params):
+    x = _images(4, 16)
+    tokens = encode(params, TINY, x)
+    assert tokens.shape == (4, 2, 2) and tokens.dtype == jnp.int32
+    assert int(tokens.min()) >= 0 and int(tokens.max()) < 64_000
+    # Fully convolutional: any multiple of 8 works; batch items are independent.
+    wide = encode(params, TINY, _images(2, 24))
+    assert wide.shape == (2, 3, 3)
+    np.testing.assert_array_equal(np.asarray(encode(params, TINY, x[:1])), np.asarray(tokens[:1]))
+    # float32 in [0, 1] gives the same tokens as uint8.
+    np.testing.assert_array_equal(np.asarray(encode(params, TINY, x.astype(np.float32) / 255.0)), np.asarray(tokens))
+    y = decode(params, TINY, tokens)
+    assert y.shape == (4, 16, 16, 3) and y.dtype == jnp.float32
+    assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+    np.testing.assert_array_equal(np.asarray(decode(params, TINY, np.asarray(tokens, np.uint32))), np.asarray(y))
+
+
+def test_bad_inputs_raise_clear_errors(params):
+    with pytest.raises(ValueError, match="multiples of 8"):
+        encode(params, TINY, _images(1, 12))
+    with pytest.raises(ValueError, match="dtype"):
+        encode(params, TINY, _images(1, 16).astype(np.int32))
+    with pytest.raises(ValueError, match="dtype"):
+        encode(params, TINY, _images(1, 16).astype(np.float64))
+    bad = _images(1, 16).astype(np.float32) / 255.0
+    bad[0, 3, 3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        encode(params, TINY, bad)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        encode(params, TINY, _images(1, 16).astype(np.float32))
+    with pytest.raises(ValueError, match=r"\(B, H, W, 3\)"):
+        encode(params, TINY, _images(1, 16)[..., :1])
+    with pytest.raises(ValueError, match="integers"):
+        decode(params, TINY, np.zeros((1, 2, 2), np.float32))
+    with pytest.raises(ValueError, match="64000"):
+        decode(params, TINY, np.full((1, 2, 2), 64_000, np.int32))
+    with pytest.raises(ValueError, match=r"\(B, h, w\)"):
+        decode(params, TINY, np.zeros((2, 2), np.int32))
+
+
+# One training setup for the next two tests, so that they share one compile of the train step.
+TRAIN_SET = TINY_SET + ["train.steps=30", "train.batch_size=4", "optim.lr=0.003", "optim.warmup_steps=1",
+                        "loss.entropy=True"]
+
+
+def test_a_few_training_steps_lower_the_loss(params):
+    from experiments import train_tokenizer as tt
+    config = tt.build_config("small", TRAIN_SET)
+    _, step = tt.build_train_step(TINY, LossConfig.from_dict(config["loss"]), config["optim"], 30)
+    optimizer, _ = tt.build_train_step(TINY, LossConfig.from_dict(config["loss"]), config["optim"], 30)
+    x = jnp.asarray(_images(4, 16, seed=1).astype(np.float32) / 255.0)
+    x = jax.image.resize(x[:, ::4, ::4], x.shape, "linear")  # smooth images: learnable in few steps
+    # A copy (the step donates its inputs), committed to the device like the trainer's state.
+    p = jax.device_put(jax.tree_util.tree_map(jnp.array, params), jax.devices()[0])
+    s = jax.device_put(optimizer.init(p), jax.devices()[0])
+    losses = []
+    for _ in range(20):
+        p, s, metrics = step(p, s, x)
+        losses.append(float(metrics["loss"]))
+    assert np.all(np.isfinite(losses)) and "entropy" in metrics
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_checkpoint_save_restore_identical_outputs(params, tmp_path):
+    opt = optax.adamw(1e-3)
+    x = _images(4, 16, seed=2)
+    state = train_utils.make_state(params, opt.init(params), 7, extra={"key": np.arange(2, dtype=np.uint32)})
+    manager = train_utils.build_checkpoint_manager(str(tmp_path / "checkpoints"))
+    assert train_utils.save_checkpoint(manager, state, meta={"note": "x"}, force=True)
+    manager.wait_until_finished()
+    fresh = train_utils.make_state(init(jax.random.PRNGKey(1), TINY), opt.init(params), 0,
+                                   extra={"key": np.zeros(2, np.uint32)})
+    restored, meta, resumed = train_utils.restore_or_initialize(manager, lambda: fresh)
+    manager.close()
+    assert resumed and meta == {"note": "x"} and int(restored["step"]) == 7
+    np.testing.assert_array_equal(np.asarray(restored["extra"]["key"]), [0, 1])
+    assert jax.tree_util.tree_structure(restored["opt_state"]) == jax.tree_util.tree_structure(state["opt_state"])
+    t0, t1 = encode(params, TINY, x), encode(restored["params"], TINY, x)
+    np.testing.assert_array_equal(np.asarray(t0), np.asarray(t1))
+    np.testing.assert_array_equal(np.asarray(decode(params, TINY, t0)), np.asarray(decode(restored["params"], TINY, t1)))
+    # The fresh init really differs (the test would be vacuous otherwise).
+    assert not np.array_equal(np.asarray(decode(fresh["params"], TINY, t0)), np.asarray(decode(params, TINY, t0)))
+
+
+def test_train_script_runs_resumes_and_loads(tmp_path):
+    from experiments import train_tokenizer as tt
+    out = str(tmp_path / "run")
+    common = ["--config", "small", "--out", out] + sum([["--set", s] for s in TRAIN_SET + [
+        "train.log_every=10", "train.eval_every=30", "train.ckpt_every=10",
+        "data.num_rgb=8", "data.num_splat=8", "data.num_eval=4"]], [])
+    # The first run stops (and checkpoints) after one step on its time limit; the second resumes.
+    first = tt.main(tt.parse_args(common + ["--set", "train.time_limit_s=1e-9"]))
+    assert first["steps"] == 1 and first["resumed_from"] is None
+    second = tt.main(tt.parse_args(common + ["--resume"]))
+    assert second["steps"] == 30 and second["resumed_from"] == 1
+    records = train_utils.read_metrics(os.path.join(out, "metrics.jsonl"))
+    assert [r["step"] for r in records] == [1, 10, 20, 30]
+    assert {"loss", "l1", "l2", "psnr", "entropy", "eval_psnr_rgb", "eval_psnr_splat"} <= set(records[-1])
+    assert records[-1]["loss"] < records[0]["loss"]
+    assert train_utils.load_config(out)["model"]["base_channels"] == 8
+    params, cfg, step = load_tokenizer(out)
+    assert cfg == TINY and step == 30
+    x = _images(4, 16)
+    frames = tt.FrameData({"rgb": x}, {"rgb": x}, 0.0, False, 0)
+    expected = np.mean(np.asarray(psnr(decode(params, cfg, encode(params, cfg, x)), x / 255.0)))
+    np.testing.assert_allclose(tt.evaluate_psnr(params, cfg, frames)["eval_psnr_rgb"], expected, rtol=1e-5)
+    # The evaluation script on the same run: JSON with both kinds, and the PNG.
+    from experiments import eval_tokenizer as ev
+    result = ev.main(ev.parse_args(["--run", out, "--num", "4", "--batch-size", "4", "--png-count", "2"]))
+    for kind in ("rgb", "splat"):
+        m = result["kinds"][kind]
+        assert np.isfinite(m["psnr_db"]) and -1.0 <= m["ssim"] <= 1.0 and m["encode_frames_per_s"] > 0
+        assert 0 < m["codebook"]["fraction_used"] <= 16 / 64_000
+    with open(os.path.join(out, "eval", "eval.json")) as f:
+        assert json.load(f)["step"] == 30
+    from PIL import Image
+    assert Image.open(os.path.join(out, "eval", "reconstructions.png")).size == (32, 64)
+    with pytest.raises(ValueError, match="unknown config key"):
+        tt.main(tt.parse_args(["--config", "small", "--out", out, "--set", "train.stepz=1"]))
+    with pytest.raises(ValueError, match="--resume"):  # never silently mix two runs' checkpoints
+        tt.main(tt.parse_args(common))
+
+
+def test_training_data_from_npy_and_synthetic(tmp_path):
+    from experiments import train_tokenizer as tt
+    config = tt.build_config("small", TINY_SET + ["data.num_rgb=6", "data.num_splat=6", "data.num_eval=2"])
+    path = str(tmp_path / "frames.npy")
+    np.save(path, _images(20, 16, seed=3))
+    data = tt.build_data(config, path)
+    assert len(data.train["rgb"]) == 18 and len(data.held_out["rgb"]) == 2 and "splat" not in data.train
+    batch = data.batch(5, 4)
+    assert batch.shape == (4, 16, 16, 3) and batch.dtype == np.float32 and 0 <= batch.min() and batch.max() <= 1
+    np.testing.assert_array_equal(batch, data.batch(5, 4))  # deterministic in (seed, step)
+    np.save(path, _images(4, 24))
+    with pytest.raises(ValueError, match="model.image_size"):
+        tt.build_data(config, path)
+    np.save(path, _images(4, 16).astype(np.float32))
+    with pytest.raises(ValueError, match="uint8"):
+        tt.build_data(config, path)
+    synth = tt.build_data(config, None)
+    b = synth.batch(0, 4)  # half RGB (yellow table: red and green high), half splat (mostly black)
+    assert b.shape == (4, 16, 16, 3)
+    assert b[:2].mean() > 0.3 and np.mean(b[2:].max(axis=-1) == 0) > 0.5
