@@ -14,6 +14,24 @@ __version__ = "0.1.0"
 # chain unless the fusion emitters are off (measured: 194 ms -> 1.4 ms per call on a 5-link chain).
 # The flag only takes effect if set before jax initialises its backend, so set it on import of the
 # package when jax has not been imported yet; an explicit user setting is kept.
+# XLA aborts the process on a flag it does not know, and newer jaxlib releases (0.11 on the GPU
+# machines) no longer have this one: set it only for the jaxlib line it was measured on.
 _CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if "jax" not in _sys.modules and "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", ""):
+_FLAG_JAXLIB_PREFIXES = ("0.10.",)
+
+
+def _jaxlib_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("jaxlib")
+    except Exception:  # noqa: BLE001 - not installed or no metadata: leave XLA_FLAGS alone
+        return ""
+
+
+if (
+    "jax" not in _sys.modules
+    and "xla_cpu_use_fusion_emitters" not in _os.environ.get("XLA_FLAGS", "")
+    and _jaxlib_version().startswith(_FLAG_JAXLIB_PREFIXES)
+):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _CPU_FLAG).strip()

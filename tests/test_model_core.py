@@ -204,3 +204,18 @@ def test_bad_inputs_raise(params):
         apply(params, CFG, v, a, j, history_frames=CFG.T + 1)
     with pytest.raises(ValueError, match="WorldModelConfig"):
         init(jax.random.key(0), {"T": 4})
+
+
+def test_padded_attention_equals_unpadded():
+    """The cuDNN path pads the odd spatial sequence (S + 1) to a multiple of 64; padded keys must
+    not change the result (checked with the XLA implementation of the same padded call)."""
+    from chronodreamer_jax.model.transformer import dot_product_attention, padded_dot_product_attention
+
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.normal(size=(3, 17, 2, 8)), jnp.float32) for _ in range(3))
+    ref = dot_product_attention(q, k, v, scale=0.3, causal=False, impl="einsum")
+    got = padded_dot_product_attention(q, k, v, scale=0.3, is_causal=False, implementation="xla", multiple=64)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-5)
+    ref_c = dot_product_attention(q, k, v, scale=0.3, causal=True, impl="einsum")
+    got_c = padded_dot_product_attention(q, k, v, scale=0.3, is_causal=True, implementation="xla", multiple=8)
+    np.testing.assert_allclose(np.asarray(got_c), np.asarray(ref_c), atol=1e-5)

@@ -67,11 +67,37 @@ def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool,
     if impl == "auto":
         if jax.default_backend() == "gpu" and _half(q_NQHd.dtype):
             try:
-                return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
+                return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
             except Exception:  # noqa: BLE001 - unsupported shape/cuDNN version: fall back to XLA
                 pass
         return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=None, **kwargs)
+    if impl == "cudnn":
+        return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
     return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=impl, **kwargs)
+
+
+# cuDNN's fused attention rejects odd sequence lengths in training (the spatial sequence is
+# S + 1 = 1025 with the control token); padding to a multiple of 64 with the padded keys masked
+# out by sequence lengths keeps the result exact and the kernels on their fast path.
+ATTN_PAD_MULTIPLE = 64
+
+
+def padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, is_causal: bool, implementation,
+                                 multiple: int = ATTN_PAD_MULTIPLE):
+    """``jax.nn.dot_product_attention`` with the sequence padded to a multiple of ``multiple``:
+    padded keys are excluded by ``key_value_seq_lengths``, padded query rows are cut off."""
+    n, q_len = q_NQHd.shape[:2]
+    k_len = k_NKHd.shape[1]
+    pad_q, pad_k = (-q_len) % multiple, (-k_len) % multiple
+    if not pad_q and not pad_k:
+        return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, scale=scale, is_causal=is_causal,
+                                            implementation=implementation)
+    pad = lambda x, p: jnp.pad(x, ((0, 0), (0, p), (0, 0), (0, 0)))  # noqa: E731
+    out = jax.nn.dot_product_attention(
+        pad(q_NQHd, pad_q), pad(k_NKHd, pad_k), pad(v_NKHd, pad_k), scale=scale, is_causal=is_causal,
+        query_seq_lengths=jnp.full((n,), q_len, jnp.int32), key_value_seq_lengths=jnp.full((n,), k_len, jnp.int32),
+        implementation=implementation)
+    return out[:, :q_len]
 
 
 def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: float):
