@@ -1,0 +1,345 @@
+"""``python -m data_gen`` and ``python -m data_gen.validate`` with a fake simulator (no MJX)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import subprocess
+import signal
+import sys
+import time
+import zipfile
+
+import numpy as np
+import pytest
+
+import data_gen.__main__ as cli
+from chronodreamer_jax.data import EPISODE_KEYS, DatasetError, archive_name, derive_seed, open_dataset
+from chronodreamer_jax.data import writer as writer_mod
+from data_gen import generate as gen
+from data_gen import validate
+from tests.test_data_fakes import SCENARIOS, FakeBackend, fake_episode
+
+# 3 episodes per scenario in archives of 2 -> archives _00 (2 episodes) and _01 (1) per scenario.
+SMALL = ["episodes_per_scenario=3", "episodes_per_archive=2", "batch_size=1"]
+
+
+def _config(*overrides, backend=None):
+    return gen.load_config("demo", [*SMALL, *overrides], backend or FakeBackend())
+
+
+def _run(out, *overrides, backend=None, scenarios=None):
+    backend = backend or FakeBackend()
+    config = _config(*overrides, backend=backend)
+    return gen.generate(config, out, scenarios, backend, progress=False, log=lambda _: None), backend
+
+
+def test_config_expands_sim_section_and_rejects_unknown_keys():
+    config = _config("sim.frames_per_episode=4", "sim.splat.m_max=5.0", "seed=3")
+    assert config["sim"]["frames_per_episode"] == 4 and config["seed"] == 3
+    cfg = gen.build_sim_config(config, FakeBackend())
+    assert cfg.frames_per_episode == 4 and cfg.splat.m_max == 5.0 and cfg.batch_size == 1
+    assert cfg.friction_range == (0.3, 1.0)  # tuples stay tuples
+    assert gen.build_sim_config(_config("sim_preset='paper'"), FakeBackend()).image_size == 16
+    for bad, message in [("nonexistent=1", "unknown config key 'nonexistent'"),
+                         ("sim.nonexistent=1", "unknown config key 'sim.nonexistent'"),
+                         ("episodes_per_archive=two", "expected an int"),
+                         ("episodes_per_archive=0", "episodes_per_archive must be an int >= 1"),
+                         ("compression='lzma'", "compression must be")]:
+        with pytest.raises(ValueError, match=message):
+            _config(bad)
+
+
+def test_cli_set_unknown_key_is_an_error(tmp_path, capsys):
+    out = tmp_path / "data"
+    assert cli.main(["--out", str(out), "--set", "sim.frames_per_episod=4"], backend=FakeBackend()) == 2
+    assert "unknown config key 'sim.frames_per_episod'" in capsys.readouterr().err
+    assert cli.main(["--out", str(out), "--scenarios", "flashlight-box,nope"], backend=FakeBackend()) == 2
+    assert "unknown scenarios ['nope']" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_generates_validates_and_prints_summary(tmp_path, capsys):
+    out = tmp_path / "data"
+    backend = FakeBackend()
+    argv = ["--out", str(out), "--scenarios", "flashlight-box,fea-flashlight", *sum((["--set", s] for s in SMALL), [])]
+    assert cli.main(argv, backend=backend) == 0
+    captured = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "fea_flashlight_00.zip", "fea_flashlight_01.zip", "flashlight_box_00.zip", "flashlight_box_01.zip"]
+    assert "OK: every archive agrees" in captured.out
+    # The progress bar (stderr) shows episodes, frames/s and the ETA.
+    assert "episodes 6/6" in captured.err and "frame/s" in captured.err and "<" in captured.err
+    row = next(line for line in captured.out.splitlines() if line.startswith("flashlight-box"))
+    ds = open_dataset(out)
+    eps = [ds.episode(i) for i, e in enumerate(ds.episodes) if e[0] == "flashlight-box"]
+    collision = np.concatenate([e["collision"] for e in eps]).mean()
+    valid = np.concatenate([e["contact_valid"] for e in eps])
+    mags = np.linalg.norm(np.concatenate([e["contact_force"] for e in eps]), axis=-1)[valid]
+    assert row.split()[1:5] == ["2", "3", "18", f"{collision:.1%}"]
+    assert float(row.split()[5]) == pytest.approx(valid.sum() / 18, abs=0.005)
+    assert float(row.split()[6]) == pytest.approx(mags.mean(), abs=5e-4)
+    assert float(row.split()[7]) == pytest.approx(np.percentile(mags, 95), abs=5e-4)
+    # Running it again resumes with nothing missing.
+    assert cli.main(argv, backend=backend) == 0
+    assert "nothing to do: all 4 archives are complete" in capsys.readouterr().out
+    assert len(backend.calls) == 6
+
+
+def test_generated_archives_hold_the_episodes_and_metadata(tmp_path):
+    out = tmp_path / "data"
+    result, backend = _run(out, "seed=7")
+    assert len(result["written"]) == 8 and result["frames"] == 4 * 3 * 6
+    ds = open_dataset(out)
+    assert ds.scenarios == sorted(SCENARIOS) and len(ds) == 12
+    archive = ds.archive("waterbottle_coca_00.zip")
+    meta = archive.metadata
+    requested = [derive_seed(7, "waterbottle-coca", e) for e in (0, 1)]
+    used = [s + 1 if s % 5 == 0 else s for s in requested]
+    assert meta["requested_seeds"] == requested and meta["seeds"] == used
+    assert [seg["seed"] for seg in meta["segments"]] == used
+    assert meta["diverged_redraws"] == sum(s % 5 == 0 for s in requested)
+    assert meta["diverged_seeds"] == [s for s in requested if s % 5 == 0]
+    assert meta["generation"]["scenario_episodes"] == [0, 1]
+    assert meta["frame_rate"] == 20.0 and meta["substeps_per_frame"] == 25 and meta["max_contacts"] == 5
+    assert meta["splat"] == {"height": 8, "width": 8, "m_max": 20.0}
+    assert meta["sim"]["batch_size"] == 1 and meta["sim_info"] == {"frame_rate": 20.0, "solver": "Newton"}
+    assert meta["code_version"]["package"] == "0.1.0"
+    assert ds.archive("waterbottle_coca_01.zip").metadata["generation"]["scenario_episodes"] == [2]
+    got = archive.episode(1)
+    want = fake_episode(used[1], "waterbottle-coca")
+    for key in EPISODE_KEYS:
+        np.testing.assert_array_equal(got[key], want[key])
+    assert validate.validate_dataset(out).ok
+
+
+def test_same_seed_gives_byte_identical_archives(tmp_path):
+    _run(tmp_path / "a")
+    _run(tmp_path / "b")
+    _run(tmp_path / "c", "seed=1")
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "b").iterdir())
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+        assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes(), name
+
+
+def test_interrupted_run_leaves_no_partial_archive_and_resumes(tmp_path):
+    out = tmp_path / "data"
+    # Calls (batch_size=1): flashlight-box 00 needs 2 calls, _01 one; crash in the 4th call
+    # (flashlight-coca_00, second episode) after its first episode has been written.
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        _run(out, backend=FakeBackend(fail_on_call=3))
+    assert sorted(p.name for p in out.iterdir()) == ["flashlight_box_00.zip", "flashlight_box_01.zip"]
+    kept = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()}
+    assert validate.validate_dataset(out, scenarios=["flashlight-box"]).ok
+    report = validate.validate_dataset(out)
+    assert report.ok  # only complete archives exist ...
+    result, backend = _run(out)  # ... and the re-run makes only the missing ones
+    assert sorted(p.name for p in result["skipped"]) == sorted(kept)
+    assert {call[0] for call in backend.calls} == set(SCENARIOS) - {"flashlight-box"}
+    assert len(backend.calls) == 3 * 3
+    for name, (data, mtime) in kept.items():
+        assert (out / name).read_bytes() == data and (out / name).stat().st_mtime_ns == mtime
+    # The resumed dataset equals one generated in a single run.
+    _run(tmp_path / "fresh")
+    for path in out.iterdir():
+        assert path.read_bytes() == (tmp_path / "fresh" / path.name).read_bytes()
+    # A third run has nothing to do.
+    result, backend = _run(out)
+    assert result["written"] == [] and backend.calls == []
+
+
+def test_crash_inside_the_writer_leaves_previous_archive_intact(tmp_path, monkeypatch):
+    out = tmp_path / "data"
+    _run(out, scenarios=["flashlight-box"])
+    target = out / "flashlight_box_01.zip"
+    before = target.read_bytes()
+    target.unlink()
+    real, count = writer_mod.write_array, {"n": 0}
+
+    def crash(*args, **kwargs):
+        count["n"] += 1
+        if count["n"] == 5:
+            raise KeyboardInterrupt  # like Ctrl-C in the middle of an archive
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(writer_mod, "write_array", crash)
+    with pytest.raises(KeyboardInterrupt):
+        _run(out, scenarios=["flashlight-box"])
+    assert sorted(p.name for p in out.iterdir()) == ["flashlight_box_00.zip"]
+    monkeypatch.setattr(writer_mod, "write_array", real)
+    _run(out, scenarios=["flashlight-box"])
+    assert target.read_bytes() == before
+
+
+def test_stale_temp_files_are_removed_and_other_configs_refused(tmp_path):
+    out = tmp_path / "data"
+    out.mkdir()
+    stale = out / ".flashlight_box_00.zip.999999999.tmp"
+    stale.write_bytes(b"half an archive")
+    _run(out, scenarios=["flashlight-box"])
+    assert not stale.exists()
+    with pytest.raises(DatasetError, match=r"flashlight_box_00\.zip: existing archive was generated with another"):
+        _run(out, "seed=5", scenarios=["flashlight-box"])
+    (out / "flashlight_box_00.zip").write_bytes(b"garbage")
+    with pytest.raises(DatasetError, match=r"flashlight_box_00\.zip: existing archive is unreadable"):
+        _run(out, scenarios=["flashlight-box"])
+
+
+def _validate_main(root, capsys):
+    code = validate.main([str(root)])
+    return code, capsys.readouterr().out
+
+
+def test_validator_catches_truncation_corruption_and_mismatch(tmp_path, capsys):
+    out = tmp_path / "data"
+    _run(out, scenarios=["flashlight-box", "flashlight-coca"])
+    code, text = _validate_main(out, capsys)
+    assert code == 0 and "OK" in text
+    names = ["flashlight_box_00.zip", "flashlight_box_01.zip", "flashlight_coca_00.zip", "flashlight_coca_01.zip"]
+    originals = {n: (out / n).read_bytes() for n in names}
+
+    def check(name, expected):
+        code, text = _validate_main(out, capsys)
+        assert code == 1, text
+        problems = text.split("PROBLEMS", 1)[1]
+        assert name in problems and expected in problems, problems
+        (out / name).write_bytes(originals[name])
+
+    # Truncated archive (an interrupted copy).
+    (out / names[0]).write_bytes(originals[names[0]][:-200])
+    check(names[0], "not a readable zip")
+    # Corrupt zip: garbage.
+    (out / names[1]).write_bytes(b"\0" * 1000)
+    check(names[1], "not a readable zip")
+    # Flipped bytes inside a deflated member: the CRC pass catches it.
+    data = bytearray(originals[names[2]])
+    with zipfile.ZipFile(out / names[2]) as zf:
+        info = zf.getinfo("ep0001/rgb_ego.npy")
+    data[info.header_offset + 200] ^= 0xFF
+    (out / names[2]).write_bytes(bytes(data))
+    code, text = _validate_main(out, capsys)
+    assert code == 1 and names[2] in text
+    (out / names[2]).write_bytes(originals[names[2]])
+
+    # Metadata disagreeing with the arrays: rewrite the zip with an edited metadata.json.
+    def with_metadata(name, edit):
+        with zipfile.ZipFile(out / name) as zf:
+            members = [(i, zf.read(i.filename)) for i in zf.infolist()]
+        meta = json.loads(members[-1][1])
+        edit(meta)
+        with zipfile.ZipFile(out / name, "w") as zf:
+            for info, blob in members[:-1]:
+                zf.writestr(info, blob)
+            zf.writestr(members[-1][0], json.dumps(meta))
+
+    with_metadata(names[3], lambda m: m.update(frames_per_episode=5, total_frames=5))
+    check(names[3], "is not episode 0, frames [0, 5)")
+    with_metadata(names[3], lambda m: m["fields"]["contact_force"].update(dtype="float16"))
+    check(names[3], "contact_force")
+    with_metadata(names[2], lambda m: m["fields"].pop("friction"))
+    check(names[2], "fields lack ['friction']")
+    # A missing archive of a scenario makes the dataset incomplete.
+    (out / names[1]).unlink()
+    check(names[1], "incomplete")
+
+
+def test_validator_catches_non_finite_forces_and_bad_modes(tmp_path, capsys):
+    out = tmp_path / "data"
+    ep = fake_episode(1)
+    ep["contact_force"][2, 0, 1] = np.nan
+    ep["contact_mode"][3] = np.where(ep["contact_valid"][3], 0, 2)
+    ep["collision"][:] = False
+    writer_mod.write_archive(out / archive_name("flashlight-box", 0), [ep],
+                             {"scenario": "flashlight-box", "archive_index": 0, "seeds": [1]})
+    code, text = _validate_main(out, capsys)
+    assert code == 1
+    assert "note: flashlight-box: collision in 0.0% of frames, outside the 20%-70% target" in text
+    assert "field contact_force has 1 non-finite values" in text
+    assert "contact slots have mode 0" in text
+
+
+def test_cli_reports_invalid_sim_config(tmp_path, capsys):
+    class Strict(FakeBackend):
+        @dataclasses.dataclass(frozen=True)
+        class SimConfig(FakeBackend.SimConfig):
+            def __post_init__(self):
+                if self.frames_per_episode > 100:
+                    raise ValueError("invalid SimConfig: frames_per_episode too large")
+
+            @classmethod
+            def demo(cls):
+                return cls()
+
+    assert cli.main(["--out", str(tmp_path / "d"), "--set", "sim.frames_per_episode=101"], backend=Strict()) == 2
+    assert "frames_per_episode too large" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_validate_module_entry_point(tmp_path):
+    _run(tmp_path / "data", scenarios=["flashlight-box"])
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-m", "data_gen.validate", str(tmp_path / "data"), "--no-crc"],
+                          cwd=repo, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "flashlight-box" in done.stdout and "OK" in done.stdout
+    (tmp_path / "data" / "flashlight_box_01.zip").write_bytes(b"broken")
+    done = subprocess.run([sys.executable, "-m", "data_gen.validate", str(tmp_path / "data")],
+                          cwd=repo, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "flashlight_box_01.zip: not a readable zip" in done.stdout
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGKILL"])
+def test_killed_process_leaves_complete_archives_only(tmp_path, signame):
+    out, marker = tmp_path / "data", tmp_path / "stalled"
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    sets = " ".join(f"'--set', '{s}'," for s in SMALL)
+    code = (f"import data_gen.__main__ as c; from tests.test_data_fakes import SlowBackend; "
+            f"c.main(['--out', {str(out)!r}, '--scenarios', 'flashlight-box', '--no-progress', {sets}], "
+            f"backend=SlowBackend({str(marker)!r}, stall_on_call=2))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=repo)
+    try:
+        deadline = time.monotonic() + 60
+        done = out / "flashlight_box_00.zip"
+        while not (marker.exists() and done.exists()):  # stalled in archive _01, _00 written
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        assert [p.name for p in out.iterdir() if not p.name.startswith(".")] == ["flashlight_box_00.zip"]
+        proc.send_signal(getattr(signal, signame))
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    names = sorted(p.name for p in out.iterdir())
+    temps = [n for n in names if n.endswith(".tmp")]
+    assert [n for n in names if not n.endswith(".tmp")] == ["flashlight_box_00.zip"]
+    assert temps == ([] if signame == "SIGTERM" else [f".flashlight_box_01.zip.{proc.pid}.tmp"])
+    result, backend = _run(out, scenarios=["flashlight-box"])  # resume: cleans up, makes _01 only
+    assert [p.name for p in result["written"]] == ["flashlight_box_01.zip"]
+    assert sorted(p.name for p in out.iterdir()) == ["flashlight_box_00.zip", "flashlight_box_01.zip"]
+    assert validate.validate_dataset(out).ok
+
+
+def test_writing_overlaps_the_next_simulation(tmp_path, monkeypatch):
+    events = []
+
+    class Logged(FakeBackend):
+        def record_episodes(self, scenario, cfg, seeds, progress=None):
+            events.append(("sim", len(self.calls)))
+            return super().record_episodes(scenario, cfg, seeds, progress)
+
+    real = writer_mod.ArchiveWriter.add_episode
+
+    def slow_add(self, episode):
+        time.sleep(0.3)
+        index = real(self, episode)
+        events.append(("written", self.path.name, index))
+        return index
+
+    monkeypatch.setattr(writer_mod.ArchiveWriter, "add_episode", slow_add)
+    _run(tmp_path / "data", backend=Logged(), scenarios=["flashlight-box"])
+    # The second simulation starts while the first episode is still being written.
+    assert events.index(("sim", 1)) < events.index(("written", "flashlight_box_00.zip", 0))
+    assert validate.validate_dataset(tmp_path / "data").ok
