@@ -21,19 +21,26 @@ class SimConfig:
       substeps_per_frame: physics steps per recorded frame; must satisfy
         ``substeps_per_frame * timestep == 1 / frame_rate`` (to 1e-9 s).
       timestep: physics step (s). 2 ms by measurement: see docs/sim.md (5 ms diverged).
-      settle_steps: physics steps with the arm holding its rest pose before the first frame, so
-        that dropped objects come to rest.
+      settle_frames: frames simulated (not recorded) before the first recorded one with the
+        joystick and IK holding the start pose, so that dropped objects come to rest.
       max_contacts: C, the MJX contact-slot cap (``max_contact_points``) and the padded contact
         count recorded per frame.
       solver, iterations, ls_iterations, cone, integrator: MuJoCo/MJX solver settings.
       batch_size: episodes simulated together (vmap); the last batch is padded.
-      segment_frames: frames per jitted scan segment (bounds device memory; progress between).
+      segment_frames: at most this many frames per jitted scan segment (bounds device memory;
+        progress is reported between segments). The settle + recorded frames are split into
+        equal segments of at most this length.
       max_redraws: per requested seed, how many derived seeds may replace a diverged episode
         before ``record_episodes`` raises.
-      ou_theta, ou_mu, ou_sigma: OU mean reversion (1/s), mean (3,), diffusion.
+      ou_theta, ou_mu, ou_sigma: OU mean reversion (1/s), mean (3,), diffusion. The mean's
+        z component is negative: the target drifts down to the box floor (2-3 cm above the
+        table) and sweeps the objects' height, which puts arm-object contact in 20-70% of frames
+        (measured over 400-frame episodes; with mu = 0 it was 13-21% over 64 frames).
       ou_min_norm: ``m_min`` of the minimum-magnitude rescale.
       ou_deadzone: per-component deadzone ``eps``.
       ou_v_scale: ``v_scale`` (m/s per unit of X) of the target update.
+      workspace_xy_scale: factor on the xy half-extents of the scenario's joystick box P (the
+        interior of the tray around the objects, less 2 cm: the bias toward the objects).
       ik_iterations, ik_damping: damped-least-squares IK iterations per frame (warm-started at the
         previous solution) and lambda.
       ik_nullspace_gain: per-iteration pull of the redundant DOF toward the rest pose.
@@ -44,6 +51,8 @@ class SimConfig:
       slip_speed: tangential relative speed (m/s) above which an active contact is "sliding".
       separating_speed: normal relative speed (m/s) above which an active contact is
         "separating" (the bodies move apart).
+      compile_opt_level: XLA backend optimization level for the simulation's jits (None: XLA's
+        default). 0 halves MJX compile times on the CPU and runs ~4x slower: for tests.
       render: render RGB with ``mujoco.Renderer`` (False: zero images, for benchmarks/tests).
       splat: the contact-splat renderer's settings (ego camera).
     """
@@ -53,7 +62,7 @@ class SimConfig:
     frame_rate: float = 20.0
     substeps_per_frame: int = 25
     timestep: float = 0.002
-    settle_steps: int = 100
+    settle_frames: int = 4
     max_contacts: int = 32
     solver: str = "Newton"
     iterations: int = 10
@@ -64,11 +73,12 @@ class SimConfig:
     segment_frames: int = 32
     max_redraws: int = 5
     ou_theta: float = 1.5
-    ou_mu: tuple = (0.0, 0.0, 0.0)
+    ou_mu: tuple = (0.0, 0.0, -0.75)
     ou_sigma: float = 1.2
     ou_min_norm: float = 0.3
     ou_deadzone: float = 0.1
     ou_v_scale: float = 0.25
+    workspace_xy_scale: float = 1.0
     ik_iterations: int = 8
     ik_damping: float = 0.05
     ik_nullspace_gain: float = 0.05
@@ -77,6 +87,7 @@ class SimConfig:
     yaw_range: float = math.pi
     slip_speed: float = 0.005
     separating_speed: float = 0.005
+    compile_opt_level: int | None = None
     render: bool = True
     splat: SplatConfig = SplatConfig(height=64, width=64, r_min=1.0, r_max=3.0)
 
@@ -92,8 +103,8 @@ class SimConfig:
                      "segment_frames", "iterations", "ls_iterations", "ik_iterations"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.settle_steps < 0 or self.max_redraws < 0:
-            problems.append("settle_steps and max_redraws must be >= 0")
+        if self.settle_frames < 0 or self.max_redraws < 0:
+            problems.append("settle_frames and max_redraws must be >= 0")
         if not (self.timestep > 0 and self.frame_rate > 0):
             problems.append("timestep and frame_rate must be > 0")
         elif abs(self.substeps_per_frame * self.timestep - 1.0 / self.frame_rate) > 1e-9:

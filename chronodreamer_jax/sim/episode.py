@@ -124,6 +124,9 @@ class EpisodeParams(NamedTuple):
 
     friction: jax.Array  # (3,) sliding friction of table, arm, objects
     mass_scale: jax.Array  # (n_objects,)
+    workspace_lo: jax.Array  # (3,) the joystick box P
+    workspace_hi: jax.Array  # (3,)
+    ou_mu: jax.Array  # (3,) OU mean (cfg.ou_mu; an array so that it can be varied without a compile)
 
 
 class FrameCarry(NamedTuple):
@@ -133,13 +136,25 @@ class FrameCarry(NamedTuple):
     q_target: jax.Array  # (4,) joint targets (IK warm start)
 
 
-def ou_params(scene: Scene, cfg: SimConfig) -> OUParams:
+def ou_params(cfg: SimConfig, lo: jax.Array, hi: jax.Array, mu: jax.Array) -> OUParams:
     return OUParams(
-        theta=cfg.ou_theta, mu=jnp.asarray(cfg.ou_mu, jnp.float32), sigma=cfg.ou_sigma,
+        theta=cfg.ou_theta, mu=mu, sigma=cfg.ou_sigma,
         dt=cfg.control_dt, min_norm=cfg.ou_min_norm, deadzone=cfg.ou_deadzone,
-        v_scale=cfg.ou_v_scale, lo=jnp.asarray(scene.spec.workspace_lo, jnp.float32),
-        hi=jnp.asarray(scene.spec.workspace_hi, jnp.float32),
+        v_scale=cfg.ou_v_scale, lo=lo, hi=hi,
     )
+
+
+def workspace_box(scene: Scene, cfg: SimConfig):
+    """The joystick box P (fixed per scenario): the tray's interior less a margin, its xy
+    half-extents scaled by ``cfg.workspace_xy_scale`` about the centre, within the arm's reach."""
+    lo = np.asarray(scene.spec.workspace_lo, np.float32)
+    hi = np.asarray(scene.spec.workspace_hi, np.float32)
+    scale = np.array([cfg.workspace_xy_scale, cfg.workspace_xy_scale, 1.0], np.float32)
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo) * scale
+    reach_lo, reach_hi = np.float32(scenes.REACH_LO), np.float32(scenes.REACH_HI)
+    lo2 = np.clip(np.where(scale == 1, lo, c - h), reach_lo, reach_hi)
+    hi2 = np.clip(np.where(scale == 1, hi, c + h), reach_lo, reach_hi)
+    return jnp.asarray(lo2), jnp.asarray(hi2)
 
 
 def episode_model(scene: Scene, params: EpisodeParams) -> mjx.Model:
@@ -176,18 +191,13 @@ def seed_key(seed: int) -> np.ndarray:
 
 
 def init_episode(scene: Scene, cfg: SimConfig, key: jax.Array):
-    """Randomizes an episode from ``key`` and settles it: ``(params, carry, run_key)``."""
+    """Randomizes an episode from ``key``: ``(params, carry, run_key)`` (no physics yet: the
+    first ``cfg.settle_frames`` frames of the scan hold the start pose while objects settle)."""
     k_fric, k_mass, k_xy, k_yaw, k_run = jax.random.split(key, 5)
     n_obj = len(scene.spec.objects)
     lo_f, hi_f = cfg.friction_range
     lo_m, hi_m = cfg.mass_scale_range
-    params = EpisodeParams(
-        friction=jax.random.uniform(k_fric, (N_FRICTION,), jnp.float32, lo_f, hi_f),
-        mass_scale=jax.random.uniform(k_mass, (n_obj,), jnp.float32, lo_m, hi_m),
-    )
-    m = episode_model(scene, params)
     qpos = jnp.asarray(scene.mj_model.qpos0, jnp.float32)
-    qpos = qpos.at[scenes.ARM_QPOS].set(jnp.asarray(scenes.Q_REST, jnp.float32))
     u_xy = jax.random.uniform(k_xy, (n_obj, 2))
     u_yaw = jax.random.uniform(k_yaw, (n_obj,), minval=-1.0, maxval=1.0)
     lying = jnp.array([float(v) for v in scenes.LYING_QUAT.split()], jnp.float32)
@@ -200,25 +210,38 @@ def init_episode(scene: Scene, cfg: SimConfig, key: jax.Array):
         quat = _quat_mul(q_yaw, lying) if o.lying else q_yaw
         a = int(scene.object_qadr[i])
         qpos = qpos.at[a : a + 7].set(jnp.concatenate([jnp.stack([x, y, jnp.float32(o.rest_height)]), quat]))
-    q_rest = jnp.asarray(scenes.Q_REST, jnp.float32)
-    d = mjx.make_data(m).replace(qpos=qpos, ctrl=q_rest)
-    d = jax.lax.fori_loop(0, cfg.settle_steps, lambda _, dd: mjx.step(m, dd), d)
-    d = mjx.forward(m, d)
-    ou = ou_params(scene, cfg)
-    target = jnp.clip(d.site_xpos[scene.tip_site], ou.lo, ou.hi)
-    carry = FrameCarry(d=d, ou_x=ou.mu, target=target, q_target=q_rest)
+    lo, hi = workspace_box(scene, cfg)
+    params = EpisodeParams(
+        friction=jax.random.uniform(k_fric, (N_FRICTION,), jnp.float32, lo_f, hi_f),
+        mass_scale=jax.random.uniform(k_mass, (n_obj,), jnp.float32, lo_m, hi_m),
+        workspace_lo=lo, workspace_hi=hi, ou_mu=jnp.asarray(cfg.ou_mu, jnp.float32),
+    )
+    m = episode_model(scene, params)
+    # Start with the tool above the middle of the box, the arm already there (IK from rest).
+    target = jnp.concatenate([0.5 * (lo[:2] + hi[:2]), hi[2:]])
+    q0, _ = solve_ik(target, jnp.asarray(scenes.Q_REST, jnp.float32), 40, cfg.ik_damping, cfg.ik_nullspace_gain)
+    qpos = qpos.at[scenes.ARM_QPOS].set(q0)
+    d = mjx.make_data(m).replace(qpos=qpos, ctrl=q0)
+    carry = FrameCarry(d=d, ou_x=jnp.asarray(cfg.ou_mu, jnp.float32), target=target, q_target=q0)
     return params, carry, k_run
 
 
-def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, carry: FrameCarry, key: jax.Array):
+def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams, carry: FrameCarry,
+               key: jax.Array, hold: jax.Array | bool = False):
     """The recording step of one frame: ``(carry, key) -> (carry, record)``.
+
+    With ``hold`` (a settle frame) the joystick, target and joint targets stay as they are.
 
     ``record`` holds the per-frame fields of :data:`FIELDS` except RGB and friction, plus
     ``qpos`` (nq,) for rendering and ``finite`` () (the whole state finite after the frame).
     """
-    ou = ou_params(scene, cfg)
+    ou = ou_params(cfg, params.workspace_lo, params.workspace_hi, params.ou_mu)
     x, command, target = joystick_step(key, carry.ou_x, carry.target, ou)
     q_target, _ = solve_ik(target, carry.q_target, cfg.ik_iterations, cfg.ik_damping, cfg.ik_nullspace_gain)
+    x = jnp.where(hold, carry.ou_x, x)
+    command = jnp.where(hold, 0.0, command)
+    target = jnp.where(hold, carry.target, target)
+    q_target = jnp.where(hold, carry.q_target, q_target)
     d = carry.d.replace(ctrl=q_target)
     d = jax.lax.fori_loop(0, cfg.substeps_per_frame, lambda _, dd: mjx.step(m, dd), d)
     d = mjx.forward(m, d)
@@ -254,22 +277,29 @@ def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, carry: FrameCarry, ke
 
 def run_segment(scene: Scene, cfg: SimConfig, params: EpisodeParams, carry: FrameCarry,
                 run_key: jax.Array, frame_ids: jax.Array):
-    """``lax.scan`` of :func:`frame_step` over the frames ``frame_ids`` of one episode."""
+    """``lax.scan`` of :func:`frame_step` over the frames ``frame_ids`` of one episode.
+
+    Frame ids count simulated frames: ids ``< cfg.settle_frames`` are settle (hold) frames, and
+    recorded frame ``t`` is id ``cfg.settle_frames + t``.
+    """
     m = episode_model(scene, params)
     keys = jax.vmap(lambda i: jax.random.fold_in(run_key, i))(frame_ids)
-    return jax.lax.scan(lambda c, k: frame_step(scene, cfg, m, c, k), carry, keys)
+    holds = frame_ids < cfg.settle_frames
+    return jax.lax.scan(lambda c, kh: frame_step(scene, cfg, m, params, c, kh[0], kh[1]), carry, (keys, holds))
 
 
 @functools.lru_cache(maxsize=None)
 def compiled_functions(scenario: str, cfg: SimConfig):
     """Jitted, vmapped ``(init(keys_B2), segment(params, carry, run_keys, frame_ids_K))`` (cached)."""
     scene = make_scene(scenario, cfg)
+    opts = {} if cfg.compile_opt_level is None else {"xla_backend_optimization_level": int(cfg.compile_opt_level)}
+    jit = functools.partial(jax.jit, compiler_options=opts or None)
 
-    @jax.jit
+    @jit
     def init(raw_keys):
         return jax.vmap(lambda k: init_episode(scene, cfg, jax.random.wrap_key_data(k, impl="threefry2x32")))(raw_keys)
 
-    @jax.jit
+    @jit
     def segment(params, carry, run_keys, frame_ids):
         return jax.vmap(lambda p, c, k: run_segment(scene, cfg, p, c, k, frame_ids))(params, carry, run_keys)
 
@@ -295,16 +325,20 @@ def simulate_batch(scenario: str, cfg: SimConfig, seeds: Sequence[int], progress
     padded = list(seeds) + [seeds[0]] * (cfg.batch_size - n)
     raw = jnp.asarray(np.stack([seed_key(s) for s in padded]))
     params, carry, run_keys = init(raw)
-    T = cfg.frames_per_episode
-    seg = min(cfg.segment_frames, T)
+    T, S = cfg.frames_per_episode, cfg.settle_frames
+    total = S + T
+    n_seg = -(-total // cfg.segment_frames)
+    seg = -(-total // n_seg)  # balanced: at most n_seg - 1 padding frames are simulated and dropped
     chunks = []
-    for start in range(0, T, seg):
+    for start in range(0, total, seg):
         carry, rec = segment(params, carry, run_keys, jnp.arange(start, start + seg, dtype=jnp.int32))
         rec = jax.tree.map(lambda x: np.asarray(x[:n]), rec)
         chunks.append(rec)
         if progress is not None:
-            progress(n * (min(start + seg, T) - start))
-    records = {k: np.concatenate([c[k] for c in chunks], axis=1)[:, :T] for k in chunks[0]}
-    finite = records.pop("finite").all(axis=1)
-    init_ok = np.asarray(jnp.all(jnp.isfinite(carry.d.qpos[:n]), axis=-1))  # carry is post-scan
-    return records, np.asarray(params.friction[:n]), finite & init_ok
+            done = min(start + seg, total) - max(start, S)
+            if done > 0:
+                progress(n * done)
+    records = {k: np.concatenate([c[k] for c in chunks], axis=1)[:, S:total] for k in chunks[0]}
+    finite = np.concatenate([c["finite"] for c in chunks], axis=1)[:, :total].all(axis=1)
+    del records["finite"]
+    return records, np.asarray(params.friction[:n]), finite

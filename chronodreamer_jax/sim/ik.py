@@ -28,7 +28,9 @@ def arm_model():
     """``(mj_model, mjx_model, tip_site_id, tip_body_id)`` of the arm alone (cached)."""
     mj_model = mujoco.MjModel.from_xml_string(scenes.arm_only_xml())
     site = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")
-    return mj_model, mjx.put_model(mj_model), site, int(mj_model.site_bodyid[site])
+    with jax.ensure_compile_time_eval():  # may first be called while tracing: keep arrays concrete
+        m = mjx.put_model(mj_model)
+    return mj_model, m, site, int(mj_model.site_bodyid[site])
 
 
 def tip_position(m: mjx.Model, q: jax.Array, site: int) -> jax.Array:

@@ -21,9 +21,13 @@ bottles and flashlights are convex meshes <= 64 vertices or capsules), zero marg
 and a fixed number of contact slots capped with the ``max_contact_points`` custom numeric.
 
 Collision bits (contype/conaffinity; a pair collides if ``ct1 & ca2 or ct2 & ca1``):
-table 1, arm 2, objects 4, beams 8. Arm links: contype 2, conaffinity 4|8 (objects and beams;
-no arm self-contacts, no arm-table); the tool: conaffinity 1|4|8 (it also touches the table);
-objects: contype 4, conaffinity 1|2|4|8; beams: contype 8, conaffinity 2|4.
+table 1, arm 2, objects 4, beams 8, tray rim 16. Arm links: contype 2, conaffinity 4|8 (objects
+and beams; no arm self-contacts, no arm-table, no arm-rim); the tool: conaffinity 1|4|8 (it also
+touches the table); objects: contype 4, conaffinity 1|2|4|8|16; beams: contype 8, conaffinity
+2|4; the rim (4 static boxes, 3 cm high, around the objects' area): contype 16, conaffinity 4.
+The rim keeps pushed objects inside the joystick box P (the tray's interior less 2 cm) over
+300-600-frame episodes (with P centred on the objects' start and no rim the contact fraction fell
+from ~35% over 64 frames to ~15% over 400).
 
 Layout: world x points away from the arm's base (at the origin) across the table, z up; the
 table top is z = 0. The qpos layout is always: 4 arm joints first (``ARM_QPOS``), then the free
@@ -65,6 +69,10 @@ BEAM_RADIUS, BEAM_LINK_LENGTH = 0.011, 0.05
 # Orientation of a lying object: its mesh axis (z) turned onto world x (90 deg about y).
 LYING_QUAT = "0.7071068 0 0.7071068 0"
 
+# Absolute bounds of any joystick target (m): inside the arm's comfortable reach.
+REACH_LO = (0.22, -0.26, 0.015)
+REACH_HI = (0.56, 0.26, 0.22)
+
 EGO_FOVY = 75.0
 # Ego camera above the wrist, looking along the forearm and this much below it (deg).
 EGO_TILT_DEG = 40.0
@@ -99,8 +107,9 @@ class SceneSpec:
     scenario: str
     xml: str
     objects: tuple  # of ObjectSpec, in body (qpos) order
-    workspace_lo: tuple  # the joystick target box P (m)
-    workspace_hi: tuple
+    workspace_lo: tuple  # the joystick target box P (m, world): the tray's interior less
+    workspace_hi: tuple  # WORKSPACE_MARGIN in x, y; z from the scenario
+    tray: tuple  # ((x0, x1), (y0, y1)) inner faces of the tray rim
     n_beams: int
 
 
@@ -213,8 +222,33 @@ def _free_body(spec: ObjectSpec, mesh: str | None, geom_extra: str, rgba: str) -
     return f"""
     <body name="{spec.name}" pos="{cx:.4f} {cy:.4f} {spec.rest_height:.4f}" quat="{quat}">
       <freejoint name="{spec.name}_free"/>
-      {geom.replace('/>', f' mass="{spec.mass}" contype="4" conaffinity="15" condim="3"/>')}
+      {geom.replace('/>', f' mass="{spec.mass}" contype="4" conaffinity="31" condim="3"/>')}
     </body>"""
+
+
+# The tray: a low rim on the table around the objects' area (inner faces, m), so that pushed
+# objects stay within the arm's reach over long (300-600 frame) episodes.
+TRAY_WALL = (0.01, 0.015)  # half thickness, half height
+# The joystick box P is the tray's interior shrunk by this much in x and y (m).
+WORKSPACE_MARGIN = 0.02
+
+
+def _tray_xml(tray) -> str:
+    (x0, x1), (y0, y1) = tray
+    t, h = TRAY_WALL
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    hx, hy = 0.5 * (x1 - x0) + 2 * t, 0.5 * (y1 - y0)
+    walls = [
+        ("tray_near", (x0 - t, cy, h), (t, hy, h)),
+        ("tray_far", (x1 + t, cy, h), (t, hy, h)),
+        ("tray_right", (cx, y0 - t, h), (hx, t, h)),
+        ("tray_left", (cx, y1 + t, h), (hx, t, h)),
+    ]
+    return "".join(
+        f'<geom name="{n}" type="box" pos="{_fmt(p)}" size="{_fmt(sz)}" contype="16" conaffinity="4" '
+        f'condim="3" rgba="0.8 0.5 0.15 1"/>'
+        for n, p, sz in walls
+    )
 
 
 def _beam_xml(name: str, x: float, y: float, stiffness: float, damping: float) -> str:
@@ -273,28 +307,28 @@ def build_scene(scenario: str, *, max_contacts: int, timestep: float, solver: st
     bodies: list[str] = []
     objects: list[ObjectSpec] = []
     n_beams = 0
-    lo, hi = (0.25, -0.2, 0.015), (0.55, 0.2, 0.16)
     eps = 0.002
     if scenario == "flashlight-box":
         tool = flashlight_rgba
-        o = ObjectSpec("box", BOX_HALF[2] + eps, False, ((0.36, 0.44), (-0.08, 0.08)), 0.25)
+        o = ObjectSpec("box", BOX_HALF[2] + eps, False, ((0.37, 0.43), (-0.04, 0.04)), 0.25)
         objects.append(o)
         bodies.append(_free_body(o, None, f'type="box" size="{_fmt(BOX_HALF)}"', "0.7 0.45 0.25 1"))
-        lo, hi = (0.26, -0.16, 0.02), (0.52, 0.16, 0.09)
+        tray, z_range = ((0.29, 0.51), (-0.11, 0.11)), (0.02, 0.10)
     elif scenario == "flashlight-coca":
         tool = flashlight_rgba
-        o = ObjectSpec("can", CAN_HALF_HEIGHT + eps, False, ((0.36, 0.44), (-0.08, 0.08)), 0.35)
+        o = ObjectSpec("can", CAN_HALF_HEIGHT + eps, False, ((0.36, 0.44), (-0.06, 0.06)), 0.35)
         objects.append(o)
         bodies.append(_free_body(o, "can", "", "0.8 0.05 0.05 1"))
-        lo, hi = (0.26, -0.16, 0.02), (0.52, 0.16, 0.12)
+        # A smaller tray than the box's: a tipped can rolls, and contact got rarer (18% of 400 frames).
+        tray, z_range = ((0.305, 0.495), (-0.095, 0.095)), (0.02, 0.15)
     elif scenario == "waterbottle-coca":
         tool = probe_rgba
-        b = ObjectSpec("bottle", BOTTLE_RADIUS + eps, True, ((0.38, 0.44), (-0.14, -0.08)), 0.3, math.pi / 6)
-        c = ObjectSpec("can", CAN_HALF_HEIGHT + eps, False, ((0.36, 0.44), (0.06, 0.12)), 0.35)
+        b = ObjectSpec("bottle", BOTTLE_RADIUS + eps, True, ((0.40, 0.42), (-0.09, -0.05)), 0.3, math.pi / 12)
+        c = ObjectSpec("can", CAN_HALF_HEIGHT + eps, False, ((0.36, 0.44), (0.05, 0.09)), 0.35)
         objects += [b, c]
         bodies.append(_free_body(b, "bottle", "", "0.55 0.75 0.95 0.9"))
         bodies.append(_free_body(c, "can", "", "0.8 0.05 0.05 1"))
-        lo, hi = (0.26, -0.18, 0.02), (0.52, 0.18, 0.11)
+        tray, z_range = ((0.28, 0.54), (-0.13, 0.13)), (0.02, 0.15)
     else:  # fea-flashlight
         tool = probe_rgba
         f1 = ObjectSpec("flashlight_a", FLASHLIGHT_HALF_HEIGHT + eps, False, ((0.35, 0.41), (-0.06, -0.03)), 0.15)
@@ -305,7 +339,7 @@ def build_scene(scenario: str, *, max_contacts: int, timestep: float, solver: st
         n_beams = 4
         for i, (x, y) in enumerate([(0.32, -0.11), (0.32, 0.11), (0.46, -0.11), (0.46, 0.11)]):
             bodies.append(_beam_xml(f"beam{i}", x, y, stiffness=1.2, damping=0.02))
-        lo, hi = (0.26, -0.17, 0.03), (0.52, 0.17, 0.17)
+        tray, z_range = ((0.27, 0.51), (-0.15, 0.15)), (0.03, 0.19)
 
     side_pos, side_target = (0.32, -0.9, 0.45), (0.32, 0.0, 0.06)
     xml = f"""<mujoco model="{scenario}">
@@ -328,9 +362,13 @@ def build_scene(scenario: str, *, max_contacts: int, timestep: float, solver: st
   <worldbody>
     <geom name="table" type="plane" size="1.0 1.0 0.05" material="table" contype="1" conaffinity="4" condim="3"/>
     <camera name="side" pos="{_fmt(side_pos)}" xyaxes="{_look_at_xyaxes(side_pos, side_target)}" fovy="{SIDE_FOVY}"/>
+    {_tray_xml(tray)}
     {_arm_xml(tool)}
     {''.join(bodies)}
   </worldbody>
   {_actuators_xml()}
 </mujoco>"""
-    return SceneSpec(scenario, xml, tuple(objects), tuple(lo), tuple(hi), n_beams)
+    (x0, x1), (y0, y1) = tray
+    m = WORKSPACE_MARGIN
+    lo, hi = (x0 + m, y0 + m, z_range[0]), (x1 - m, y1 - m, z_range[1])
+    return SceneSpec(scenario, xml, tuple(objects), lo, hi, tray, n_beams)

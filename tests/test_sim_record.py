@@ -1,0 +1,145 @@
+"""record_episodes: the contract, contact forces vs mj_contactForce, splats, determinism, redraws.
+
+One scene (flashlight-box) and one tiny config are compiled once for the whole module.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from chronodreamer_jax import splat as splat_lib
+from chronodreamer_jax.sim import SCENARIOS, SimConfig, episode, record_episodes
+from chronodreamer_jax.sim import record as record_mod
+
+SCENARIO = "flashlight-box"
+CFG = SimConfig.demo().replace(frames_per_episode=6, batch_size=2, segment_frames=5, settle_frames=4,
+                               compile_opt_level=0)
+SEEDS = [11, 12]
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    return record_episodes(SCENARIO, CFG, SEEDS)
+
+
+def test_contract_shapes_and_dtypes(recorded):
+    episodes, info = recorded
+    assert len(episodes) == 2
+    shapes = episode.field_shapes(CFG)
+    T = CFG.frames_per_episode
+    for ep in episodes:
+        assert set(ep) == set(shapes)
+        for k, (shape, dt) in shapes.items():
+            assert ep[k].shape == (T,) + shape, k
+            assert ep[k].dtype == dt, k
+        assert np.isfinite(ep["q"]).all() and np.isfinite(ep["contact_force"]).all()
+        # Invalid slots are zero, modes 0; valid ones have a mode in 1..3.
+        assert (ep["contact_mode"][~ep["contact_valid"]] == 0).all()
+        assert np.isin(ep["contact_mode"][ep["contact_valid"]], [1, 2, 3]).all()
+        assert (ep["contact_force"][~ep["contact_valid"]] == 0).all()
+        assert ep["contact_valid"].sum(1).min() >= 1  # the box always touches the table
+        assert (ep["friction"] >= CFG.friction_range[0]).all() and (ep["friction"] <= CFG.friction_range[1]).all()
+        assert (ep["friction"] == ep["friction"][0]).all()
+        assert ep["rgb_ego"].std() > 5 and ep["rgb_side"].std() > 5  # rendered, not blank
+        np.testing.assert_allclose(np.einsum("tij,tkj->tik", ep["cam_R_cw"], ep["cam_R_cw"]),
+                                   np.broadcast_to(np.eye(3), (T, 3, 3)), atol=1e-5)
+        assert (ep["intrinsics"][:, 2:] == (CFG.image_size - 1) / 2).all()
+    assert info["diverged_redraws"] == 0 and info["seeds"] == SEEDS
+    assert info["frame_rate"] == CFG.frame_rate and info["frames_per_episode"] == T
+    assert not np.array_equal(episodes[0]["friction"], episodes[1]["friction"])  # randomized
+
+
+def test_splat_equals_renderer_on_stored_contacts(recorded):
+    episodes, _ = recorded
+    for ep in episodes:
+        cam = splat_lib.Camera(ep["cam_pos"], ep["cam_R_cw"], *ep["intrinsics"].T)
+        image = splat_lib.render_contact_splat(ep["contact_pos"], ep["contact_force"], ep["contact_valid"], cam, CFG.splat)
+        expected = np.asarray(splat_lib.splat_to_uint8(image)).astype(int)
+        assert np.abs(expected - ep["contact_splat"].astype(int)).max() <= 1
+    assert any(ep["contact_splat"].any() for ep in episodes)  # some contact is in view
+
+
+def test_determinism_same_seed_same_arrays(recorded):
+    episodes, _ = recorded
+    again, info = record_episodes(SCENARIO, CFG, [SEEDS[1]])
+    for k in episodes[1]:
+        np.testing.assert_array_equal(again[0][k], episodes[1][k], err_msg=k)
+
+
+def test_contact_forces_equal_mj_contact_force():
+    scene, init, segment = episode.compiled_functions(SCENARIO, CFG)
+    raw = jnp.asarray(np.stack([episode.seed_key(s) for s in SEEDS]))
+    params, carry, run_keys = init(raw)
+    carry, _ = segment(params, carry, run_keys, jnp.arange(5, dtype=jnp.int32))
+    checked = 0
+    for b in range(len(SEEDS)):
+        d = jax.tree.map(lambda x: x[b], carry.d)
+        m_ep = episode.episode_model(scene, jax.tree.map(lambda x: x[b], params))
+        con = jax.jit(lambda mm, dd: episode.extract_contacts(
+            mm, dd, scene.geom_is_arm, scene.geom_is_object, CFG.max_contacts, CFG.slip_speed, CFG.separating_speed))(m_ep, d)
+        d_mj = mjx.get_data(scene.mj_model, d)
+        n_active = int(np.asarray(con.valid).sum())
+        assert d_mj.ncon == n_active > 0
+        f6 = np.zeros(6)
+        for i in range(d_mj.ncon):
+            mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
+            frame = d_mj.contact[i].frame.reshape(3, 3)
+            np.testing.assert_allclose(con.force[i], frame.T @ f6[:3], atol=1e-4, rtol=1e-4)
+            np.testing.assert_allclose(con.pos[i], d_mj.contact[i].pos, atol=1e-6)
+            bodies = scene.mj_model.geom_bodyid[[d_mj.contact[i].geom1, d_mj.contact[i].geom2]]
+            np.testing.assert_array_equal(con.bodies[i], bodies)
+            checked += 1
+    assert checked >= 8
+
+
+def test_diverged_episodes_are_redrawn_and_counted(monkeypatch):
+    real = record_mod.simulate_batch
+    calls = []
+
+    def flaky(scenario, cfg, seeds, progress=None):
+        records, friction, finite = real(scenario, cfg, seeds, progress)
+        calls.append(list(seeds))
+        if len(calls) == 1:
+            finite = finite.copy()
+            finite[0] = False  # pretend the first episode went non-finite
+        return records, friction, finite
+
+    monkeypatch.setattr(record_mod, "simulate_batch", flaky)
+    episodes, info = record_episodes(SCENARIO, CFG, SEEDS)
+    assert info["diverged_redraws"] == 1 and info["diverged_seeds"] == [SEEDS[0]]
+    replacement = episode.derived_seed(SEEDS[0], 1)
+    assert info["seeds"] == [replacement, SEEDS[1]] and calls[1] == [replacement]
+    assert len(episodes) == 2 and all(e is not None for e in episodes)
+
+
+def test_progress_counts_frames():
+    seen = []
+    record_episodes(SCENARIO, CFG, [5], progress=seen.append)  # CFG: no new compile
+    assert sum(seen) == CFG.frames_per_episode and len(seen) == 2  # 10 frames: 4 settle + 6
+
+
+@pytest.mark.parametrize("bad", [
+    lambda: record_episodes("no-such-scene", CFG, [0]),
+    lambda: record_episodes(SCENARIO, CFG, []),
+    lambda: record_episodes(SCENARIO, CFG, [-1]),
+    lambda: record_episodes(SCENARIO, {"image_size": 64}, [0]),
+    lambda: SimConfig(substeps_per_frame=10),  # 10 * 2 ms != 1 / 20 Hz
+    lambda: SimConfig(image_size=128),  # splat size mismatch
+    lambda: SimConfig(solver="PGS"),
+    lambda: SimConfig(friction_range=(0.5, 0.1)),
+])
+def test_bad_input_raises_value_error(bad):
+    with pytest.raises(ValueError):
+        bad()
+
+
+def test_scenarios_and_presets():
+    assert SCENARIOS == ("flashlight-box", "flashlight-coca", "waterbottle-coca", "fea-flashlight")
+    paper = SimConfig.paper()
+    assert paper.image_size == 256 and 300 <= paper.frames_per_episode <= 600
+    assert (paper.splat.height, paper.splat.width) == (256, 256)
+    demo = SimConfig.demo()
+    assert demo.image_size == 64 and demo.splat.height == 64
