@@ -117,7 +117,7 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
     if "tokenizer" in stages:
         from experiments import eval_tokenizer, make_tokens, train_tokenizer
 
-        steps = 200 if quick else 700
+        steps = 200 if quick else 500
 
         def tokenizer_stage():
             args = train_tokenizer.parse_args(["--config", "small", "--out", tok_run, "--set", "data.source=dataset",
@@ -132,7 +132,7 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         from experiments import eval as eval_mod
         from experiments import train as train_mod
 
-        steps = 150 if quick else 600
+        steps = 120 if quick else 300
 
         def world_model_stage():
             config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}"])

@@ -87,7 +87,8 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     dataset = open_dataset(config["data"]["root"])
     train_archives, held_archives = split_archives(dataset, config)
     if not held_archives:
-        raise ValueError(f"{run_dir}: the run holds out no archive (data.holdout_every=0); nothing to evaluate on")
+        raise ValueError(f"{run_dir}: the run holds out no archive (data.holdout_every="
+                         f"{config['data']['holdout_every']} over {len(train_archives)} archives); nothing to evaluate on")
     t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
 
     # Contact-event threshold from the true splats of training archives.

@@ -6,7 +6,8 @@ CONFIG = {
     # Episodes generated per scenario; they go into ceil(episodes / episodes_per_archive) archives.
     "episodes_per_scenario": 8,
     # Episodes per <scenario>_<NN>.zip (the last archive of a scenario may hold fewer).
-    "episodes_per_archive": 4,
+    # 2 per archive -> 4 archives per scenario: the trainers hold out every 4th for evaluation.
+    "episodes_per_archive": 2,
     # Environments simulated together (SimConfig.batch_size) = episodes per record_episodes call;
     # a call never spans two archives. Host memory per call ~ batch_size x one episode's arrays.
     "batch_size": 4,
