@@ -31,6 +31,7 @@ from chronodreamer_jax import model as wm
 from chronodreamer_jax import tokenizer as tok
 from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.data import open_dataset
+from chronodreamer_jax.data import windows
 from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.metrics import psnr, ssim
@@ -50,14 +51,9 @@ def load_world_model(run_dir: str, step: int | None = None):
 
 
 def split_archives(dataset, config: dict):
-    """The training run's (train, held-out) archives: every ``holdout_every``-th of a scenario."""
-    every = config["data"]["holdout_every"]
-    wanted = [s for s in config["data"]["scenarios"].split(",") if s] or list(dataset.scenarios)
-    train, held = [], []
-    for scenario in wanted:
-        for i, archive in enumerate(dataset.archives_of(scenario)):
-            (held if every and i % every == every - 1 else train).append(archive)
-    return train, held
+    """The training run's (train, held-out) archives (its ``data.holdout_every`` rule)."""
+    scenarios = [s for s in config["data"]["scenarios"].split(",") if s]
+    return windows.split_archives(dataset, config["data"]["holdout_every"], scenarios)
 
 
 def _episode_frames(archive, field: str, frames: np.ndarray) -> np.ndarray:

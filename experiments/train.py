@@ -34,7 +34,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from chronodreamer_jax import model as wm
 from chronodreamer_jax import train_utils
 from chronodreamer_jax.config import apply_overrides
-from chronodreamer_jax.data.windows import LoaderConfig, WindowLoader, streams_from_dataset, synthetic_streams
+from chronodreamer_jax.data.windows import (
+    LoaderConfig, WindowLoader, split_archives, streams_from_dataset, synthetic_streams,
+)
 from experiments.configs.world_model import get_config
 
 
@@ -94,15 +96,8 @@ def build_data(config: dict, model_cfg: wm.WorldModelConfig, process_index: int 
         from chronodreamer_jax.data import open_dataset
 
         dataset = open_dataset(data["root"])
-        wanted = [s for s in data["scenarios"].split(",") if s] or list(dataset.scenarios)
-        unknown = sorted(set(wanted) - set(dataset.scenarios))
-        if unknown:
-            raise ValueError(f"data.scenarios: {unknown} not in {data['root']} (has {sorted(dataset.scenarios)})")
-        train_archives, held_archives = [], []
-        for scenario in wanted:
-            for i, archive in enumerate(dataset.archives_of(scenario)):
-                every = data["holdout_every"]
-                (held_archives if every and i % every == every - 1 else train_archives).append(archive)
+        scenarios = [s for s in data["scenarios"].split(",") if s]
+        train_archives, held_archives = split_archives(dataset, data["holdout_every"], scenarios)
         if not train_archives:
             raise ValueError(f"no training archives left in {data['root']} after holding out every "
                              f"{data['holdout_every']}-th archive")

@@ -69,12 +69,12 @@ def dataset_frames(root: str, holdout_every: int, num_eval: int, seed: int):
     uint8 ``(N, H, W, 3)``; every ``holdout_every``-th archive of each scenario is held out (the
     world model's trainer holds out the same ones)."""
     from chronodreamer_jax.data import open_dataset
+    from chronodreamer_jax.data.windows import split_archives
 
     dataset = open_dataset(root)
     parts = {"train": {"rgb": [], "splat": []}, "held": {"rgb": [], "splat": []}}
-    for scenario in dataset.scenarios:
-        for i, archive in enumerate(dataset.archives_of(scenario)):
-            split = "held" if holdout_every and i % holdout_every == holdout_every - 1 else "train"
+    for split, archives in zip(("train", "held"), split_archives(dataset, holdout_every)):
+        for archive in archives:
             parts[split]["rgb"].append(archive.frames("rgb_ego"))
             parts[split]["splat"].append(archive.frames("contact_splat"))
     dataset.close()

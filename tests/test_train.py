@@ -157,3 +157,21 @@ def test_eight_host_devices_give_the_same_loss_as_one():
     assert len(result["one"]) == 4
     np.testing.assert_allclose(result["eight"], result["one"], atol=1e-5, rtol=0)
     np.testing.assert_allclose(result["eight_fsdp"], result["one"], atol=1e-5, rtol=0)
+
+
+def test_split_archives_holds_out_every_nth_archive_per_scenario():
+    from chronodreamer_jax.data.windows import split_archives
+
+    class FakeDataset:
+        root = "root"
+        scenarios = ["a", "b"]
+
+        def archives_of(self, scenario):
+            return [f"{scenario}{i}" for i in range(5 if scenario == "a" else 2)]
+
+    train, held = split_archives(FakeDataset(), 2)
+    assert held == ["a1", "a3", "b1"] and train == ["a0", "a2", "a4", "b0"]
+    assert split_archives(FakeDataset(), 0)[1] == []
+    assert split_archives(FakeDataset(), 2, ["b"]) == (["b0"], ["b1"])
+    with pytest.raises(ValueError, match=r"scenarios \['c'\] not in root"):
+        split_archives(FakeDataset(), 2, ["c"])

@@ -242,6 +242,21 @@ class WindowLoader:
             self._queue = None
 
 
+def split_archives(dataset, holdout_every: int, scenarios: Sequence[str] | None = None):
+    """``(train, held_out)`` archives: every ``holdout_every``-th archive of each scenario (by index
+    order) is held out; ``0`` holds out none. The tokenizer and world-model trainers and the
+    evaluations all use this one rule, so they agree on what is held out."""
+    wanted = list(scenarios) if scenarios else list(dataset.scenarios)
+    unknown = sorted(set(wanted) - set(dataset.scenarios))
+    if unknown:
+        raise ValueError(f"scenarios {unknown} not in {dataset.root} (has {sorted(dataset.scenarios)})")
+    train, held = [], []
+    for scenario in wanted:
+        for i, archive in enumerate(dataset.archives_of(scenario)):
+            (held if holdout_every and i % holdout_every == holdout_every - 1 else train).append(archive)
+    return train, held
+
+
 def streams_from_dataset(dataset, vocab_size: int, tokens_per_frame: int | None = None,
                          archives: Sequence | None = None) -> list[TokenStream]:
     """Token streams of a DreamerBench dataset (``chronodreamer_jax.data.open_dataset``).
