@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax import model as wm
+from chronodreamer_jax import viz
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -57,9 +58,7 @@ def teacher_forced_metrics(params, cfg: wm.WorldModelConfig, batch: dict, key) -
 
 def contact_event_scores(splats) -> np.ndarray:
     """``(..., H, W, 3)`` splats (uint8 or float in [0, 1]) -> ``(...)`` mean red channel."""
-    x = np.asarray(splats)
-    x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
-    return x[..., 0].mean(axis=(-1, -2))
+    return viz.to_float01(splats)[..., 0].mean(axis=(-1, -2))
 
 
 def precision_recall_f1(predicted, actual) -> dict:

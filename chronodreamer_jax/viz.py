@@ -16,6 +16,12 @@ def to_uint8(image) -> np.ndarray:
     return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def to_float01(image) -> np.ndarray:
+    """``(..., H, W, 3)`` uint8 or float -> float32 in ``[0, 1]`` (uint8 divided by 255)."""
+    image = np.asarray(image)
+    return image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+
+
 def image_grid(rows: Sequence[Sequence[np.ndarray]], pad: int = 2, background: int = 255) -> np.ndarray:
     """Tiles rows of equally sized ``(H, W, 3)`` images into one uint8 image with ``pad`` pixels between."""
     rows = [[to_uint8(im) for im in row] for row in rows]

@@ -180,7 +180,7 @@ def main(argv=None):
         if "checkpoints" in root or os.path.basename(root) == "data":
             continue
         for name in sorted(files):
-            if name.endswith((".png", ".gif", ".json")) and "checkpoints" not in root:
+            if name.endswith((".png", ".gif", ".json")):
                 print(f"  {os.path.join(root, name)}")
     print(f"summary: {path} (total {summary['total_seconds']} s)")
     return summary

@@ -42,7 +42,7 @@ from experiments.eval import _episode_frames, load_world_model, split_archives
 def sim_config_of(dataset, scenario: str) -> SimConfig:
     """The simulator settings the dataset was generated with (its metadata), for the closed loop."""
     meta = dataset.archives_of(scenario)[0].metadata
-    sim = dict(meta.get("sim_config") or meta.get("sim") or {})
+    sim = dict(meta.get("sim") or {})
     base = SimConfig()
     fields = {f.name for f in dataclasses.fields(SimConfig)}
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in sim.items() if k in fields and k != "splat"}

@@ -52,6 +52,8 @@ def test_image_grid_tiles_with_padding_and_checks_shapes(tmp_path):
     np.testing.assert_array_equal(np.asarray(Image.open(path)), grid)
     gif = viz.save_gif(str(tmp_path / "a.gif"), np.stack([a, b, a]))
     assert Image.open(gif).n_frames == 3
+    np.testing.assert_allclose(viz.to_float01(np.array([0, 51, 255], np.uint8)), [0.0, 0.2, 1.0])
+    assert viz.to_float01(b).dtype == np.float32 and viz.to_uint8(viz.to_float01(grid)).tolist() == grid.tolist()
     with pytest.raises(ValueError, match="save_gif needs"):
         viz.save_gif(str(tmp_path / "b.gif"), a)
 

@@ -29,6 +29,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from chronodreamer_jax import viz
+from chronodreamer_jax.evaluation import contact_event_scores
 from chronodreamer_jax.planner.prompt import LLM_PROMPT_TEMPLATE
 
 log = logging.getLogger(__name__)
@@ -86,19 +87,13 @@ class Judge(Protocol):
     def __call__(self, candidates: Candidates) -> Verdict: ...
 
 
-def _as_float_images(x) -> np.ndarray:
-    x = np.asarray(x)
-    return x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
-
-
 def contact_scores(pred_splat) -> np.ndarray:
     """``(N, T_f, H, W, 3)`` -> ``(N,)``: the red-channel mass of the predicted contact splats.
 
     Red is the clipped force magnitude, so its sum over the image is roughly "how much force over
     how much area"; the score is its mean over the future frames, per pixel (in ``[0, 1]``).
     """
-    splat = _as_float_images(pred_splat)
-    return splat[..., 0].mean(axis=(1, 2, 3))
+    return contact_event_scores(pred_splat).mean(axis=1)
 
 
 @dataclasses.dataclass
@@ -214,7 +209,7 @@ def validate_reply(reply: dict) -> dict:
 
 def tile_frames(frames) -> np.ndarray:
     """``(T, H, W, 3)`` -> one ``(H, T*W + pads, 3)`` uint8 strip, frames left to right."""
-    return viz.image_grid([list(_as_float_images(frames))], pad=2, background=255)
+    return viz.image_grid([list(viz.to_float01(frames))], pad=2, background=255)
 
 
 def png_data_url(image) -> str:
