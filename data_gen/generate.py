@@ -1,9 +1,20 @@
 """Generating DreamerBench: config -> SimConfig, archive plan, resumable atomic generation.
 
 The simulator is reached through a *backend*: any object with ``SimConfig`` (a dataclass with
-``demo()`` / ``paper()``), ``SCENARIOS`` and ``record_episodes(scenario, cfg, seeds, progress)``;
-the default is ``chronodreamer_jax.sim`` (imported only when needed, so the tests can inject a
-fake one and need no MJX).
+``demo()`` / ``paper()``), ``SCENARIOS``, ``record_episodes(scenario, cfg, seeds, progress)`` and
+optionally ``derived_seed(seed, attempt)`` (its redraw seeds; default: the simulator's); the
+default is ``chronodreamer_jax.sim`` (imported only when needed, so the tests can inject a fake
+one and need no MJX).
+
+Batching: the episodes of consecutive archives of one scenario that are still to do are
+simulated together, ``batch_size`` per ``record_episodes`` call (a call is one scene, so it never
+spans two scenarios), and split back into their archives; with ``episodes_per_archive <
+batch_size`` the simulator thus fills its batch instead of padding it. Episode seeds do not
+depend on the batching, and neither does the metadata (``generation.batch_size`` records the
+config's value, as before): a dataset is the same, byte for byte, as one generated with calls
+that each hold episodes of one archive only. A redraw (``diverged_seeds``) is attributed to the
+archive whose requested seed it descends from; an archive is committed as soon as its last
+episode has been written.
 """
 
 from __future__ import annotations
@@ -284,36 +295,58 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
         log(f"{len(skipped)} of {len(plans)} archives already complete in {out}; generating the other {len(todo)}")
 
     frames = sim_cfg.frames_per_episode
+    batch_size = config["batch_size"]
     bar = _Progress(sum(len(p.episodes) for p in todo) * frames, sum(len(p.episodes) for p in todo), progress)
     written = []
     version = layout.code_version()
     start = time.perf_counter()
     pipe = _WritePipeline()
+    derive = _DerivedSeeds(backend)
+    states: dict[str, _ArchiveState] = {}  # archives with a writer open, not yet committed
     try:
-        for plan in todo:
-            path = out / plan.name
-            used_seeds, redraws, diverged, sim_info = [], 0, [], None
-            writer = pipe.open(ArchiveWriter(path, config["compression"], config["compress_level"]))
-            for lo in range(0, len(plan.seeds), config["batch_size"]):
-                seeds = list(plan.seeds[lo:lo + config["batch_size"]])
-                report = bar.call(len(seeds) * frames)
-                episodes, info = backend.record_episodes(plan.scenario, sim_cfg, seeds, progress=report)
-                if len(episodes) != len(seeds):
-                    raise RuntimeError(f"record_episodes returned {len(episodes)} episodes for {len(seeds)} seeds")
-                used_seeds += [int(s) for s in info.get("seeds", seeds)]
-                redraws += int(info.get("diverged_redraws", 0))
-                diverged += [int(s) for s in info.get("diverged_seeds", [])]
-                sim_info = sim_info or _jsonable_info(info)
+        for call in pack_calls(todo, batch_size):
+            # Open (create the temporary file of) each archive before its first episode is simulated.
+            for plan, _ in call:
+                if plan.name not in states:
+                    writer = pipe.open(ArchiveWriter(out / plan.name, config["compression"], config["compress_level"]))
+                    states[plan.name] = _ArchiveState(plan, writer)
+            scenario = call[0][0].scenario
+            seeds = [plan.seeds[pos] for plan, pos in call]
+            report = bar.call(len(seeds) * frames)
+            episodes, info = backend.record_episodes(scenario, sim_cfg, seeds, progress=report)
+            if len(episodes) != len(seeds):
+                raise RuntimeError(f"record_episodes returned {len(episodes)} episodes for {len(seeds)} seeds")
+            used = [int(s) for s in info.get("seeds", seeds)]
+            if len(used) != len(seeds):
+                raise RuntimeError(f"record_episodes returned {len(used)} used seeds for {len(seeds)} seeds")
+            for j, attempt, seed in _attribute_diverged(scenario, info, seeds, used, derive):
+                plan, pos = call[j]
+                # Sorted when the archive is complete into the order record_episodes reports when
+                # the archive is simulated alone in calls of batch_size from its first episode
+                # (call by call, then redraw round, then episode), so that diverged_seeds is the
+                # same however the archive's episodes were spread over calls.
+                states[plan.name].diverged.append(((pos // batch_size, attempt, pos), seed))
+            segments, finished = [], []
+            for lo, hi in _runs(call):
+                state = states[call[lo][0].name]
+                state.used_seeds += used[lo:hi]
+                state.sim_info = state.sim_info or _jsonable_info(info)
                 meta = None
-                if lo + config["batch_size"] >= len(plan.seeds):
-                    meta = _archive_metadata(plan, config, sim_cfg, used_seeds, redraws, diverged, sim_info,
-                                             version, prints[plan.name])
-                    written.append(path)
-                pipe.write(writer, episodes, meta)  # on the writer thread; the next call starts now
-                del episodes
-                report.finish(len(seeds))
-            if redraws:
-                bar.note(f"{plan.name}: {redraws} diverged episode(s) re-drawn from derived seeds")
+                if len(state.used_seeds) == len(state.plan.seeds):
+                    diverged = [seed for _, seed in sorted(state.diverged)]
+                    meta = _archive_metadata(state.plan, config, sim_cfg, state.used_seeds, len(diverged), diverged,
+                                             state.sim_info, version, prints[state.plan.name])
+                    written.append(state.writer.path)
+                    finished.append(state)
+                segments.append((state.writer, episodes[lo:hi], meta))
+            pipe.write(segments)  # on the writer thread; the next call starts now
+            del episodes, segments
+            report.finish(len(seeds))
+            for state in finished:
+                del states[state.plan.name]
+                if state.diverged:
+                    bar.note(f"{state.plan.name}: {len(state.diverged)} diverged episode(s) re-drawn from "
+                             "derived seeds")
         pipe.close()
     except BaseException:
         pipe.abort()
@@ -323,6 +356,103 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
     seconds = time.perf_counter() - start
     return {"written": written, "skipped": [out / p.name for p in skipped], "seconds": seconds,
             "frames": sum(len(p.episodes) for p in todo) * frames}
+
+
+def pack_calls(todo: Sequence[ArchivePlan], batch_size: int) -> list[list[tuple[ArchivePlan, int]]]:
+    """The ``record_episodes`` calls for ``todo``: lists of (archive, episode position in it).
+
+    Consecutive archives of one scenario share calls of up to ``batch_size`` episodes, in archive
+    then episode order, so the simulator pads only a scenario's last call; a call never holds
+    two scenarios (it simulates one scene).
+    """
+    calls: list[list[tuple[ArchivePlan, int]]] = []
+    current: list[tuple[ArchivePlan, int]] = []
+    for plan in todo:
+        if current and current[0][0].scenario != plan.scenario:
+            calls.append(current)
+            current = []
+        for pos in range(len(plan.seeds)):
+            if len(current) == batch_size:
+                calls.append(current)
+                current = []
+            current.append((plan, pos))
+    if current:
+        calls.append(current)
+    return calls
+
+
+def _runs(call: list[tuple[ArchivePlan, int]]) -> list[tuple[int, int]]:
+    """The [lo, hi) position ranges of a call that belong to one archive each, in order."""
+    bounds = [j for j in range(1, len(call)) if call[j][0].name != call[j - 1][0].name]
+    return list(zip([0, *bounds], [*bounds, len(call)]))
+
+
+@dataclasses.dataclass
+class _ArchiveState:
+    """An archive being generated: its writer and what its simulated episodes reported so far."""
+
+    plan: ArchivePlan
+    writer: ArchiveWriter
+    used_seeds: list[int] = dataclasses.field(default_factory=list)
+    diverged: list[tuple[tuple[int, int, int], int]] = dataclasses.field(default_factory=list)  # (order key, seed)
+    sim_info: dict | None = None
+
+
+class _DerivedSeeds:
+    """The backend's ``derived_seed(seed, attempt)`` (the seed that replaces ``seed`` after
+    ``attempt`` diverged draws): ``backend.derived_seed`` if it has one, else the simulator's.
+    Looked up only when a diverged seed is not a requested one, so that a fake backend whose
+    redraws are all first draws needs no MJX."""
+
+    def __init__(self, backend):
+        self._backend = backend
+        self._fn = None
+
+    def __call__(self, seed: int, attempt: int) -> int:
+        if self._fn is None:
+            self._fn = getattr(self._backend, "derived_seed", None)
+            if self._fn is None:
+                with contextlib.redirect_stdout(sys.stderr):  # as in default_backend
+                    from chronodreamer_jax.sim.record import derived_seed
+                self._fn = derived_seed
+        return int(self._fn(seed, attempt))
+
+
+def _attribute_diverged(scenario: str, info: dict, seeds: list[int], used: list[int],
+                        derive: Callable[[int, int], int]) -> list[tuple[int, int, int]]:
+    """(position in the call, attempt, seed) of each diverged seed a record_episodes call reported.
+
+    Position i's redraw chain is ``seeds[i], derive(seeds[i], 1), derive(seeds[i], 2), ...``: a
+    diverged seed is attempt 0 of the position that requested it, or attempt k of the position
+    whose chain holds it (only positions that did not end on their requested seed have redrawn;
+    a chain has at most as many diverged draws as the call reported).
+    """
+    diverged = [int(s) for s in info.get("diverged_seeds", [])]
+    count = int(info.get("diverged_redraws", len(diverged)))
+    if count != len(diverged):
+        raise RuntimeError(f"{scenario}: record_episodes reported {count} diverged redraws but "
+                           f"{len(diverged)} diverged seeds")
+    first: dict[int, list[int]] = {}
+    for i, seed in enumerate(seeds):
+        first.setdefault(int(seed), []).append(i)
+    later: dict[int, list[tuple[int, int]]] | None = None
+    out = []
+    for seed in diverged:
+        if first.get(seed):
+            out.append((first[seed].pop(0), 0, seed))
+            continue
+        if later is None:
+            later = {}
+            for i, requested in enumerate(seeds):
+                if used[i] != int(requested):
+                    for attempt in range(1, len(diverged)):
+                        later.setdefault(derive(int(requested), attempt), []).append((i, attempt))
+        if not later.get(seed):
+            raise RuntimeError(f"{scenario}: record_episodes reported diverged seed {seed}, which is neither a "
+                               "requested seed nor a seed derived from one")
+        i, attempt = later[seed].pop(0)
+        out.append((i, attempt, seed))
+    return out
 
 
 class _Interrupted(Exception):
@@ -348,22 +478,25 @@ class _WritePipeline:
         self._writers.append(writer)
         return writer
 
-    def write(self, writer: ArchiveWriter, episodes: list, metadata: dict | None) -> None:
-        """Queues ``episodes`` for ``writer``, then (``metadata`` given) its commit."""
+    def write(self, segments: list[tuple[ArchiveWriter, list, dict | None]]) -> None:
+        """Queues one call's episodes as one job: per (writer, episodes, metadata) segment, in
+        order, the episodes for ``writer``, then (``metadata`` given) its commit. One job per call
+        (not per archive) so that the next call is not held up by the first archive's write."""
         self._wait()
-        self._pending = self._pool.submit(self._job, writer, episodes, metadata)
+        self._pending = self._pool.submit(self._job, segments)
 
-    def _job(self, writer, episodes, metadata):
-        try:
-            for episode in episodes:
-                if self._stop.is_set() or (metadata is None and self._stop_partial.is_set()):
-                    raise _Interrupted(f"{writer.path}: interrupted")
-                writer.add_episode(episode)
-            if metadata is not None:
-                writer.finish(metadata)
-        except BaseException as err:
-            writer.abort(type(err), err, None)
-            raise
+    def _job(self, segments):
+        for writer, episodes, metadata in segments:
+            try:
+                for episode in episodes:
+                    if self._stop.is_set() or (metadata is None and self._stop_partial.is_set()):
+                        raise _Interrupted(f"{writer.path}: interrupted")
+                    writer.add_episode(episode)
+                if metadata is not None:
+                    writer.finish(metadata)
+            except BaseException as err:
+                writer.abort(type(err), err, None)
+                raise
 
     def _wait(self) -> None:
         if self._pending is not None:

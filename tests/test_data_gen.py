@@ -343,3 +343,151 @@ def test_writing_overlaps_the_next_simulation(tmp_path, monkeypatch):
     # The second simulation starts while the first episode is still being written.
     assert events.index(("sim", 1)) < events.index(("written", "flashlight_box_00.zip", 0))
     assert validate.validate_dataset(tmp_path / "data").ok
+
+
+# ---------------------------------------------------------------------------------------------
+# record_episodes calls spanning archives.
+
+
+class ChainBackend(FakeBackend):
+    """Re-draws as the real record_episodes does: rounds of up to ``cfg.batch_size`` pending
+    episodes, a diverged one (here: the seed is divisible by 3) re-queued with
+    ``derived_seed(requested, attempt)``, so that an episode may diverge several times."""
+
+    @staticmethod
+    def derived_seed(seed, attempt):
+        return (seed * 1_000_003 + attempt * 7_919) % 2**31
+
+    def record_episodes(self, scenario, cfg, seeds, progress=None):
+        self.calls.append((scenario, tuple(seeds)))
+        used, attempts, diverged, episodes = list(seeds), [0] * len(seeds), [], [None] * len(seeds)
+        pending = list(range(len(seeds)))
+        while pending:
+            batch, pending = pending[:cfg.batch_size], pending[cfg.batch_size:]
+            for i in batch:
+                progress(cfg.frames_per_episode)
+                if used[i] % 3 == 0:
+                    diverged.append(used[i])
+                    attempts[i] += 1
+                    used[i] = self.derived_seed(seeds[i], attempts[i])
+                    pending.append(i)
+                else:
+                    episodes[i] = fake_episode(used[i], scenario, cfg.frames_per_episode, cfg.image_size,
+                                               cfg.max_contacts)
+        return episodes, {"seeds": used, "requested_seeds": list(seeds), "diverged_redraws": len(diverged),
+                          "diverged_seeds": diverged, "frame_rate": cfg.frame_rate, "solver": cfg.solver}
+
+
+def _per_archive_calls(todo, batch_size):
+    """The packing before calls could span archives: each archive alone, batch_size per call."""
+    return [[(plan, pos) for pos in range(lo, min(lo + batch_size, len(plan.seeds)))]
+            for plan in todo for lo in range(0, len(plan.seeds), batch_size)]
+
+
+def _without_batching(meta):
+    """An archive's metadata less the entries that describe the batching (and so the fingerprint)."""
+    meta = json.loads(json.dumps(meta))
+    for entry in ("batch_size", "fingerprint"):
+        meta["generation"].pop(entry)
+    meta["sim"].pop("batch_size")
+    return meta
+
+
+def test_calls_spanning_archives_give_the_same_archives(tmp_path):
+    one, _ = _run(tmp_path / "one", "episodes_per_archive=1", "batch_size=1")
+    two, backend = _run(tmp_path / "two", "episodes_per_archive=1", "batch_size=2")
+    # 3 archives of 1 episode per scenario -> calls of episodes (0, 1) and (2,), one scenario each.
+    assert backend.calls == [(s, tuple(derive_seed(0, s, e) for e in episodes))
+                             for s in SCENARIOS for episodes in ((0, 1), (2,))]
+    assert [p.name for p in one["written"]] == [p.name for p in two["written"]]
+    assert len(two["written"]) == 12 and one["frames"] == two["frames"] == 12 * 6
+    a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
+    for name in (p.name for p in one["written"]):
+        x, y = a.archive(name), b.archive(name)
+        assert x.num_episodes == y.num_episodes == 1
+        for key in EPISODE_KEYS:
+            np.testing.assert_array_equal(x.episode(0)[key], y.episode(0)[key])
+        assert _without_batching(x.metadata) == _without_batching(y.metadata), name
+        assert y.metadata["generation"]["batch_size"] == 2
+    # fea-flashlight's episode 1 (seed divisible by 5) is re-drawn in the call it shares with
+    # episode 0: the redraw belongs to archive _01 only.
+    s0, s1 = (derive_seed(0, "fea-flashlight", e) for e in (0, 1))
+    assert s1 % 5 == 0 and s0 % 5 != 0
+    first, second = (b.archive(f"fea_flashlight_0{i}.zip").metadata for i in (0, 1))
+    assert (first["seeds"], first["diverged_redraws"], first["diverged_seeds"]) == ([s0], 0, [])
+    assert (second["seeds"], second["diverged_redraws"], second["diverged_seeds"]) == ([s1 + 1], 1, [s1])
+    assert validate.validate_dataset(tmp_path / "two").ok
+
+
+def test_redraws_in_calls_spanning_archives_are_kept_with_their_archive(tmp_path, monkeypatch):
+    # 7 episodes in archives of 3 (3, 3, 1), calls of 2: calls (0, 1), (2 | 3), (4, 5), (6) per
+    # scenario. Reference: the same config simulated one archive at a time (the old packing).
+    # With seed 3, an archive's redraws come back from the packed calls in another order than
+    # from its own calls, and a call spanning two archives re-draws its second archive's episode.
+    sets = ("episodes_per_scenario=7", "episodes_per_archive=3", "batch_size=2", "seed=3")
+    _, backend = _run(tmp_path / "packed", *sets, backend=ChainBackend())
+    assert [len(seeds) for _, seeds in backend.calls] == [2, 2, 2, 1] * len(SCENARIOS)
+    with monkeypatch.context() as patch:
+        patch.setattr(gen, "pack_calls", _per_archive_calls)
+        _, alone = _run(tmp_path / "alone", *sets, backend=ChainBackend())
+    assert [len(seeds) for _, seeds in alone.calls] == [2, 1, 2, 1, 1] * len(SCENARIOS)
+    names = sorted(p.name for p in (tmp_path / "alone").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "packed").iterdir()) and len(names) == 12
+    for name in names:
+        assert (tmp_path / "packed" / name).read_bytes() == (tmp_path / "alone" / name).read_bytes(), name
+    # The data has what the test is about: episodes re-drawn (some more than once) in a call
+    # holding two archives, recorded in their own archive's metadata.
+    ds = open_dataset(tmp_path / "packed")
+    chain = ChainBackend.derived_seed
+    spanning_redraws = 0
+    for scenario in SCENARIOS:
+        metas = [ds.archive(archive_name(scenario, i)).metadata for i in range(3)]
+        for meta in metas:
+            chains = {s: [s, *(chain(s, k) for k in range(1, 8))] for s in meta["requested_seeds"]}
+            redrawn = [s for s in meta["requested_seeds"] if s % 3 == 0]
+            assert meta["diverged_redraws"] == len(meta["diverged_seeds"]) >= len(redrawn)
+            assert all(any(d in c for c in chains.values()) for d in meta["diverged_seeds"])
+            assert meta["seeds"] == [next(x for x in chains[s] if x % 3) for s in meta["requested_seeds"]]
+        spanning_redraws += metas[1]["requested_seeds"][0] % 3 == 0  # in the call (_00's 2 | _01's 0)
+    every = [ds.archive(name).metadata for name in names]
+    assert spanning_redraws and any(set(m["diverged_seeds"]) - set(m["requested_seeds"]) for m in every)
+    assert validate.validate_dataset(tmp_path / "packed").ok
+
+
+def test_resume_batches_only_missing_archives_across_gaps(tmp_path, capsys):
+    out = tmp_path / "data"
+    sets = ("episodes_per_archive=1", "batch_size=2")
+    _run(out, *sets)
+    kept = {p.name: p.read_bytes() for p in out.iterdir()}
+    for name in ("flashlight_box_00.zip", "flashlight_box_02.zip", "fea_flashlight_01.zip"):
+        (out / name).unlink()
+    result, backend = _run(out, *sets)
+    assert sorted(p.name for p in result["written"]) == [
+        "fea_flashlight_01.zip", "flashlight_box_00.zip", "flashlight_box_02.zip"]
+    # flashlight-box's missing _00 and _02 share one call; fea-flashlight gets its own.
+    box = [derive_seed(0, "flashlight-box", e) for e in (0, 2)]
+    assert backend.calls == [("flashlight-box", tuple(box)),
+                             ("fea-flashlight", (derive_seed(0, "fea-flashlight", 1),))]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == kept
+    # The progress bar counts every episode and frame once when calls span archives.
+    argv = ["--out", str(tmp_path / "cli"), "--scenarios", "flashlight-box,fea-flashlight",
+            *sum((["--set", s] for s in SMALL + ["episodes_per_archive=1", "batch_size=2"]), [])]
+    assert cli.main(argv, backend=FakeBackend()) == 0
+    err = capsys.readouterr().err
+    assert "episodes 6/6" in err and "36/36" in err
+
+
+def test_crash_after_a_call_spanning_archives_keeps_the_completed_one(tmp_path):
+    out = tmp_path / "data"
+    # flashlight-box: archives _00 (episodes 0, 1) and _01 (2, 3); calls (0, 1 | 2) and (3).
+    sets = ("episodes_per_scenario=4", "episodes_per_archive=2", "batch_size=3")
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        _run(out, *sets, backend=FakeBackend(fail_on_call=1), scenarios=["flashlight-box"])
+    assert sorted(p.name for p in out.iterdir()) == ["flashlight_box_00.zip"]  # no temporary file left
+    meta = open_dataset(out).archive("flashlight_box_00.zip").metadata
+    assert meta["requested_seeds"] == [derive_seed(0, "flashlight-box", e) for e in (0, 1)]
+    result, backend = _run(out, *sets, scenarios=["flashlight-box"])
+    assert [p.name for p in result["written"]] == ["flashlight_box_01.zip"] and len(backend.calls) == 1
+    _run(tmp_path / "fresh", *sets, scenarios=["flashlight-box"])
+    for path in out.iterdir():
+        assert path.read_bytes() == (tmp_path / "fresh" / path.name).read_bytes()

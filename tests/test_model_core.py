@@ -219,3 +219,80 @@ def test_padded_attention_equals_unpadded():
     ref_c = dot_product_attention(q, k, v, scale=0.3, causal=True, impl="einsum")
     got_c = padded_dot_product_attention(q, k, v, scale=0.3, is_causal=True, implementation="xla", multiple=8)
     np.testing.assert_allclose(np.asarray(got_c), np.asarray(ref_c), atol=1e-5)
+
+
+def test_tied_video_head_scores_against_the_input_embeddings():
+    cfg = CFG.replace(tie_video_head=True, init_std=1.0)
+    p = init(jax.random.key(1), cfg)
+    assert "video_head" not in p["heads"] and p["heads"]["video_bias"].shape == (2, cfg.factored_vocab_size)
+    assert count_params(p) == count_params(params_of(CFG)) - cfg.d_model * 2 * cfg.factored_vocab_size
+    p["heads"]["video_bias"] = jnp.arange(2 * cfg.factored_vocab_size, dtype=jnp.float32).reshape(2, -1) * 0.01
+    v, a, j = _inputs(cfg)
+    x = tr.trunk(p, cfg, v, a, j, train=False)
+    out = tr.heads(p, cfg, x)
+    # NumPy reference: LayerNorm(x) . E_k^T / sqrt(D) + b_k per video position.
+    xn = np.asarray(x, np.float64)[:, :, 1:]
+    mu, var = xn.mean(-1, keepdims=True), xn.var(-1, keepdims=True)
+    ln = p["heads"]["final_norm"]
+    h = (xn - mu) / np.sqrt(var + 1e-6) * np.asarray(ln["scale"]) + np.asarray(ln["bias"])
+    table = np.asarray(p["embed"]["factor_embed"], np.float64)  # (K, V_f, D)
+    ref = np.einsum("btsd,kvd->btskv", h, table) / np.sqrt(cfg.d_model) + np.asarray(p["heads"]["video_bias"])
+    np.testing.assert_allclose(out["video_logits"], ref, rtol=1e-4, atol=1e-4)
+    # The tied table gets gradient from the video loss through the head too.
+    g = jax.grad(lambda e: tr.heads({**p, "embed": {**p["embed"], "factor_embed": e}}, cfg, x)["video_logits"].sum())(
+        p["embed"]["factor_embed"])
+    assert float(jnp.abs(g).sum()) > 0
+
+
+def test_tied_video_head_copies_a_carried_embedding():
+    # Weight tying makes "predict the token whose embedding the trunk carries" the head's default:
+    # feed the head a trunk state equal to each token's own embedding and it ranks that token first.
+    cfg = CFG.replace(tie_video_head=True, init_std=1.0)
+    p = init(jax.random.key(2), cfg)
+    tokens = np.arange(cfg.factored_vocab_size ** 2, dtype=np.int32)[: cfg.T * cfg.S].reshape(1, cfg.T, cfg.S)
+    f = np.asarray(factorize(jnp.asarray(tokens), cfg))
+    table = np.asarray(p["embed"]["factor_embed"])
+    carried = table[0][f[..., 0]] + table[1][f[..., 1]]  # (1, T, S, D)
+    x = jnp.concatenate([jnp.zeros((1, cfg.T, 1, cfg.d_model)), jnp.asarray(carried)], axis=2)
+    pred = np.argmax(np.asarray(tr.heads(p, cfg, x)["video_logits"]), -1)
+    assert (pred == f).mean() > 0.95
+
+
+def params_of(cfg):
+    return jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
+
+
+def test_temporal_identity_init_sets_value_and_output_projections_only():
+    cfg = CFG.replace(temporal_identity_init=True)
+    p, base = init(jax.random.key(0), cfg), init(jax.random.key(0), CFG)
+    D, eye = cfg.d_model, np.eye(cfg.d_model)
+    qkv, out = np.asarray(p["blocks"]["temporal_qkv"]["kernel"]), np.asarray(p["blocks"]["temporal_out"]["kernel"])
+    assert qkv.shape == (cfg.num_layers, D, 3 * D)
+    for layer in range(cfg.num_layers):
+        np.testing.assert_array_equal(qkv[layer, :, 2 * D:], eye)
+        np.testing.assert_array_equal(out[layer], eye)
+    # Queries, keys and every other parameter are drawn exactly as without the flag.
+    np.testing.assert_array_equal(qkv[:, :, :2 * D], np.asarray(base["blocks"]["temporal_qkv"]["kernel"])[:, :, :2 * D])
+    np.testing.assert_array_equal(p["blocks"]["spatial_qkv"]["kernel"], base["blocks"]["spatial_qkv"]["kernel"])
+    # Still causal: a later frame's token does not change an earlier frame's output.
+    v, a, j = _inputs(cfg)
+    v2 = v.copy()
+    v2[:, -1] = (v2[:, -1] + 1) % cfg.vocab_size
+    o1, o2 = (apply(p, cfg, x, a, j)["video_logits"] for x in (v, v2))
+    np.testing.assert_allclose(o1[:, :-1], o2[:, :-1], atol=1e-5)
+    assert not np.allclose(o1[:, -1], o2[:, -1])
+
+
+def test_zero_init_residual_makes_each_block_start_as_identity_plus_temporal_mixing():
+    cfg = CFG.replace(zero_init_residual=True)
+    p = init(jax.random.key(0), cfg)
+    for name in ("spatial_out", "ffn_out"):
+        assert not np.any(np.asarray(p["blocks"][name]["kernel"]))
+    assert np.any(np.asarray(p["blocks"]["temporal_out"]["kernel"]))
+    # With temporal attention switched off too, the trunk is the embedding: every block is the identity.
+    q = jax.tree_util.tree_map(lambda x: x, p)
+    q["blocks"]["temporal_out"]["kernel"] = jnp.zeros_like(q["blocks"]["temporal_out"]["kernel"])
+    v, a, j = _inputs(cfg)
+    x = tr.trunk(q, cfg, v, a, j, train=False)
+    embedded = tr.embed(q, cfg, v, a, j)
+    np.testing.assert_allclose(x, embedded, atol=1e-6)

@@ -62,6 +62,15 @@ class WorldModelConfig:
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
     remat: bool = False  # rematerialize each block in the backward pass (less memory, ~1/3 more compute)
     init_std: float = 0.02
+    # Video logits as dot products with the input token embeddings (plus a bias) instead of a
+    # separate Dense head; off in the paper preset (its heads are not tied), on in the demo config.
+    tie_video_head: bool = False
+    # Temporal attention's value and output projections initialised to the identity (an init
+    # choice, no change to the equations); off in the paper preset, on in the demo config.
+    temporal_identity_init: bool = False
+    # Spatial-attention and FFN output projections initialised to zero (each block starts as the
+    # identity on its residual stream, as in Fixup / zero-init residual branches); an init choice.
+    zero_init_residual: bool = False
 
     def __post_init__(self):
         def bad(msg):

@@ -266,17 +266,25 @@ class Heads(nn.Module):
     cfg: WorldModelConfig
 
     @nn.compact
-    def __call__(self, x_BTPD):
+    def __call__(self, x_BTPD, factor_table_KVD=None):
         cfg = self.cfg
         dt = cfg.compute_dtype
-        B, T, P, _ = x_BTPD.shape
+        B, T, P, D = x_BTPD.shape
         K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
         h = nn.LayerNorm(dtype=dt, name="final_norm")(x_BTPD)
-        video = nn.Dense(K * Vf, dtype=dt, name="video_head")(h[:, :, 1:])
+        if cfg.tie_video_head:
+            # Logits against the input embedding table (weight tying): a trunk that carries a
+            # history token's embedding to a masked position predicts that token from the first
+            # step, so "unchanged" is cheap to learn and the head generalises to rare ids.
+            bias = self.param("video_bias", nn.initializers.zeros, (K, Vf))
+            video = jnp.einsum("btsd,kvd->btskv", h[:, :, 1:], factor_table_KVD.astype(dt)) / np.sqrt(D)
+            video = video.astype(f32) + bias
+        else:
+            video = nn.Dense(K * Vf, dtype=dt, name="video_head")(h[:, :, 1:])
         contact = nn.Dense(K * Vf, dtype=dt, name="contact_head")(h[:, :, 1:])
         joints = nn.Dense(cfg.num_joints, dtype=dt, name="joint_head")(h[:, :, 0])
         return {
-            "video_logits": video.astype(f32).reshape(B, T, P - 1, K, Vf),
+            "video_logits": video.astype(f32).reshape(B, T, P - 1, K, Vf),  # reshape: no-op when tied
             "contact_logits": contact.astype(f32).reshape(B, T, P - 1, K, Vf),
             "joints": joints.astype(f32),
         }
@@ -301,12 +309,35 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
         dummy = jnp.zeros((1, 1, 2, D), cfg.compute_dtype)
         blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(
             jax.random.split(k_blocks, cfg.num_layers))
-        return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy)["params"]}
+        table = embed["factor_embed"] if cfg.tie_video_head else None
+        return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy, table)["params"]}
 
     return jax.eval_shape(build, jax.random.key(0))
 
 
 _EMBEDDINGS = ("factor_embed", "mask_embed", "unknown_joint_embed", "pos_embed")
+
+
+def _is_temporal_value_path(path) -> bool:
+    names = [getattr(p, "key", str(p)) for p in path]
+    return "temporal_qkv" in names or "temporal_out" in names
+
+
+def _is_residual_output_path(path) -> bool:
+    names = [getattr(p, "key", str(p)) for p in path]
+    return "spatial_out" in names or "ffn_out" in names
+
+
+def _identity_value_kernel(path, shape, random_kernel):
+    """``temporal_identity_init``: the temporal value and output projections start as the identity
+    (the query/key parts stay random), so at step 0 every position already receives the mean of its
+    own history at that spatial position: the "unchanged token" path exists before training."""
+    D = shape[-2]
+    eye = jnp.broadcast_to(jnp.eye(D, dtype=f32), (*shape[:-2], D, D))
+    names = [getattr(p, "key", str(p)) for p in path]
+    if "temporal_out" in names:
+        return eye
+    return random_kernel.at[..., 2 * D:].set(eye)  # qkv columns are [q | k | v]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -324,8 +355,12 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
-        elif name == "bias":
+        elif name in ("bias", "video_bias"):
             leaves.append(jnp.zeros(leaf.shape, f32))
+        elif name == "kernel" and cfg.zero_init_residual and _is_residual_output_path(path):
+            leaves.append(jnp.zeros(leaf.shape, f32))
+        elif name == "kernel" and cfg.temporal_identity_init and _is_temporal_value_path(path):
+            leaves.append(_identity_value_kernel(path, leaf.shape, chunk / np.sqrt(leaf.shape[-2])))
         elif name == "kernel":
             leaves.append(chunk / np.sqrt(leaf.shape[-2]))
         elif name in _EMBEDDINGS:
@@ -424,7 +459,8 @@ def trunk(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_B
 
 def heads(params, cfg: WorldModelConfig, x_BTPD):
     """Output heads on trunk activations: video/contact logits (B,T,S,K,V_f) fp32, joints (B,T,J)."""
-    return Heads(cfg).apply({"params": params["heads"]}, x_BTPD)
+    table = params["embed"]["factor_embed"] if cfg.tie_video_head else None
+    return Heads(cfg).apply({"params": params["heads"]}, x_BTPD, table)
 
 
 def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train: bool = False, key=None,

@@ -9,8 +9,9 @@ CONFIG = {
     # 2 per archive -> 4 archives per scenario: the trainers hold out every 4th for evaluation.
     "episodes_per_archive": 2,
     # Environments simulated together (SimConfig.batch_size) = episodes per record_episodes call;
-    # a call never spans two archives. Host memory per call ~ batch_size x one episode's arrays.
-    "batch_size": 4,
+    # a call may span consecutive archives of one scenario, never two scenarios. Host memory per call
+    # ~ batch_size x one episode's arrays.
+    "batch_size": 8,
     # Config seed: episode seeds are derive_seed(seed, scenario, episode index) (SHA-256).
     "seed": 0,
     # Episode arrays in the zip: "deflate" (images compress well) or "stored" (memory-mappable).

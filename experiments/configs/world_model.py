@@ -29,7 +29,9 @@ _MODEL_FIELDS_NONE = {
     "num_layers": None, "d_model": None, "num_heads": None, "d_ff": None, "T": None, "S": None,
     "vocab_size": None, "num_factored_vocabs": None, "factored_vocab_size": None, "num_joints": None,
     "num_history_frames": None, "dtype": None, "remat": None, "dropout": None,
-    "spatial_attn_impl": None, "temporal_attn_impl": None, "temporal_prenorm": None,
+    "spatial_attn_impl": None, "temporal_attn_impl": None, "temporal_prenorm": None, "init_std": None,
+    "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
+    "non_mlm_prob": None, "max_corruption_rate": None,
 }
 
 PAPER = {
@@ -46,8 +48,12 @@ PAPER = {
 # The demo: a small model on the demo dataset (64x64 frames -> 8x8 tokens), minutes on a CPU.
 DEMO = copy.deepcopy(PAPER)
 DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_ff=512, T=8, S=64,
-                     num_history_frames=4, dtype="float32")
-DEMO["optim"].update(lr=1e-3, warmup_steps=50, weight_decay=0.01)
+                     num_history_frames=4, dtype="float32",
+                     # Copy-friendly initialisation for a 600-step CPU budget (docs/results.md, third
+                     # session): unit-scale embeddings, a tied video head, identity temporal value/output
+                     # projections, zero-initialised spatial/FFN outputs; the equations are the paper's.
+                     init_std=1.0, tie_video_head=True, temporal_identity_init=True, zero_init_residual=True)
+DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=3.0)  # docs/results.md: ablation
 
