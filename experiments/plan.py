@@ -126,7 +126,8 @@ def run(args) -> dict:
     results = {"checkpoint_step": step, "judge": args.judge, "planner": dataclasses.asdict(planner_cfg),
                "scenarios": {}}
     if args.judge == "contact":
-        judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr)
+        judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
+                                               max_windows=args.calibration_windows)
         results["calibration"] = calib
         print(f"contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out windows "
               f"(AUROC {calib['auroc']:.3f})", flush=True)
@@ -200,6 +201,8 @@ def parse_args(argv=None):
     parser.add_argument("--judge-url", default=None)
     parser.add_argument("--judge-model", default=None)
     parser.add_argument("--fpr", type=float, default=0.2, help="contact judge: target false-positive rate")
+    parser.add_argument("--calibration-windows", type=int, default=32,
+                        help="contact judge: held-out windows its threshold is calibrated on (at most)")
     parser.add_argument("--episodes", type=int, default=2, help="seeds per scenario")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=24, help="controlled frames per episode")
@@ -212,6 +215,8 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if args.judge == "vlm" and not (args.judge_url and args.judge_model):
         parser.error("--judge vlm needs --judge-url and --judge-model")
+    if args.calibration_windows < 1:
+        parser.error(f"--calibration-windows must be >= 1, got {args.calibration_windows}")
     return args
 
 
