@@ -85,14 +85,33 @@ def test_contact_forces_equal_mj_contact_force():
         assert d_mj.ncon == n_active > 0
         f6 = np.zeros(6)
         for i in range(d_mj.ncon):
-            mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
-            frame = d_mj.contact[i].frame.reshape(3, 3)
-            np.testing.assert_allclose(con.force[i], frame.T @ f6[:3], atol=1e-4, rtol=1e-4)
             np.testing.assert_allclose(con.pos[i], d_mj.contact[i].pos, atol=1e-6)
             bodies = scene.mj_model.geom_bodyid[[d_mj.contact[i].geom1, d_mj.contact[i].geom2]]
             np.testing.assert_array_equal(con.bodies[i], bodies)
+            if not _reference_rows_survive_get_data(d, i):
+                continue  # mj_contactForce would read a row get_data dropped (garbage, e.g. -5e23)
+            mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
+            frame = d_mj.contact[i].frame.reshape(3, 3)
+            np.testing.assert_allclose(con.force[i], frame.T @ f6[:3], atol=1e-4, rtol=1e-4)
             checked += 1
     assert checked >= 8
+
+
+def _reference_rows_survive_get_data(d, i):
+    """Whether all constraint rows of the i-th active contact survive ``mjx.get_data``.
+
+    get_data keeps only the rows whose Jacobian is not all zero and remaps each contact's
+    ``efc_address`` through a cumulative sum; a contact whose rows were dropped then points at
+    another contact's row (or at -1), so the C reference ``mj_contactForce`` reads a wrong or
+    uninitialised force (seen once as -4.9e23 in a fresh-clone CI run). Such contacts have no
+    valid reference and are left out of the force comparison (not of the position/body checks)."""
+    contact = d._impl.contact
+    index = np.flatnonzero(np.asarray(contact.dist) <= 0)[i]
+    dim = int(np.asarray(contact.dim)[index])
+    rows = 2 * (dim - 1) if dim > 1 else 1  # pyramidal cone rows of a contact
+    start = int(np.asarray(contact.efc_address)[index])
+    active = (np.asarray(d._impl.efc_J) != 0).any(axis=1)
+    return bool(active[start:start + rows].all())
 
 
 def test_diverged_episodes_are_redrawn_and_counted(monkeypatch):
