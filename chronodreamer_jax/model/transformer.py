@@ -318,24 +318,17 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
 _EMBEDDINGS = ("factor_embed", "mask_embed", "unknown_joint_embed", "pos_embed")
 
 
-def _is_temporal_value_path(path) -> bool:
-    names = [getattr(p, "key", str(p)) for p in path]
-    return "temporal_qkv" in names or "temporal_out" in names
+_TEMPORAL_VALUE_MODULES = {"temporal_qkv", "temporal_out"}
+_RESIDUAL_OUTPUT_MODULES = {"spatial_out", "ffn_out"}
 
 
-def _is_residual_output_path(path) -> bool:
-    names = [getattr(p, "key", str(p)) for p in path]
-    return "spatial_out" in names or "ffn_out" in names
-
-
-def _identity_value_kernel(path, shape, random_kernel):
+def _identity_value_kernel(is_output: bool, shape, random_kernel):
     """``temporal_identity_init``: the temporal value and output projections start as the identity
     (the query/key parts stay random), so at step 0 every position already receives the mean of its
     own history at that spatial position: the "unchanged token" path exists before training."""
     D = shape[-2]
     eye = jnp.broadcast_to(jnp.eye(D, dtype=f32), (*shape[:-2], D, D))
-    names = [getattr(p, "key", str(p)) for p in path]
-    if "temporal_out" in names:
+    if is_output:
         return eye
     return random_kernel.at[..., 2 * D:].set(eye)  # qkv columns are [q | k | v]
 
@@ -351,16 +344,18 @@ def _init(key, cfg: WorldModelConfig) -> Params:
     leaves, offset = [], 0
     for (path, leaf), size in zip(paths_leaves, sizes):
         name = getattr(path[-1], "key", str(path[-1]))
+        modules = {getattr(p, "key", str(p)) for p in path[:-1]}
         chunk = noise[offset:offset + size].reshape(leaf.shape)
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
         elif name in ("bias", "video_bias"):
             leaves.append(jnp.zeros(leaf.shape, f32))
-        elif name == "kernel" and cfg.zero_init_residual and _is_residual_output_path(path):
+        elif name == "kernel" and cfg.zero_init_residual and modules & _RESIDUAL_OUTPUT_MODULES:
             leaves.append(jnp.zeros(leaf.shape, f32))
-        elif name == "kernel" and cfg.temporal_identity_init and _is_temporal_value_path(path):
-            leaves.append(_identity_value_kernel(path, leaf.shape, chunk / np.sqrt(leaf.shape[-2])))
+        elif name == "kernel" and cfg.temporal_identity_init and modules & _TEMPORAL_VALUE_MODULES:
+            leaves.append(_identity_value_kernel("temporal_out" in modules, leaf.shape,
+                                                 chunk / np.sqrt(leaf.shape[-2])))
         elif name == "kernel":
             leaves.append(chunk / np.sqrt(leaf.shape[-2]))
         elif name in _EMBEDDINGS:
