@@ -1,9 +1,8 @@
 """Generating DreamerBench: config -> SimConfig, archive plan, resumable atomic generation.
 
 The simulator is reached through a *backend*: any object with ``SimConfig`` (a dataclass with
-``demo()`` / ``paper()``), ``SCENARIOS``, ``record_episodes(scenario, cfg, seeds, progress)`` and
-optionally ``derived_seed(seed, attempt)`` (its redraw seeds; default: the simulator's); the
-default is ``chronodreamer_jax.sim`` (imported only when needed, so the tests can inject a fake
+``demo()`` / ``paper()``), ``SCENARIOS`` and ``record_episodes(scenario, cfg, seeds, progress)``
+(whose info names, per diverged seed, the requested episode it was drawn for); the default is ``chronodreamer_jax.sim`` (imported only when needed, so the tests can inject a fake
 one and need no MJX).
 
 Batching: the episodes of consecutive archives of one scenario that are still to do are
@@ -13,7 +12,7 @@ batch_size`` the simulator thus fills its batch instead of padding it. Episode s
 depend on the batching, and neither does the metadata (``generation.batch_size`` records the
 config's value, as before): a dataset is the same, byte for byte, as one generated with calls
 that each hold episodes of one archive only. A redraw (``diverged_seeds``) is attributed to the
-archive whose requested seed it descends from; an archive is committed as soon as its last
+archive of the episode it was drawn for; an archive is committed as soon as its last
 episode has been written.
 """
 
@@ -234,7 +233,8 @@ class _Progress:
 
 # record_episodes info entries that differ from call to call (summed up separately or, like
 # timings, left out: archives must not depend on the machine's speed).
-_PER_CALL_INFO = ("seeds", "requested_seeds", "diverged_redraws", "diverged_seeds", "collision_fraction")
+_PER_CALL_INFO = ("seeds", "requested_seeds", "diverged_redraws", "diverged_seeds", "diverged_episodes",
+                  "collision_fraction")
 
 
 def _jsonable_info(info: dict) -> dict:
@@ -301,7 +301,6 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
     version = layout.code_version()
     start = time.perf_counter()
     pipe = _WritePipeline()
-    derive = _DerivedSeeds(backend)
     states: dict[str, _ArchiveState] = {}  # archives with a writer open, not yet committed
     try:
         for call in pack_calls(todo, batch_size):
@@ -319,7 +318,7 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
             used = [int(s) for s in info.get("seeds", seeds)]
             if len(used) != len(seeds):
                 raise RuntimeError(f"record_episodes returned {len(used)} used seeds for {len(seeds)} seeds")
-            for j, attempt, seed in _attribute_diverged(scenario, info, seeds, used, derive):
+            for j, attempt, seed in _attribute_diverged(scenario, info, len(seeds)):
                 plan, pos = call[j]
                 # Sorted when the archive is complete into the order record_episodes reports when
                 # the archive is simulated alone in calls of batch_size from its first episode
@@ -398,61 +397,19 @@ class _ArchiveState:
     sim_info: dict | None = None
 
 
-class _DerivedSeeds:
-    """The backend's ``derived_seed(seed, attempt)`` (the seed that replaces ``seed`` after
-    ``attempt`` diverged draws): ``backend.derived_seed`` if it has one, else the simulator's.
-    Looked up only when a diverged seed is not a requested one, so that a fake backend whose
-    redraws are all first draws needs no MJX."""
-
-    def __init__(self, backend):
-        self._backend = backend
-        self._fn = None
-
-    def __call__(self, seed: int, attempt: int) -> int:
-        if self._fn is None:
-            self._fn = getattr(self._backend, "derived_seed", None)
-            if self._fn is None:
-                with contextlib.redirect_stdout(sys.stderr):  # as in default_backend
-                    from chronodreamer_jax.sim.record import derived_seed
-                self._fn = derived_seed
-        return int(self._fn(seed, attempt))
-
-
-def _attribute_diverged(scenario: str, info: dict, seeds: list[int], used: list[int],
-                        derive: Callable[[int, int], int]) -> list[tuple[int, int, int]]:
-    """(position in the call, attempt, seed) of each diverged seed a record_episodes call reported.
-
-    Position i's redraw chain is ``seeds[i], derive(seeds[i], 1), derive(seeds[i], 2), ...``: a
-    diverged seed is attempt 0 of the position that requested it, or attempt k of the position
-    whose chain holds it (only positions that did not end on their requested seed have redrawn;
-    a chain has at most as many diverged draws as the call reported).
-    """
+def _attribute_diverged(scenario: str, info: dict, num_seeds: int) -> list[tuple[int, int, int]]:
+    """(position in the call, attempt, seed) of each diverged seed a record_episodes call reported
+    (its ``diverged_episodes`` entries, one ``[position, attempt]`` per ``diverged_seeds`` entry)."""
     diverged = [int(s) for s in info.get("diverged_seeds", [])]
     count = int(info.get("diverged_redraws", len(diverged)))
     if count != len(diverged):
         raise RuntimeError(f"{scenario}: record_episodes reported {count} diverged redraws but "
                            f"{len(diverged)} diverged seeds")
-    first: dict[int, list[int]] = {}
-    for i, seed in enumerate(seeds):
-        first.setdefault(int(seed), []).append(i)
-    later: dict[int, list[tuple[int, int]]] | None = None
-    out = []
-    for seed in diverged:
-        if first.get(seed):
-            out.append((first[seed].pop(0), 0, seed))
-            continue
-        if later is None:
-            later = {}
-            for i, requested in enumerate(seeds):
-                if used[i] != int(requested):
-                    for attempt in range(1, len(diverged)):
-                        later.setdefault(derive(int(requested), attempt), []).append((i, attempt))
-        if not later.get(seed):
-            raise RuntimeError(f"{scenario}: record_episodes reported diverged seed {seed}, which is neither a "
-                               "requested seed nor a seed derived from one")
-        i, attempt = later[seed].pop(0)
-        out.append((i, attempt, seed))
-    return out
+    episodes = info.get("diverged_episodes", [])
+    if len(episodes) != len(diverged) or not all(0 <= int(i) < num_seeds for i, _ in episodes):
+        raise RuntimeError(f"{scenario}: record_episodes reported diverged episodes {episodes} for diverged "
+                           f"seeds {diverged} of {num_seeds} requested seeds")
+    return [(int(i), int(attempt), seed) for (i, attempt), seed in zip(episodes, diverged)]
 
 
 class _Interrupted(Exception):

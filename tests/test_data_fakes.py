@@ -94,6 +94,7 @@ class FakeBackend:
                 progress(cfg.frames_per_episode)  # an increment, as the real record_episodes
         info = {"diverged_redraws": sum(s % 5 == 0 for s in seeds), "seeds": used, "frame_rate": cfg.frame_rate,
                 "solver": cfg.solver, "diverged_seeds": [s for s in seeds if s % 5 == 0],
+                "diverged_episodes": [[i, 0] for i, s in enumerate(seeds) if s % 5 == 0],
                 "sim_seconds": float(len(self.calls)), "collision_fraction": 0.5}
         return episodes, info
 

@@ -361,6 +361,7 @@ class ChainBackend(FakeBackend):
     def record_episodes(self, scenario, cfg, seeds, progress=None):
         self.calls.append((scenario, tuple(seeds)))
         used, attempts, diverged, episodes = list(seeds), [0] * len(seeds), [], [None] * len(seeds)
+        diverged_episodes = []
         pending = list(range(len(seeds)))
         while pending:
             batch, pending = pending[:cfg.batch_size], pending[cfg.batch_size:]
@@ -368,6 +369,7 @@ class ChainBackend(FakeBackend):
                 progress(cfg.frames_per_episode)
                 if used[i] % 3 == 0:
                     diverged.append(used[i])
+                    diverged_episodes.append([i, attempts[i]])
                     attempts[i] += 1
                     used[i] = self.derived_seed(seeds[i], attempts[i])
                     pending.append(i)
@@ -375,7 +377,8 @@ class ChainBackend(FakeBackend):
                     episodes[i] = fake_episode(used[i], scenario, cfg.frames_per_episode, cfg.image_size,
                                                cfg.max_contacts)
         return episodes, {"seeds": used, "requested_seeds": list(seeds), "diverged_redraws": len(diverged),
-                          "diverged_seeds": diverged, "frame_rate": cfg.frame_rate, "solver": cfg.solver}
+                          "diverged_seeds": diverged, "diverged_episodes": diverged_episodes,
+                          "frame_rate": cfg.frame_rate, "solver": cfg.solver}
 
 
 def _per_archive_calls(todo, batch_size):

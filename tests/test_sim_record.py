@@ -129,6 +129,7 @@ def test_diverged_episodes_are_redrawn_and_counted(monkeypatch):
     monkeypatch.setattr(record_mod, "simulate_batch", flaky)
     episodes, info = record_episodes(SCENARIO, CFG, SEEDS)
     assert info["diverged_redraws"] == 1 and info["diverged_seeds"] == [SEEDS[0]]
+    assert info["diverged_episodes"] == [[0, 0]]
     replacement = episode.derived_seed(SEEDS[0], 1)
     assert info["seeds"] == [replacement, SEEDS[1]] and calls[1] == [replacement]
     assert len(episodes) == 2 and all(e is not None for e in episodes)

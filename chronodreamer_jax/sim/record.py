@@ -55,7 +55,9 @@ def record_episodes(scenario: str, cfg: SimConfig, seeds: Sequence[int],
 
       ``info``: ``scenario``, ``seeds`` (the seeds actually simulated, one per episode),
       ``requested_seeds``, ``diverged_redraws`` (int: episodes discarded for non-finite state),
-      ``diverged_seeds``, ``frame_rate``, ``frames_per_episode``, ``substeps_per_frame``,
+      ``diverged_seeds``, ``diverged_episodes`` (per diverged seed, ``[i, attempt]``: the index
+      in ``seeds`` it was drawn for and how many draws of that episode diverged before it),
+      ``frame_rate``, ``frames_per_episode``, ``substeps_per_frame``,
       ``timestep``, ``image_size``, ``max_contacts``, ``friction_names``, ``body_names``
       (index -> name, for ``contact_bodies``), ``fields`` (name -> (shape, dtype str)),
       ``collision_fraction`` (over all recorded frames), ``sim_seconds``, ``render_seconds``.
@@ -81,6 +83,7 @@ def record_episodes(scenario: str, cfg: SimConfig, seeds: Sequence[int],
     used = list(seeds)
     attempts = [0] * len(seeds)
     diverged: list = []
+    diverged_episodes: list = []
     pending = list(range(len(seeds)))
     renderer = EpisodeRenderer(scene.mj_model, H) if cfg.render else None
     sim_s = render_s = 0.0
@@ -93,6 +96,7 @@ def record_episodes(scenario: str, cfg: SimConfig, seeds: Sequence[int],
             for j, i in enumerate(batch):
                 if not finite[j]:
                     diverged.append(used[i])
+                    diverged_episodes.append([i, attempts[i]])
                     attempts[i] += 1
                     if attempts[i] > cfg.max_redraws:
                         raise RuntimeError(
@@ -123,6 +127,7 @@ def record_episodes(scenario: str, cfg: SimConfig, seeds: Sequence[int],
         "requested_seeds": seeds,
         "diverged_redraws": len(diverged),
         "diverged_seeds": diverged,
+        "diverged_episodes": diverged_episodes,
         "frame_rate": cfg.frame_rate,
         "frames_per_episode": T,
         "substeps_per_frame": cfg.substeps_per_frame,
