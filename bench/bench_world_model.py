@@ -2,6 +2,8 @@
 
   python -m bench.bench_world_model                       # paper config, on the default device
   python -m bench.bench_world_model --config tiny         # a CPU smoke run (well under a minute)
+  python -m bench.bench_world_model --config demo --batch-sizes 8 --skip-generate --baseline-rev HEAD~1
+                                                          # the demo model's CPU step vs an earlier commit
   python -m bench.bench_world_model --batch-sizes 4,8,16 --variants auto:einsum,xla:einsum --out wm.json
 
 Training step = forward + backward + AdamW (one jitted, donated step), timed as the median of
@@ -16,6 +18,11 @@ new frames, ``--maskgit-steps`` steps, temperature 0, greedy unmasking: ms per c
 
 Variants ``spatial:temporal`` pick the attention back ends (``auto`` = cuDNN flash on a GPU in bf16,
 ``xla``, ``cudnn``, ``einsum``); ``--scan-layers 0`` unrolls the 24 layers, ``--remat 1`` remats blocks.
+``--config demo`` is the model of ``experiments.train --config demo`` (4 layers x 128, 8x8 tokens).
+
+``--baseline-rev REV`` measures the same thing again on commit REV in the same run (a temporary
+``git worktree``; this script, run against REV's package and configs) and prints both side by side
+with the speed-up: the "previous commit" baseline of a performance claim.
 """
 
 from __future__ import annotations
@@ -23,9 +30,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 
 import jax
@@ -37,8 +47,76 @@ from chronodreamer_jax.model import WorldModelConfig, count_params, generate, in
 
 
 def build_config(name: str, **overrides) -> WorldModelConfig:
-    base = {"paper": WorldModelConfig.paper, "tiny": WorldModelConfig.tiny}[name]()
+    if name == "demo":
+        from experiments.configs.world_model import get_config
+        from experiments.train import build_model_config
+
+        base = build_model_config(get_config("demo"))
+    else:
+        base = {"paper": WorldModelConfig.paper, "tiny": WorldModelConfig.tiny}[name]()
     return base.replace(**{k: v for k, v in overrides.items() if v is not None})
+
+
+def _repo_root() -> str:
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_baseline(rev: str, argv: list) -> dict:
+    """This benchmark with the same arguments on commit ``rev``: its result dict (plus ``rev``, ``commit``).
+
+    The commit is checked out into a temporary git worktree, and this file runs there as a script
+    with the worktree first on the path, so the package and configs measured are ``rev``'s while
+    the measurement code is the same as this run's.
+    """
+    root = _repo_root()
+    commit = subprocess.run(["git", "rev-parse", "--short", rev], cwd=root, check=True, capture_output=True,
+                            text=True).stdout.strip()
+    with tempfile.TemporaryDirectory(prefix="bench_baseline_") as tmp:
+        tree = os.path.join(tmp, "tree")
+        subprocess.run(["git", "worktree", "add", "--detach", tree, commit], cwd=root, check=True,
+                       capture_output=True, text=True)
+        try:
+            out = os.path.join(tmp, "baseline.json")
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join([tree, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+            print(f"\n=== baseline: commit {commit} ({rev}) ===", flush=True)
+            subprocess.run([sys.executable, os.path.abspath(__file__), *argv, "--out", out], cwd=tree, env=env,
+                           check=True)
+            with open(out) as f:
+                result = json.load(f)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", tree], cwd=root, capture_output=True)
+    result["rev"], result["commit"] = rev, commit
+    return result
+
+
+def compare_rows(current: list, baseline: list, keys: tuple) -> list:
+    """Rows of ``current`` matched to ``baseline`` on ``keys``: ms now, ms then, speed-up."""
+    index = {tuple(r.get(k) for k in keys): r for r in baseline}
+    rows = []
+    for r in current:
+        b = index.get(tuple(r.get(k) for k in keys))
+        row = {k: r.get(k) for k in keys}
+        row.update(ms=r.get("ms"), baseline_ms=b.get("ms") if b else None)
+        if row["ms"] and row["baseline_ms"]:
+            row["speedup"] = round(row["baseline_ms"] / row["ms"], 2)
+        rows.append(row)
+    return rows
+
+
+def _argv_without_baseline(argv: list) -> list:
+    """``argv`` minus ``--baseline-rev X`` and ``--out X`` (both forms, ``--opt X`` and ``--opt=X``)."""
+    kept, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in ("--baseline-rev", "--out"):
+            skip = True
+            continue
+        if a.startswith(("--baseline-rev=", "--out=")):
+            continue
+        kept.append(a)
+    return kept
 
 
 def device_info() -> dict:
@@ -193,7 +271,7 @@ def main(args) -> dict:
     if args.config == "paper" and on_cpu:
         print("warning: the paper config on a CPU is very slow; use --config tiny for a smoke run", flush=True)
     tiny = args.config == "tiny"
-    batch_sizes = sorted(int(b) for b in (args.batch_sizes or ("2" if tiny else "4,8,16")).split(",") if b)
+    batch_sizes = sorted(int(b) for b in (args.batch_sizes or ("2" if tiny else "8" if args.config == "demo" else "4,8,16")).split(",") if b)
     warmup = args.warmup if args.warmup is not None else (1 if tiny else 3)
     repeats = args.repeats if args.repeats is not None else (5 if tiny else 10)
     peak = args.peak_tflops
@@ -248,6 +326,20 @@ def main(args) -> dict:
                                      "maskgit_steps", "ms", "ms_per_model_call", "speedup_vs_uncached", "compile_s", "status"])
     for r in result["generate"]:
         r.pop("_tokens", None)
+    if args.baseline_rev:
+        base = run_baseline(args.baseline_rev, _argv_without_baseline(args.argv))
+        result["baseline"] = base
+        result["vs_baseline"] = {
+            "train": compare_rows(result["train"], base["train"], ("variant", "batch")),
+            "generate": compare_rows(result["generate"], base["generate"], ("variant", "cached")),
+        }
+        label = f"baseline = commit {base['commit']} ({args.baseline_rev}), same run, same machine"
+        if result["vs_baseline"]["train"]:
+            print(f"\nTraining step, this tree vs {label}:")
+            print_table(result["vs_baseline"]["train"], ["variant", "batch", "ms", "baseline_ms", "speedup"])
+        if result["vs_baseline"]["generate"]:
+            print(f"\nGeneration, this tree vs {label}:")
+            print_table(result["vs_baseline"]["generate"], ["variant", "cached", "ms", "baseline_ms", "speedup"])
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
@@ -257,7 +349,7 @@ def main(args) -> dict:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", choices=("paper", "tiny"), default="paper")
+    p.add_argument("--config", choices=("paper", "tiny", "demo"), default="paper")
     p.add_argument("--batch-sizes", default=None, help="comma list (default 4,8,16; tiny: 2)")
     p.add_argument("--variants", default="auto:einsum", help="comma list of spatial:temporal attention impls")
     p.add_argument("--dtype", default=None, help="compute dtype (default: the config's, bf16 for paper)")
@@ -275,7 +367,11 @@ def parse_args(argv=None):
     p.add_argument("--skip-generate", action="store_true")
     p.add_argument("--compile-cache", default=None, help="persistent jax compilation cache directory")
     p.add_argument("--out", default=None, help="write the results as JSON here")
-    return p.parse_args(argv)
+    p.add_argument("--baseline-rev", default=None,
+                   help="also measure git commit REV (same arguments, same run) and print the speed-up")
+    args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    return args
 
 
 if __name__ == "__main__":

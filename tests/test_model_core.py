@@ -296,3 +296,70 @@ def test_zero_init_residual_makes_each_block_start_as_identity_plus_temporal_mix
     x = tr.trunk(q, cfg, v, a, j, train=False)
     embedded = tr.embed(q, cfg, v, a, j)
     np.testing.assert_allclose(x, embedded, atol=1e-6)
+
+
+def _np_layer_norm(x, p, eps=1e-6):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def _np_attention(q, k, v, scale, allowed=None):
+    """(N, Q, H, d) x (N, K, H, d) -> (N, Q, H, d), softmax over keys."""
+    logits = np.einsum("nqhd,nkhd->nhqk", q, k) * scale
+    if allowed is not None:
+        logits = np.where(allowed, logits, -np.inf)
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    return np.einsum("nhqk,nkhd->nqhd", w, v)
+
+
+def _np_st_block(p, x, cfg):
+    """The paper's ST-block on (B, T, P, D), qk-norm on: X1 = X + SA(LN(X)), X2 = X1 + TA(X1), X2 + FFN(LN(X2))."""
+    from math import erf
+    B, T, P, D = x.shape
+    H, d = cfg.num_heads, cfg.head_dim
+
+    def qkv(h, name):
+        y = h @ p[f"{name}_qkv"]["kernel"] + p[f"{name}_qkv"]["bias"]
+        q, k, v = (y[..., i * D:(i + 1) * D].reshape(*h.shape[:-1], H, d) for i in range(3))
+        return _np_layer_norm(q, p[f"{name}_q_norm"]), _np_layer_norm(k, p[f"{name}_k_norm"]), v
+
+    q, k, v = qkv(_np_layer_norm(x, p["spatial_norm"]).reshape(B * T, P, D), "spatial")
+    o = _np_attention(q, k, v, cfg.attn_scale).reshape(B, T, P, D)
+    x1 = x + o @ p["spatial_out"]["kernel"] + p["spatial_out"]["bias"]
+    q, k, v = (a.transpose(0, 2, 1, 3, 4).reshape(B * P, T, H, d) for a in qkv(x1, "temporal"))
+    causal = np.arange(T)[None, :] <= np.arange(T)[:, None]
+    o = _np_attention(q, k, v, cfg.attn_scale, causal).reshape(B, P, T, D).transpose(0, 2, 1, 3)
+    x2 = x1 + o @ p["temporal_out"]["kernel"] + p["temporal_out"]["bias"]
+    h = _np_layer_norm(x2, p["ffn_norm"]) @ p["ffn_in"]["kernel"] + p["ffn_in"]["bias"]
+    h = 0.5 * h * (1.0 + np.vectorize(erf)(h / np.sqrt(2.0)))
+    return x2 + h @ p["ffn_out"]["kernel"] + p["ffn_out"]["bias"]
+
+
+def test_st_block_matches_numpy_reference():
+    cfg = CFG
+    block = tr.STBlock(cfg)
+    x = jax.random.normal(jax.random.key(1), (2, cfg.T, cfg.P, cfg.d_model))
+    p = block.init(jax.random.key(2), x)["params"]
+    # Random scales and biases too (init leaves them at 1 and 0, which would hide a missing term).
+    leaves, treedef = jax.tree_util.tree_flatten(p)
+    keys = jax.random.split(jax.random.key(3), len(leaves))
+    p = jax.tree_util.tree_unflatten(treedef, [0.5 * jax.random.normal(k, a.shape) + (a if a.ndim == 2 else 0.0)
+                                               for k, a in zip(keys, leaves)])
+    out = block.apply({"params": p}, x)
+    p_np = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), p)
+    ref = _np_st_block(p_np, np.asarray(x, np.float64), cfg)
+    np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-4, atol=1e-4)
+
+
+def test_qkv_projection_has_dense_parameters_and_splits_columns_q_k_v():
+    proj = tr.QKVProjection(num_heads=2, head_dim=3)
+    x = jax.random.normal(jax.random.key(0), (4, 5, 6))
+    p = proj.init(jax.random.key(1), x)["params"]
+    assert p["kernel"].shape == (6, 18) and p["bias"].shape == (18,)
+    p = {"kernel": p["kernel"], "bias": jax.random.normal(jax.random.key(2), (18,))}
+    full = np.asarray(x) @ np.asarray(p["kernel"]) + np.asarray(p["bias"])
+    for i, part in enumerate(proj.apply({"params": p}, x)):
+        assert part.shape == (4, 5, 2, 3)
+        np.testing.assert_allclose(np.asarray(part).reshape(4, 5, 6), full[..., 6 * i:6 * (i + 1)], rtol=1e-5, atol=1e-5)

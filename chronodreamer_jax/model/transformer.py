@@ -172,6 +172,32 @@ class Embedder(nn.Module):
         return x_BTPD.astype(cfg.compute_dtype)
 
 
+class QKVProjection(nn.Module):
+    """``x @ W + b`` with ``W`` of shape (D, 3 D) (columns [q | k | v]), returned as q, k, v (..., H, d).
+
+    The parameters are those of ``nn.Dense(3 D)`` (``kernel``, ``bias``), but the three projections
+    are computed from slices of the kernel instead of slicing one (..., 3 D) output: the backward
+    pass then concatenates three (D, D) weight gradients instead of padding and transposing
+    activation-sized gradients (measured on the 2-core CPU: the demo train step spent ~30% of its
+    time in those copies).
+    """
+
+    num_heads: int
+    head_dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        D = self.num_heads * self.head_dim
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], 3 * D))
+        bias = self.param("bias", nn.initializers.zeros, (3 * D,))
+        x = x.astype(self.dtype)
+        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
+        shape = (*x.shape[:-1], self.num_heads, self.head_dim)
+        return tuple((x @ kernel[:, i * D:(i + 1) * D] + bias[i * D:(i + 1) * D]).reshape(shape)
+                     for i in range(3))
+
+
 class STBlock(nn.Module):
     """X1 = X + SpatialAttn(Norm(X)); X2 = X1 + TemporalAttn(X1); X3 = X2 + FFN(Norm(X2))."""
 
@@ -184,9 +210,9 @@ class STBlock(nn.Module):
         dense = lambda n, name: nn.Dense(n, dtype=dt, name=name)  # noqa: E731
         norm = lambda name: nn.LayerNorm(dtype=dt, name=name)  # noqa: E731 - fp32 statistics
         self.spatial_norm = norm("spatial_norm")
-        self.spatial_qkv = dense(3 * D, "spatial_qkv")
+        self.spatial_qkv = QKVProjection(H, d, dtype=dt, name="spatial_qkv")
         self.spatial_out = dense(D, "spatial_out")
-        self.temporal_qkv = dense(3 * D, "temporal_qkv")
+        self.temporal_qkv = QKVProjection(H, d, dtype=dt, name="temporal_qkv")
         self.temporal_out = dense(D, "temporal_out")
         if cfg.temporal_prenorm:
             self.temporal_norm = norm("temporal_norm")
@@ -201,8 +227,7 @@ class STBlock(nn.Module):
 
     def _qkv(self, x, proj, q_norm, k_norm):
         cfg = self.cfg
-        qkv = proj(x).reshape(*x.shape[:-1], 3, cfg.num_heads, cfg.head_dim)
-        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        q, k, v = proj(x)
         if cfg.qk_norm:
             q, k = q_norm(q), k_norm(k)
         return q, k, v

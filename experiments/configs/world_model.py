@@ -31,7 +31,7 @@ _MODEL_FIELDS_NONE = {
     "num_history_frames": None, "dtype": None, "remat": None, "dropout": None,
     "spatial_attn_impl": None, "temporal_attn_impl": None, "temporal_prenorm": None, "init_std": None,
     "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
-    "non_mlm_prob": None, "max_corruption_rate": None,
+    "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
 }
 
 PAPER = {
@@ -52,7 +52,9 @@ DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_f
                      # Copy-friendly initialisation for a 600-step CPU budget (docs/results.md, third
                      # session): unit-scale embeddings, a tied video head, identity temporal value/output
                      # projections, zero-initialised spatial/FFN outputs; the equations are the paper's.
-                     init_std=1.0, tie_video_head=True, temporal_identity_init=True, zero_init_residual=True)
+                     init_std=1.0, tie_video_head=True, temporal_identity_init=True, zero_init_residual=True,
+                     # 4 layers unrolled: ~10% faster CPU steps than lax.scan (no stacked residuals).
+                     scan_layers=False)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=3.0)  # docs/results.md: ablation
