@@ -69,12 +69,25 @@ def test_determinism_same_seed_same_arrays(recorded):
         np.testing.assert_array_equal(again[0][k], episodes[1][k], err_msg=k)
 
 
+def _np_contact_force_world(d, index):
+    """NumPy reference of one MJX contact slot's world force: MuJoCo's pyramid decoding
+    (``mju_decodePyramid``: normal = sum of the 2(dim-1) pyramid rows, tangent i = (p[2i] - p[2i+1]) mu_i)
+    of ``efc_force`` at the slot's ``efc_address``, rotated by ``frame^T`` (rows: normal, t1, t2)."""
+    c = d._impl.contact
+    dim = int(np.asarray(c.dim)[index])
+    adr = int(np.asarray(c.efc_address)[index])
+    p = np.asarray(d._impl.efc_force, np.float64)[adr:adr + 2 * (dim - 1)]
+    mu = np.asarray(c.friction, np.float64)[index]
+    local = np.array([p.sum(), (p[0] - p[1]) * mu[0], (p[2] - p[3]) * mu[1]])
+    return np.asarray(c.frame, np.float64)[index].reshape(3, 3).T @ local, p
+
+
 def test_contact_forces_equal_mj_contact_force():
     scene, init, segment = episode.compiled_functions(SCENARIO, CFG)
     raw = jnp.asarray(np.stack([episode.seed_key(s) for s in SEEDS]))
     params, carry, run_keys = init(raw)
     carry, _ = segment(params, carry, run_keys, jnp.arange(5, dtype=jnp.int32))
-    checked = 0
+    checked_np = checked_c = 0
     for b in range(len(SEEDS)):
         d = jax.tree.map(lambda x: x[b], carry.d)
         m_ep = episode.episode_model(scene, jax.tree.map(lambda x: x[b], params))
@@ -83,18 +96,33 @@ def test_contact_forces_equal_mj_contact_force():
         d_mj = mjx.get_data(scene.mj_model, d)
         n_active = int(np.asarray(con.valid).sum())
         assert d_mj.ncon == n_active > 0
+        active_slots = np.flatnonzero(np.asarray(d._impl.contact.dist) <= 0)
         f6 = np.zeros(6)
         for i in range(d_mj.ncon):
             np.testing.assert_allclose(con.pos[i], d_mj.contact[i].pos, atol=1e-6)
             bodies = scene.mj_model.geom_bodyid[[d_mj.contact[i].geom1, d_mj.contact[i].geom2]]
             np.testing.assert_array_equal(con.bodies[i], bodies)
+            # 1. Against the NumPy decoding of MJX's own constraint forces (always).
+            expected, pyramid = _np_contact_force_world(d, active_slots[i])
+            np.testing.assert_allclose(con.force[i], expected, atol=1e-4, rtol=1e-4)
+            checked_np += 1
+            # 2. Against MuJoCo's C mj_contactForce on get_data's copy, where that copy carries
+            # this contact's inputs: get_data drops constraint rows with an all-zero Jacobian and
+            # remaps efc_address, and its copy has shown uninitialised rows (flaky -4.9e23 and
+            # -2.3e77 references in CI): a contact whose copied rows or frame differ from MJX's has
+            # no valid C reference.
             if not _reference_rows_survive_get_data(d, i):
-                continue  # mj_contactForce would read a row get_data dropped (garbage, e.g. -5e23)
+                continue
+            adr = d_mj.contact[i].efc_address
+            copied = np.asarray(d_mj.efc_force[adr:adr + pyramid.size])
+            frame_ok = np.allclose(d_mj.contact[i].frame, np.asarray(d._impl.contact.frame)[active_slots[i]].reshape(-1), atol=1e-6)
+            if adr < 0 or copied.shape != pyramid.shape or not np.allclose(copied, pyramid, atol=1e-6) or not frame_ok:
+                continue
             mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
             frame = d_mj.contact[i].frame.reshape(3, 3)
             np.testing.assert_allclose(con.force[i], frame.T @ f6[:3], atol=1e-4, rtol=1e-4)
-            checked += 1
-    assert checked >= 8
+            checked_c += 1
+    assert checked_np >= 8 and checked_c >= 4
 
 
 def _reference_rows_survive_get_data(d, i):
@@ -103,8 +131,7 @@ def _reference_rows_survive_get_data(d, i):
     get_data keeps only the rows whose Jacobian is not all zero and remaps each contact's
     ``efc_address`` through a cumulative sum; a contact whose rows were dropped then points at
     another contact's row (or at -1), so the C reference ``mj_contactForce`` reads a wrong or
-    uninitialised force (seen once as -4.9e23 in a fresh-clone CI run). Such contacts have no
-    valid reference and are left out of the force comparison (not of the position/body checks)."""
+    uninitialised force. Such contacts have no valid C reference."""
     contact = d._impl.contact
     index = np.flatnonzero(np.asarray(contact.dist) <= 0)[i]
     dim = int(np.asarray(contact.dim)[index])
