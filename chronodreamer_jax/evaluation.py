@@ -40,7 +40,8 @@ def teacher_forced_metrics(params, cfg: wm.WorldModelConfig, batch: dict, key) -
     ``video_nll``, ``contact_nll`` (summed factorized cross-entropy).
     """
     inputs_BTS, mask_BTS = wm.corrupt_and_mask(key, cfg, batch["video_tokens"])
-    out = wm.apply(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=False)
+    out = wm.apply(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=False,
+                   contact_tokens=batch["contact_tokens"])
     mask = mask_BTS.astype(jnp.float32)
 
     def score(logits_BTSKV, targets_BTS):
@@ -92,7 +93,8 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
 
     def one_frame(t):
         inputs = jnp.where((time_T >= t)[None, :, None], cfg.mask_id, video)
-        out = wm.apply(params, cfg, inputs, batch["actions"], batch["joints"], train=False, history_frames=t_h)
+        out = wm.apply(params, cfg, inputs, batch["actions"], batch["joints"], train=False, history_frames=t_h,
+                       contact_tokens=contact)
         at_t = lambda a: jax.lax.dynamic_index_in_dim(a, t, axis=1, keepdims=False)  # noqa: E731
 
         def score(logits_BSKV, targets_BS):

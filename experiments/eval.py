@@ -80,7 +80,7 @@ def _summ(values) -> float:
     return float(values.mean()) if values.size else float("nan")
 
 
-def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 8, batch_size: int = 8,
+def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, batch_size: int = 8,
              maskgit_steps: int = 2, seed: int = 0) -> dict:
     params, cfg, config, step = load_world_model(run_dir)
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
@@ -170,7 +170,8 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         key, sub = jax.random.split(key)
         gen = jax.device_get(wm.generate(params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h],
                                          b["actions"], sub, num_frames=t_f, maskgit_steps=maskgit_steps,
-                                         temperature=0.0, cached=True))
+                                         temperature=0.0, cached=True,
+                                         prompt_contact=b["contact_tokens"][:, :t_h]))
         n = len(rows)
         decoded = np.asarray(decode(gen["video_tokens"][:n].reshape(n * t_f, h, w)))
         pred_rgb = decoded.reshape((n, t_f) + decoded.shape[1:])
@@ -244,7 +245,8 @@ def main(argv=None):
     parser.add_argument("--checkpoint", required=True, help="world-model training run folder")
     parser.add_argument("--tokenizer", default="runs/tokenizer_small", help="tokenizer training run folder")
     parser.add_argument("--out", default=None)
-    parser.add_argument("--max-rollouts", type=int, default=8)
+    parser.add_argument("--max-rollouts", type=int, default=16,
+                        help="held-out windows rolled out per scenario (contact F1, PSNR); fewer if fewer exist")
     parser.add_argument("--maskgit-steps", type=int, default=2)
     args = parser.parse_args(argv)
     out_dir = args.out or os.path.join(args.checkpoint, "eval")

@@ -37,3 +37,13 @@ def test_rollout_shapes_determinism_and_single_compile():
     before = rollout._cache_size()
     rollout(jax.random.PRNGKey(3), encode_history(frames[::-1]), joints + 0.1, past + 0.2, cands * 0.5)
     assert rollout._cache_size() == before == 1
+
+
+def test_rollout_refuses_a_contact_input_model_with_a_clear_error():
+    import pytest
+
+    base = _models()
+    cfg = base.wm_cfg.replace(contact_input=True)
+    models = RolloutModels(wm.init(jax.random.PRNGKey(0), cfg), cfg, base.tok_params, base.tok_cfg)
+    with pytest.raises(NotImplementedError, match="contact_input=false"):
+        make_rollout(models, num_frames=3)

@@ -71,6 +71,12 @@ class WorldModelConfig:
     # Spatial-attention and FFN output projections initialised to zero (each block starts as the
     # identity on its residual stream, as in Fixup / zero-init residual branches); an init choice.
     zero_init_residual: bool = False
+    # The contact tokens of the history frames as an input too (the paper's text passes the
+    # tokenized contact frames to the dynamics model; its equations embed only the video tokens):
+    # their factorized embedding (own tables, zero-initialised) is added to the video token
+    # embedding at the same position; frames at or after ``history_frames`` get a learned
+    # "unknown contact" vector instead, as the joints do. Off in both presets.
+    contact_input: bool = False
 
     def __post_init__(self):
         def bad(msg):

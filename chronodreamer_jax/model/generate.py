@@ -128,12 +128,14 @@ def _frame_outputs(outputs):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_frames", "maskgit_steps", "temperature",
                                              "unmask_mode", "cached", "return_logits"))
-def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, cfg, num_frames,
-              maskgit_steps, temperature, unmask_mode, cached, return_logits):
+def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, prompt_contact_BHS, *, cfg,
+              num_frames, maskgit_steps, temperature, unmask_mode, cached, return_logits):
     B, Th, S = prompt_video_BHS.shape
     T_total = Th + num_frames
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
+    # Contact input of the prompt frames (read only with cfg.contact_input; future frames never are).
+    contact_BTS = jnp.concatenate([prompt_contact_BHS.astype(jnp.int32), jnp.zeros((B, num_frames, S), jnp.int32)], 1)
     joints_BTJ = jnp.concatenate([prompt_joints_BHJ.astype(f32), jnp.zeros((B, num_frames, cfg.num_joints), f32)], 1)
     actions_BTA = actions_BTA.astype(f32)
     decode = functools.partial(maskgit_decode_frame, cfg=cfg, batch=B, steps=maskgit_steps,
@@ -146,7 +148,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
 
             def logits_fn(tokens_BS):
                 seq_BTS = jax.lax.dynamic_update_slice_in_dim(video_BTS, tokens_BS[:, None], t, axis=1)
-                x_BTPD = tr.trunk(params, cfg, seq_BTS, actions_BTA, joints_BTJ, history_frames=Th)
+                x_BTPD = tr.trunk(params, cfg, seq_BTS, actions_BTA, joints_BTJ, history_frames=Th,
+                                  contact_tokens_BTS=contact_BTS)
                 return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t)))
 
             out = decode(logits_fn, jax.random.fold_in(key, t))
@@ -157,7 +160,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
         cache = tr.init_cache(cfg, B, T_total)
         if Th > 1:  # prefill: the prompt frames but the last, which the first frame step commits
             _, kv = tr.decode_chunk(params, cfg, cache, prompt_video_BHS[:, :-1], actions_BTA[:, :Th - 1],
-                                    joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False)
+                                    joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False,
+                                    contact_tokens_BCS=contact_BTS[:, :Th - 1])
             cache = tr.write_cache(cache, kv, 0)
 
         masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
@@ -170,14 +174,16 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
             # and frame t fully masked (step 0's logits: that input does not depend on any sample).
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
             outputs, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
-                                          two_slice(joints_BTJ, t), t - 1, history_frames=Th)
+                                          two_slice(joints_BTJ, t), t - 1, history_frames=Th,
+                                          contact_tokens_BCS=two_slice(contact_BTS, t))
             cache = tr.write_cache(cache, {n: a[:, :, :1] for n, a in kv.items()}, t - 1)
             first = jax.tree_util.tree_map(lambda a: a[:, 1:], outputs)
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
+            con_B1S = frame_slice(contact_BTS, t)
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
-                                             history_frames=Th)
+                                             history_frames=Th, contact_tokens_BCS=con_B1S)
                 return _frame_outputs(outputs)
 
             out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first))
@@ -189,7 +195,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, *, 
 
 def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
              maskgit_steps: int = 2, temperature: float = 0.0, unmask_mode: str = "random",
-             cached: bool = True, return_logits: bool = False):
+             cached: bool = True, return_logits: bool = False, prompt_contact=None):
     """Generates ``num_frames`` future frames after a prompt (jit-compiled; vmappable).
 
     Args:
@@ -201,6 +207,8 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
       temperature: 0 is greedy argmax per factor. unmask_mode: "random" or "greedy".
       cached: temporal key/value cache (True) or full recomputation (False); same results.
       return_logits: also return the factored logits of each token at its unmasking step.
+      prompt_contact: (B, Th, S) contact token ids of the prompt frames; needed (only) with
+        ``cfg.contact_input``.
 
     Returns:
       {"video_tokens": (B,Tf,S) int32, "contact_tokens": (B,Tf,S) int32, "joints": (B,Tf,J) fp32}
@@ -226,6 +234,16 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
     if as_ != (B, Th + num_frames, cfg.action_dim):
         raise ValueError(f"actions must be (B, Th + num_frames, A) = {(B, Th + num_frames, cfg.action_dim)}, got {as_}")
     tr.check_tokens("prompt_video", prompt_video, cfg, allow_mask=False)
+    if cfg.contact_input:
+        if prompt_contact is None:
+            raise ValueError("this world model has contact_input=True: generate needs prompt_contact, the "
+                             f"(B, Th, S) = {(B, Th, cfg.S)} contact tokens of the prompt frames")
+        if np.shape(prompt_contact) != vs:
+            raise ValueError(f"prompt_contact must be shaped like prompt_video {vs}, got {np.shape(prompt_contact)}")
+        tr.check_tokens("prompt_contact", prompt_contact, cfg, allow_mask=False)
+        contact = jnp.asarray(prompt_contact)
+    else:
+        contact = jnp.zeros(vs, jnp.int32)
     return _generate(params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key,
-                     cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
+                     contact, cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
                      unmask_mode=unmask_mode, cached=cached, return_logits=return_logits)

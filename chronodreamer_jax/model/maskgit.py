@@ -144,5 +144,5 @@ def _loss(params, batch, key, *, cfg, train, history_frames):
     k_mask, k_dropout = jax.random.split(key)
     inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, batch["video_tokens"], history_frames)
     x_BTPD = trunk(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
-                   history_frames=history_frames)
+                   history_frames=history_frames, contact_tokens_BTS=batch["contact_tokens"])
     return masked_losses(heads(params, cfg, x_BTPD), batch, mask_BTS, cfg, history_frames)

@@ -141,7 +141,7 @@ class Embedder(nn.Module):
     cfg: WorldModelConfig
 
     @nn.compact
-    def __call__(self, tokens_BTS, actions_BTA, joints_BTJ, t_start, history_frames):
+    def __call__(self, tokens_BTS, actions_BTA, joints_BTJ, t_start, history_frames, contact_BTS=None):
         cfg = self.cfg
         D, K, Vf = cfg.d_model, cfg.num_factored_vocabs, cfg.factored_vocab_size
         init = nn.initializers.normal(cfg.init_std)
@@ -155,12 +155,20 @@ class Embedder(nn.Module):
         factors_BTSK = factorize(jnp.where(is_mask_BTS, 0, tokens_BTS), cfg)
         video_BTSD = sum(jnp.take(tables_KVD[k], factors_BTSK[..., k], axis=0) for k in range(K))
         video_BTSD = jnp.where(is_mask_BTS[..., None], mask_D, video_BTSD)
+        time_T = t_start + jnp.arange(T)
+        future_T = time_T >= history_frames
+        if cfg.contact_input:
+            # Known contact of history frames, whatever the masking of their video tokens; future
+            # frames' contact never reaches the input (a learned vector replaces it).
+            contact_tables_KVD = self.param("contact_factor_embed", nn.initializers.zeros, (K, Vf, D))
+            unknown_contact_D = self.param("unknown_contact_embed", nn.initializers.zeros, (D,))
+            c_factors_BTSK = factorize(jnp.where(future_T[None, :, None], 0, contact_BTS), cfg)
+            contact_BTSD = sum(jnp.take(contact_tables_KVD[k], c_factors_BTSK[..., k], axis=0) for k in range(K))
+            video_BTSD = video_BTSD + jnp.where(future_T[None, :, None, None], unknown_contact_D, contact_BTSD)
 
         # Control token: LayerNorm(W_a a + b_a) + LayerNorm(W_j theta + b_j). Frames at or after
         # ``history_frames`` have unknown joints: their input is zeroed and the embedding replaced by
         # a learned vector, so ground truth future joints can never reach the outputs.
-        time_T = t_start + jnp.arange(T)
-        future_T = time_T >= history_frames
         act_BTD = nn.LayerNorm(name="action_norm")(nn.Dense(D, name="action_proj")(actions_BTA.astype(f32)))
         joints_BTJ = jnp.where(future_T[None, :, None], 0.0, joints_BTJ.astype(f32))
         jnt_BTD = nn.LayerNorm(name="joint_norm")(nn.Dense(D, name="joint_proj")(joints_BTJ))
@@ -330,7 +338,8 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
     def build(key):
         k_embed, k_blocks, k_heads = jax.random.split(key, 3)
         embed = Embedder(cfg).init(k_embed, jnp.zeros((1, 1, S), jnp.int32), jnp.zeros((1, 1, cfg.action_dim)),
-                                   jnp.zeros((1, 1, cfg.num_joints)), 0, cfg.num_history_frames)["params"]
+                                   jnp.zeros((1, 1, cfg.num_joints)), 0, cfg.num_history_frames,
+                                   jnp.zeros((1, 1, S), jnp.int32))["params"]
         dummy = jnp.zeros((1, 1, 2, D), cfg.compute_dtype)
         blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(
             jax.random.split(k_blocks, cfg.num_layers))
@@ -341,6 +350,8 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
 
 
 _EMBEDDINGS = ("factor_embed", "mask_embed", "unknown_joint_embed", "pos_embed")
+# Zero at init, so a model with ``contact_input`` starts as the same function as one without.
+_ZERO_EMBEDDINGS = ("contact_factor_embed", "unknown_contact_embed")
 
 
 _TEMPORAL_VALUE_MODULES = {"temporal_qkv", "temporal_out"}
@@ -374,7 +385,7 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
-        elif name in ("bias", "video_bias"):
+        elif name in ("bias", "video_bias") or name in _ZERO_EMBEDDINGS:
             leaves.append(jnp.zeros(leaf.shape, f32))
         elif name == "kernel" and cfg.zero_init_residual and modules & _RESIDUAL_OUTPUT_MODULES:
             leaves.append(jnp.zeros(leaf.shape, f32))
@@ -452,18 +463,35 @@ def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
     return x, ys
 
 
+def _contact_or_zeros(cfg: WorldModelConfig, contact_tokens, video_tokens):
+    """The contact-token input of a ``contact_input`` model (an error when missing), else zeros."""
+    if not cfg.contact_input:
+        return jnp.zeros(jnp.shape(video_tokens), jnp.int32)
+    if contact_tokens is None:
+        raise ValueError("this world model has contact_input=True: pass the contact tokens of the history "
+                         "frames (contact_tokens=..., shaped like the video tokens)")
+    if jnp.shape(contact_tokens) != jnp.shape(video_tokens):
+        raise ValueError(f"contact_tokens shape {jnp.shape(contact_tokens)} != video tokens {jnp.shape(video_tokens)}")
+    return jnp.asarray(contact_tokens, jnp.int32)
+
+
 def embed(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_BTJ, *, t_start=0,
-          history_frames=None):
-    """Input representation: (B, T, P, D) in the compute dtype, frames starting at ``t_start``."""
+          history_frames=None, contact_tokens_BTS=None):
+    """Input representation: (B, T, P, D) in the compute dtype, frames starting at ``t_start``.
+
+    ``contact_tokens_BTS`` (ids in [0, V)) is read only with ``cfg.contact_input`` and only for
+    frames before ``history_frames``."""
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    contact = _contact_or_zeros(cfg, contact_tokens_BTS, video_tokens_BTS)
     return Embedder(cfg).apply({"params": params["embed"]}, video_tokens_BTS, actions_BTA, joints_BTJ,
-                               t_start, history_frames)
+                               t_start, history_frames, contact)
 
 
 def trunk(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_BTJ, *, train=False,
-          key=None, history_frames=None):
+          key=None, history_frames=None, contact_tokens_BTS=None):
     """Embedding and the L ST-blocks over a full sequence: (B, T, P, D) before the heads."""
-    x_BTPD = embed(params, cfg, video_tokens_BTS, actions_BTA, joints_BTJ, history_frames=history_frames)
+    x_BTPD = embed(params, cfg, video_tokens_BTS, actions_BTA, joints_BTJ, history_frames=history_frames,
+                   contact_tokens_BTS=contact_tokens_BTS)
     use_dropout = train and cfg.dropout > 0
     if use_dropout and key is None:
         raise ValueError("apply(train=True) with dropout > 0 needs a PRNG key (key=...)")
@@ -484,7 +512,7 @@ def heads(params, cfg: WorldModelConfig, x_BTPD):
 
 
 def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train: bool = False, key=None,
-          history_frames=None):
+          history_frames=None, contact_tokens=None):
     """The world model's forward pass.
 
     Args:
@@ -493,6 +521,8 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
       joints: (B, T, N_j) float joint angles; only frames < ``history_frames`` (default
         ``cfg.num_history_frames``) are read, later ones are replaced by a learned "unknown" token.
       train: enables dropout (needs ``key`` when ``cfg.dropout > 0``).
+      contact_tokens: (B, T, S) int ids in [0, V); needed with ``cfg.contact_input`` (frames before
+        ``history_frames`` are read), ignored otherwise.
 
     Returns:
       {"video_logits": (B,T,S,K,V_f), "contact_logits": (B,T,S,K,V_f), "joints": (B,T,N_j)}, fp32.
@@ -502,14 +532,17 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
         raise ValueError(f"history_frames must be an int in [0, T={cfg.T}], got {history_frames!r}")
     if train and cfg.dropout > 0 and key is None:
         raise ValueError("apply(train=True) with dropout > 0 needs a PRNG key (key=...)")
-    return _apply(params, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints), key, cfg=cfg,
-                  train=train, history_frames=history_frames)
+    contact = _contact_or_zeros(cfg, contact_tokens, video_tokens)
+    if cfg.contact_input:
+        check_tokens("contact_tokens", contact_tokens, cfg, allow_mask=False)
+    return _apply(params, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints), key, contact,
+                  cfg=cfg, train=train, history_frames=history_frames)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "train", "history_frames"))
-def _apply(params, video_tokens, actions, joints, key, *, cfg, train, history_frames):
+def _apply(params, video_tokens, actions, joints, key, contact_tokens, *, cfg, train, history_frames):
     x_BTPD = trunk(params, cfg, video_tokens, actions, joints, train=train, key=key,
-                   history_frames=history_frames)
+                   history_frames=history_frames, contact_tokens_BTS=contact_tokens)
     return heads(params, cfg, x_BTPD)
 
 
@@ -521,14 +554,14 @@ def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
-                 *, history_frames, with_heads=True):
+                 *, history_frames, with_heads=True, contact_tokens_BCS=None):
     """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
 
     Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
     keys and values with ``write_cache`` once its tokens are final.
     """
     x_BCPD = embed(params, cfg, video_tokens_BCS, actions_BCA, joints_BCJ, t_start=t0,
-                   history_frames=history_frames)
+                   history_frames=history_frames, contact_tokens_BTS=contact_tokens_BCS)
     block = STBlock(cfg)
 
     def body(p, x, kv, _):

@@ -39,6 +39,10 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     candidates (N,T_f,A)) -> (pred_rgb (N,T_f,H,W,3), pred_splat (N,T_f,H,W,3), pred_joints (N,T_f,J))``
     with images in ``[0, 1]``, plus ``encode_history(frames (T_h,H,W,3) uint8) -> (T_h,S)``."""
     cfg = models.wm_cfg
+    if cfg.contact_input:
+        raise NotImplementedError(
+            "the planner does not feed history contact tokens yet: train the world model with "
+            "model.contact_input=false to plan with it (docs/planner.md)")
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
