@@ -72,7 +72,8 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
             collided = _episode_frames(archive, "collision", frames)[t_h:].any()
             _, splat, _ = rollout(sub, jnp.asarray(stream.video[t : t + t_h], jnp.int32),
                                   jnp.asarray(stream.joints[t : t + t_h]), jnp.asarray(stream.actions[t : t + t_h]),
-                                  jnp.asarray(stream.actions[t + t_h : t + cfg.T])[None])
+                                  jnp.asarray(stream.actions[t + t_h : t + cfg.T])[None],
+                                  jnp.asarray(stream.contact[t : t + t_h], jnp.int32))
             scores.append(float(contact_scores(np.asarray(splat))[0]))
             labels.append(bool(collided))
     scores, labels = np.asarray(scores), np.asarray(labels)
@@ -136,10 +137,12 @@ def run(args) -> dict:
     elif args.judge != "oracle":
         raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
 
-    def rollout_factory(rgb_hist, q_hist, a_hist):
+    def rollout_factory(rgb_hist, q_hist, a_hist, splat_hist):
         tokens = encode_history(jnp.asarray(rgb_hist))
+        # The history's contact splats are tokenized only for a model that reads them.
+        contact = encode_history(jnp.asarray(splat_hist)) if wm_cfg.contact_input else None
         joints, actions = jnp.asarray(q_hist, jnp.float32), jnp.asarray(a_hist, jnp.float32)
-        return lambda key, cands: rollout(key, tokens, joints, actions, cands)[:2]
+        return lambda key, cands: rollout(key, tokens, joints, actions, cands, contact)[:2]
 
     for scenario in scenarios:
         sim_cfg = sim_config_of(dataset, scenario)

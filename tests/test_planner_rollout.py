@@ -39,11 +39,22 @@ def test_rollout_shapes_determinism_and_single_compile():
     assert rollout._cache_size() == before == 1
 
 
-def test_rollout_refuses_a_contact_input_model_with_a_clear_error():
+def test_rollout_of_a_contact_input_model_reads_the_history_contact_tokens():
     import pytest
 
     base = _models()
     cfg = base.wm_cfg.replace(contact_input=True)
-    models = RolloutModels(wm.init(jax.random.PRNGKey(0), cfg), cfg, base.tok_params, base.tok_cfg)
-    with pytest.raises(NotImplementedError, match="contact_input=false"):
-        make_rollout(models, num_frames=3)
+    params = wm.init(jax.random.PRNGKey(0), cfg)
+    e = dict(params["embed"], contact_factor_embed=jax.random.normal(jax.random.PRNGKey(5), params["embed"]["contact_factor_embed"].shape))
+    models = RolloutModels(dict(params, embed=e), cfg, base.tok_params, base.tok_cfg)
+    rollout, encode_history = make_rollout(models, num_frames=3)
+    rng = np.random.default_rng(1)
+    hist = encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8))
+    contact = encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8))
+    args = (jax.random.PRNGKey(2), hist, jnp.zeros((2, 4)), jnp.zeros((2, 3)), jnp.zeros((2, 3, 3)))
+    with pytest.raises(ValueError, match="history_contact_tokens"):
+        rollout(*args)
+    a = rollout(*args, contact)
+    b = rollout(*args, (contact + 7) % 256)
+    assert a[1].shape == (2, 3, 32, 32, 3)
+    assert not np.allclose(np.asarray(a[1]), np.asarray(b[1]))  # the predicted splats follow the contact input

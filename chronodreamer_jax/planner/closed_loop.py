@@ -41,6 +41,7 @@ class StepRecord(NamedTuple):
     tip: jax.Array  # (3,) tool tip, world
     collision: jax.Array  # () arm-object contact
     finite: jax.Array  # () state finite
+    splat: jax.Array  # (H, W, 3) uint8 contact splat in the ego camera, as the dataset records it
 
 
 def _ou_params(cfg: SimConfig, params: ep.EpisodeParams):
@@ -59,7 +60,8 @@ def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.Episo
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts, cfg.slip_speed,
                            cfg.separating_speed)
     finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-    record = StepRecord(d.qpos, d.qpos[scenes.ARM_QPOS], d.site_xpos[scene.tip_site], con.collision, finite)
+    splat = ep.ego_contact_splat(scene, cfg, d, con)
+    record = StepRecord(d.qpos, d.qpos[scenes.ARM_QPOS], d.site_xpos[scene.tip_site], con.collision, finite, splat)
     return carry._replace(d=d, target=target, q_target=q_target), record
 
 
@@ -181,14 +183,14 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
 
     Args:
       rollout_factory: ``(history_rgb (T_h,H,W,3) uint8, history_joints (T_h,J), history_actions
-        (T_h,3)) -> rollout(key, candidates)`` for :func:`plan_step` (e.g. from
-        ``planner.rollout.make_rollout``).
+        (T_h,3), history_splats (T_h,H,W,3) uint8) -> rollout(key, candidates)`` for :func:`plan_step`
+        (e.g. from ``planner.rollout.make_rollout``).
       renderer: a ``sim.render.EpisodeRenderer`` with the ego camera.
     """
     key = jax.random.PRNGKey(seed) if key is None else key
     params, carry = sim.init(jnp.asarray(ep.seed_key(seed)))
     ou_x = carry.ou_x
-    rgb_hist, q_hist, a_hist = [], [], []
+    rgb_hist, q_hist, a_hist, splat_hist = [], [], [], []
     collisions, tips, latencies, retreats, judged = [], [], [], 0, []
     plan, plan_pos = None, 0
     total = loop_cfg.warmup_frames + loop_cfg.frames
@@ -201,7 +203,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
                 judge.state = (params, carry)
             if loop_cfg.gate and frame >= loop_cfg.warmup_frames:
                 rollout = rollout_factory(np.stack(rgb_hist[-history_frames:]), np.stack(q_hist[-history_frames:]),
-                                          np.stack(a_hist[-history_frames:]))
+                                          np.stack(a_hist[-history_frames:]), np.stack(splat_hist[-history_frames:]))
                 t0 = time.perf_counter()
                 decision = plan_step(k_plan, nominal, rollout, judge, np.stack(rgb_hist[-history_frames:]), planner_cfg)
                 latencies.append(time.perf_counter() - t0)
@@ -229,12 +231,14 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
         rgb_hist.append(rgb)
         q_hist.append(np.asarray(rec.q))
         a_hist.append(np.asarray(command))
+        splat_hist.append(np.asarray(rec.splat))
         if frame >= loop_cfg.warmup_frames:
             collisions.append(bool(rec.collision))
             tips.append(np.asarray(rec.tip))
         if not bool(rec.finite):
             raise FloatingPointError(f"seed {seed}: simulation diverged at frame {frame}")
         rgb_hist, q_hist, a_hist = rgb_hist[-history_frames:], q_hist[-history_frames:], a_hist[-history_frames:]
+        splat_hist = splat_hist[-history_frames:]
     tips = np.stack(tips)
     return {
         "seed": seed, "gate": loop_cfg.gate, "collision_frames": int(np.sum(collisions)),

@@ -36,19 +36,28 @@ class RolloutModels:
 def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int = 2, temperature: float = 0.0,
                  unmask_mode: str = "random"):
     """A jitted ``rollout(key, history_tokens (T_h,S), history_joints (T_h,J), history_actions (T_h,A),
-    candidates (N,T_f,A)) -> (pred_rgb (N,T_f,H,W,3), pred_splat (N,T_f,H,W,3), pred_joints (N,T_f,J))``
-    with images in ``[0, 1]``, plus ``encode_history(frames (T_h,H,W,3) uint8) -> (T_h,S)``."""
+    candidates (N,T_f,A), history_contact_tokens (T_h,S) = None) -> (pred_rgb (N,T_f,H,W,3), pred_splat
+    (N,T_f,H,W,3), pred_joints (N,T_f,J))`` with images in ``[0, 1]``, plus ``encode_history(frames
+    (T_h,H,W,3) uint8) -> (T_h,S)`` (RGB frames or contact splats: one tokenizer serves both).
+    ``history_contact_tokens`` is needed, and read, only when the world model has ``contact_input``."""
     cfg = models.wm_cfg
-    if cfg.contact_input:
-        raise NotImplementedError(
-            "the planner does not feed history contact tokens yet: train the world model with "
-            "model.contact_input=false to plan with it (docs/planner.md)")
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
 
+    def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
+                history_contact_tokens_HS=None):
+        if cfg.contact_input and history_contact_tokens_HS is None:
+            raise ValueError("the world model has contact_input=True: rollout needs history_contact_tokens "
+                             "(the tokenized contact splats of the history frames)")
+        if history_contact_tokens_HS is None:
+            history_contact_tokens_HS = jnp.zeros_like(history_tokens_HS)
+        return _rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
+                        history_contact_tokens_HS)
+
     @jax.jit
-    def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA):
+    def _rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
+                 history_contact_tokens_HS):
         n = candidates_NFA.shape[0]
         t_h = history_tokens_HS.shape[0]
         actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
@@ -56,12 +65,16 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
         out = wm.generate(models.wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
                           jnp.broadcast_to(history_joints_HJ, (n, t_h, cfg.num_joints)), actions, key,
                           num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
-                          unmask_mode=unmask_mode, cached=True)
+                          unmask_mode=unmask_mode, cached=True,
+                          prompt_contact=jnp.broadcast_to(history_contact_tokens_HS, (n, t_h, cfg.S))
+                          if cfg.contact_input else None)
         flat = n * num_frames
         rgb = tok.decode(models.tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side))
         splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
         shape = (n, num_frames) + rgb.shape[1:]
         return rgb.reshape(shape), splat.reshape(shape), out["joints"]
+
+    rollout._cache_size = _rollout._cache_size  # compiled variants (one per shape), for the no-recompile checks
 
     @jax.jit
     def encode_history(frames_HHW3):

@@ -226,6 +226,16 @@ def init_episode(scene: Scene, cfg: SimConfig, key: jax.Array):
     return params, carry, k_run
 
 
+def ego_contact_splat(scene: Scene, cfg: SimConfig, d: mjx.Data, con) -> jax.Array:
+    """The (H, W, 3) uint8 contact splat of a frame's contacts ``con`` in the ego camera of ``d``."""
+    cam = splat_lib.camera_from_mujoco(
+        d.cam_xpos[scene.ego_cam], d.cam_xmat[scene.ego_cam], float(scene.mj_model.cam_fovy[scene.ego_cam]),
+        cfg.image_size, cfg.image_size,
+    )
+    image = splat_lib.render_contact_splat(con.pos, con.force, con.valid, cam, cfg.splat)
+    return splat_lib.splat_to_uint8(image)
+
+
 def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams, carry: FrameCarry,
                key: jax.Array, hold: jax.Array | bool = False):
     """The recording step of one frame: ``(carry, key) -> (carry, record)``.
@@ -247,15 +257,11 @@ def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams
     d = mjx.forward(m, d)
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts,
                            cfg.slip_speed, cfg.separating_speed)
-    cam = splat_lib.camera_from_mujoco(
-        d.cam_xpos[scene.ego_cam], d.cam_xmat[scene.ego_cam], float(scene.mj_model.cam_fovy[scene.ego_cam]),
-        cfg.image_size, cfg.image_size,
-    )
-    image = splat_lib.render_contact_splat(con.pos, con.force, con.valid, cam, cfg.splat)
+    splat = ego_contact_splat(scene, cfg, d, con)
     finite = (jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
               & jnp.all(jnp.isfinite(con.force)))
     record = {
-        "contact_splat": splat_lib.splat_to_uint8(image),
+        "contact_splat": splat,
         "q": d.qpos[scenes.ARM_QPOS].astype(jnp.float32),
         "qdot": d.qvel[scenes.ARM_QPOS].astype(jnp.float32),
         "action": command.astype(jnp.float32),
