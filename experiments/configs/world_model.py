@@ -55,7 +55,10 @@ DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_f
                      # projections, zero-initialised spatial/FFN outputs; the equations are the paper's.
                      init_std=1.0, tie_video_head=True, temporal_identity_init=True, zero_init_residual=True,
                      # 4 layers unrolled: ~10% faster CPU steps than lax.scan (no stacked residuals).
-                     scan_layers=False)
+                     scan_layers=False,
+                     # History contact tokens as an input, as the paper's text has it (docs/results.md,
+                     # fourth session: contact F1 0.13/0.35 -> 0.51/0.78, gate 50% -> 65% fewer collisions).
+                     contact_input=True)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=3.0)  # docs/results.md: ablation
