@@ -226,12 +226,18 @@ def init_episode(scene: Scene, cfg: SimConfig, key: jax.Array):
     return params, carry, k_run
 
 
-def ego_contact_splat(scene: Scene, cfg: SimConfig, d: mjx.Data, con) -> jax.Array:
-    """The (H, W, 3) uint8 contact splat of a frame's contacts ``con`` in the ego camera of ``d``."""
-    cam = splat_lib.camera_from_mujoco(
+def ego_camera(scene: Scene, cfg: SimConfig, d: mjx.Data) -> splat_lib.Camera:
+    """The ego camera of state ``d`` (pose and intrinsics at the dataset's image size)."""
+    return splat_lib.camera_from_mujoco(
         d.cam_xpos[scene.ego_cam], d.cam_xmat[scene.ego_cam], float(scene.mj_model.cam_fovy[scene.ego_cam]),
         cfg.image_size, cfg.image_size,
     )
+
+
+def ego_contact_splat(scene: Scene, cfg: SimConfig, d: mjx.Data, con, cam=None) -> jax.Array:
+    """The (H, W, 3) uint8 contact splat of a frame's contacts ``con`` in the ego camera of ``d``
+    (``cam``: that camera, when the caller has it already)."""
+    cam = ego_camera(scene, cfg, d) if cam is None else cam
     image = splat_lib.render_contact_splat(con.pos, con.force, con.valid, cam, cfg.splat)
     return splat_lib.splat_to_uint8(image)
 
@@ -257,7 +263,8 @@ def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams
     d = mjx.forward(m, d)
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts,
                            cfg.slip_speed, cfg.separating_speed)
-    splat = ego_contact_splat(scene, cfg, d, con)
+    cam = ego_camera(scene, cfg, d)
+    splat = ego_contact_splat(scene, cfg, d, con, cam)
     finite = (jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
               & jnp.all(jnp.isfinite(con.force)))
     record = {
