@@ -108,15 +108,20 @@ def test_contact_forces_equal_mj_contact_force():
             checked_np += 1
             # 2. Against MuJoCo's C mj_contactForce on get_data's copy, where that copy carries
             # this contact's inputs: get_data drops constraint rows with an all-zero Jacobian and
-            # remaps efc_address, and its copy has shown uninitialised rows (flaky -4.9e23 and
-            # -2.3e77 references in CI): a contact whose copied rows or frame differ from MJX's has
-            # no valid C reference.
+            # remaps efc_address, and its copy has shown garbage (flaky -4.9e23, -2.3e77 and 7.8e19
+            # references in CI): a contact whose copied rows, frame or dim differ from MJX's has no
+            # valid C reference.
             if not _reference_rows_survive_get_data(d, i):
                 continue
             adr = d_mj.contact[i].efc_address
             copied = np.asarray(d_mj.efc_force[adr:adr + pyramid.size])
             frame_ok = np.allclose(d_mj.contact[i].frame, np.asarray(d._impl.contact.frame)[active_slots[i]].reshape(-1), atol=1e-6)
-            if adr < 0 or copied.shape != pyramid.shape or not np.allclose(copied, pyramid, atol=1e-6) or not frame_ok:
+            # mj_contactForce sums 2(dim-1) rows from d.contact[i].dim: a wrong dim in the copy
+            # (a garbage normal with correct tangents, as in the -2.3e77 / 7.8e19 failures) reads
+            # rows past the contact's own.
+            dim_ok = int(d_mj.contact[i].dim) == int(np.asarray(d._impl.contact.dim)[active_slots[i]])
+            if (adr < 0 or copied.shape != pyramid.shape or not np.allclose(copied, pyramid, atol=1e-6)
+                    or not frame_ok or not dim_ok):
                 continue
             mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
             frame = d_mj.contact[i].frame.reshape(3, 3)
