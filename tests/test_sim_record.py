@@ -5,10 +5,10 @@ One scene (flashlight-box) and one tiny config are compiled once for the whole m
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from mujoco.mjx._src import support as mjx_support  # MuJoCo's port of mj_contactForce
 
 from chronodreamer_jax import splat as splat_lib
 from chronodreamer_jax.sim import SCENARIOS, SimConfig, episode, record_episodes
@@ -97,7 +97,6 @@ def test_contact_forces_equal_mj_contact_force():
         n_active = int(np.asarray(con.valid).sum())
         assert d_mj.ncon == n_active > 0
         active_slots = np.flatnonzero(np.asarray(d._impl.contact.dist) <= 0)
-        f6 = np.zeros(6)
         for i in range(d_mj.ncon):
             np.testing.assert_allclose(con.pos[i], d_mj.contact[i].pos, atol=1e-6)
             bodies = scene.mj_model.geom_bodyid[[d_mj.contact[i].geom1, d_mj.contact[i].geom2]]
@@ -106,44 +105,15 @@ def test_contact_forces_equal_mj_contact_force():
             expected, pyramid = _np_contact_force_world(d, active_slots[i])
             np.testing.assert_allclose(con.force[i], expected, atol=1e-4, rtol=1e-4)
             checked_np += 1
-            # 2. Against MuJoCo's C mj_contactForce on get_data's copy, where that copy carries
-            # this contact's inputs: get_data drops constraint rows with an all-zero Jacobian and
-            # remaps efc_address, and its copy has shown garbage (flaky -4.9e23, -2.3e77 and 7.8e19
-            # references in CI): a contact whose copied rows, frame or dim differ from MJX's has no
-            # valid C reference.
-            if not _reference_rows_survive_get_data(d, i):
-                continue
-            adr = d_mj.contact[i].efc_address
-            copied = np.asarray(d_mj.efc_force[adr:adr + pyramid.size])
-            frame_ok = np.allclose(d_mj.contact[i].frame, np.asarray(d._impl.contact.frame)[active_slots[i]].reshape(-1), atol=1e-6)
-            # mj_contactForce sums 2(dim-1) rows from d.contact[i].dim: a wrong dim in the copy
-            # (a garbage normal with correct tangents, as in the -2.3e77 / 7.8e19 failures) reads
-            # rows past the contact's own.
-            dim_ok = int(d_mj.contact[i].dim) == int(np.asarray(d._impl.contact.dim)[active_slots[i]])
-            if (adr < 0 or copied.shape != pyramid.shape or not np.allclose(copied, pyramid, atol=1e-6)
-                    or not frame_ok or not dim_ok):
-                continue
-            mujoco.mj_contactForce(scene.mj_model, d_mj, i, f6)
-            frame = d_mj.contact[i].frame.reshape(3, 3)
-            np.testing.assert_allclose(con.force[i], frame.T @ f6[:3], atol=1e-4, rtol=1e-4)
+            # 2. Against MuJoCo's own port of mj_contactForce to MJX (mjx support.contact_force,
+            # world frame). The C mj_contactForce on mjx.get_data's copy was the reference before:
+            # in parallel test runs it returned garbage normal forces (-4.9e23, -2.3e77, 7.8e19,
+            # 4.4e19) on contacts whose copied rows, frame and dim all equal MJX's, so it cannot
+            # serve as a reference there.
+            mjx_ref = np.asarray(mjx_support.contact_force(m_ep, d, int(active_slots[i]), to_world_frame=True))[:3]
+            np.testing.assert_allclose(con.force[i], mjx_ref, atol=1e-4, rtol=1e-4)
             checked_c += 1
-    assert checked_np >= 8 and checked_c >= 4
-
-
-def _reference_rows_survive_get_data(d, i):
-    """Whether all constraint rows of the i-th active contact survive ``mjx.get_data``.
-
-    get_data keeps only the rows whose Jacobian is not all zero and remaps each contact's
-    ``efc_address`` through a cumulative sum; a contact whose rows were dropped then points at
-    another contact's row (or at -1), so the C reference ``mj_contactForce`` reads a wrong or
-    uninitialised force. Such contacts have no valid C reference."""
-    contact = d._impl.contact
-    index = np.flatnonzero(np.asarray(contact.dist) <= 0)[i]
-    dim = int(np.asarray(contact.dim)[index])
-    rows = 2 * (dim - 1) if dim > 1 else 1  # pyramidal cone rows of a contact
-    start = int(np.asarray(contact.efc_address)[index])
-    active = (np.asarray(d._impl.efc_J) != 0).any(axis=1)
-    return bool(active[start:start + rows].all())
+    assert checked_np >= 8 and checked_c == checked_np
 
 
 def test_diverged_episodes_are_redrawn_and_counted(monkeypatch):
