@@ -79,7 +79,7 @@ def _np_contact_force_world(d, index):
     p = np.asarray(d._impl.efc_force, np.float64)[adr:adr + 2 * (dim - 1)]
     mu = np.asarray(c.friction, np.float64)[index]
     local = np.array([p.sum(), (p[0] - p[1]) * mu[0], (p[2] - p[3]) * mu[1]])
-    return np.asarray(c.frame, np.float64)[index].reshape(3, 3).T @ local, p
+    return np.asarray(c.frame, np.float64)[index].reshape(3, 3).T @ local
 
 
 def test_contact_forces_equal_mj_contact_force():
@@ -87,7 +87,7 @@ def test_contact_forces_equal_mj_contact_force():
     raw = jnp.asarray(np.stack([episode.seed_key(s) for s in SEEDS]))
     params, carry, run_keys = init(raw)
     carry, _ = segment(params, carry, run_keys, jnp.arange(5, dtype=jnp.int32))
-    checked_np = checked_c = 0
+    checked = 0
     for b in range(len(SEEDS)):
         d = jax.tree.map(lambda x: x[b], carry.d)
         m_ep = episode.episode_model(scene, jax.tree.map(lambda x: x[b], params))
@@ -102,9 +102,8 @@ def test_contact_forces_equal_mj_contact_force():
             bodies = scene.mj_model.geom_bodyid[[d_mj.contact[i].geom1, d_mj.contact[i].geom2]]
             np.testing.assert_array_equal(con.bodies[i], bodies)
             # 1. Against the NumPy decoding of MJX's own constraint forces (always).
-            expected, pyramid = _np_contact_force_world(d, active_slots[i])
+            expected = _np_contact_force_world(d, active_slots[i])
             np.testing.assert_allclose(con.force[i], expected, atol=1e-4, rtol=1e-4)
-            checked_np += 1
             # 2. Against MuJoCo's own port of mj_contactForce to MJX (mjx support.contact_force,
             # world frame). The C mj_contactForce on mjx.get_data's copy was the reference before:
             # in parallel test runs it returned garbage normal forces (-4.9e23, -2.3e77, 7.8e19,
@@ -112,8 +111,8 @@ def test_contact_forces_equal_mj_contact_force():
             # serve as a reference there.
             mjx_ref = np.asarray(mjx_support.contact_force(m_ep, d, int(active_slots[i]), to_world_frame=True))[:3]
             np.testing.assert_allclose(con.force[i], mjx_ref, atol=1e-4, rtol=1e-4)
-            checked_c += 1
-    assert checked_np >= 8 and checked_c == checked_np
+            checked += 1
+    assert checked >= 8
 
 
 def test_diverged_episodes_are_redrawn_and_counted(monkeypatch):

@@ -463,10 +463,10 @@ def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
     return x, ys
 
 
-def _contact_or_zeros(cfg: WorldModelConfig, contact_tokens, video_tokens):
-    """The contact-token input of a ``contact_input`` model (an error when missing), else zeros."""
+def _contact_input(cfg: WorldModelConfig, contact_tokens, video_tokens):
+    """The contact-token input of a ``contact_input`` model (an error when missing), else None."""
     if not cfg.contact_input:
-        return jnp.zeros(jnp.shape(video_tokens), jnp.int32)
+        return None
     if contact_tokens is None:
         raise ValueError("this world model has contact_input=True: pass the contact tokens of the history "
                          "frames (contact_tokens=..., shaped like the video tokens)")
@@ -482,7 +482,7 @@ def embed(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_B
     ``contact_tokens_BTS`` (ids in [0, V)) is read only with ``cfg.contact_input`` and only for
     frames before ``history_frames``."""
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
-    contact = _contact_or_zeros(cfg, contact_tokens_BTS, video_tokens_BTS)
+    contact = _contact_input(cfg, contact_tokens_BTS, video_tokens_BTS)
     return Embedder(cfg).apply({"params": params["embed"]}, video_tokens_BTS, actions_BTA, joints_BTJ,
                                t_start, history_frames, contact)
 
@@ -532,9 +532,9 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
         raise ValueError(f"history_frames must be an int in [0, T={cfg.T}], got {history_frames!r}")
     if train and cfg.dropout > 0 and key is None:
         raise ValueError("apply(train=True) with dropout > 0 needs a PRNG key (key=...)")
-    contact = _contact_or_zeros(cfg, contact_tokens, video_tokens)
-    if cfg.contact_input:
-        check_tokens("contact_tokens", contact_tokens, cfg, allow_mask=False)
+    contact = _contact_input(cfg, contact_tokens, video_tokens)
+    if contact is not None:
+        check_tokens("contact_tokens", contact, cfg, allow_mask=False)
     return _apply(params, jnp.asarray(video_tokens), jnp.asarray(actions), jnp.asarray(joints), key, contact,
                   cfg=cfg, train=train, history_frames=history_frames)
 
