@@ -50,6 +50,9 @@ def test_step_record_splat_is_the_ego_camera_splat_of_the_frames_contacts(sim):
     expected = np.asarray(splat_lib.splat_to_uint8(splat_lib.render_contact_splat(con.pos, con.force, con.valid, cam, CFG.splat)))
     assert rec.splat.dtype == np.uint8 and rec.splat.shape == (CFG.image_size, CFG.image_size, 3)
     assert np.abs(expected.astype(int) - np.asarray(rec.splat).astype(int)).max() <= 1
+    # The batched step (oracle replays, copies of the real environment) renders no splats.
+    _, recs = sim.step_batch(params, sim._tile(carry), jnp.zeros((N, 3)))
+    assert recs.splat is None and np.shape(recs.collision) == (N,)
 
 
 def test_gated_episode_hands_the_history_to_the_rollout_and_retreats_when_all_rejected(sim):

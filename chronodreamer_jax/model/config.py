@@ -77,6 +77,14 @@ class WorldModelConfig:
     # embedding at the same position; frames at or after ``history_frames`` get a learned
     # "unknown contact" vector instead, as the joints do. Off in both presets.
     contact_input: bool = False
+    # A copy prior on the logits (a pointer to "unchanged", as in copy/pointer networks; not in the
+    # paper): each factor's logit of the token at the same position in the latest earlier frame
+    # where it is visible gets a gate g_k(h) (a Dense of the final hidden state, zero kernel, bias
+    # ``copy_gate_init``); with ``contact_input`` the contact logits get one for the contact token
+    # of the last known (history) frame. With the default init 0 the model starts as the same
+    # function as one without; the gate is learned, so the model can also switch copying off.
+    copy_prior: bool = False
+    copy_gate_init: float = 0.0
 
     def __post_init__(self):
         def bad(msg):

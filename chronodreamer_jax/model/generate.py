@@ -134,8 +134,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     T_total = Th + num_frames
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
-    # Contact input of the prompt frames (read only with cfg.contact_input; future frames never are).
-    contact_BTS = jnp.concatenate([prompt_contact_BHS.astype(jnp.int32), jnp.zeros((B, num_frames, S), jnp.int32)], 1)
+    # Contact input of the prompt frames (None for a contact-blind model; future frames are never read).
+    contact_BTS = None
+    if prompt_contact_BHS is not None:
+        contact_BTS = jnp.concatenate([prompt_contact_BHS.astype(jnp.int32), jnp.zeros((B, num_frames, S), jnp.int32)], 1)
+    maybe = lambda f, a: None if a is None else f(a)  # noqa: E731
     joints_BTJ = jnp.concatenate([prompt_joints_BHJ.astype(f32), jnp.zeros((B, num_frames, cfg.num_joints), f32)], 1)
     actions_BTA = actions_BTA.astype(f32)
     decode = functools.partial(maskgit_decode_frame, cfg=cfg, batch=B, steps=maskgit_steps,
@@ -150,7 +153,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                 seq_BTS = jax.lax.dynamic_update_slice_in_dim(video_BTS, tokens_BS[:, None], t, axis=1)
                 x_BTPD = tr.trunk(params, cfg, seq_BTS, actions_BTA, joints_BTJ, history_frames=Th,
                                   contact_tokens_BTS=contact_BTS)
-                return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t)))
+                copy = None
+                if cfg.copy_prior:
+                    copy = jax.tree_util.tree_map(lambda a: frame_slice(a, t), tr.copy_sources(
+                        cfg, seq_BTS, contact_BTS, history_frames=Th))
+                return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t), copy))
 
             out = decode(logits_fn, jax.random.fold_in(key, t))
             return jax.lax.dynamic_update_slice_in_dim(video_BTS, out["video_tokens"][:, None], t, axis=1), out
@@ -161,10 +168,14 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         if Th > 1:  # prefill: the prompt frames but the last, which the first frame step commits
             _, kv = tr.decode_chunk(params, cfg, cache, prompt_video_BHS[:, :-1], actions_BTA[:, :Th - 1],
                                     joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False,
-                                    contact_tokens_BCS=contact_BTS[:, :Th - 1])
+                                    contact_tokens_BCS=maybe(lambda c: c[:, :Th - 1], contact_BTS))
             cache = tr.write_cache(cache, kv, 0)
 
         masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
+        # The copy prior's sources of a future frame t: frame t-1's final tokens (always fully
+        # decoded) and the last prompt frame's contact, i.e. copy_sources of the whole sequence.
+        last_contact_B1S = maybe(lambda c: c[:, -1:].astype(jnp.int32), prompt_contact_BHS)
+        copy_of = lambda prev_B1S: {"video": prev_B1S, "contact": last_contact_B1S}  # noqa: E731
         two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
 
         def frame(carry, j):
@@ -173,17 +184,22 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # One 2-frame pass: frame t-1 with its final tokens (its keys/values go into the cache)
             # and frame t fully masked (step 0's logits: that input does not depend on any sample).
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
+            # (frame t-1's own logits are discarded: its copy sources are left "none".)
+            copy_B2S = jax.tree_util.tree_map(lambda a: jnp.concatenate([jnp.full_like(a, -1), a], axis=1),
+                                              copy_of(prev_BS[:, None]))  # (a None contact stays None)
             outputs, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
                                           two_slice(joints_BTJ, t), t - 1, history_frames=Th,
-                                          contact_tokens_BCS=two_slice(contact_BTS, t))
+                                          contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
+                                          copy_BCS=copy_B2S)
             cache = tr.write_cache(cache, {n: a[:, :, :1] for n, a in kv.items()}, t - 1)
             first = jax.tree_util.tree_map(lambda a: a[:, 1:], outputs)
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
-            con_B1S = frame_slice(contact_BTS, t)
+            con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
+            copy_B1S = copy_of(prev_BS[:, None])
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
-                                             history_frames=Th, contact_tokens_BCS=con_B1S)
+                                             history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
                 return _frame_outputs(outputs)
 
             out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first))
@@ -243,7 +259,7 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
         tr.check_tokens("prompt_contact", prompt_contact, cfg, allow_mask=False)
         contact = jnp.asarray(prompt_contact)
     else:
-        contact = jnp.zeros(vs, jnp.int32)
+        contact = None
     return _generate(params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key,
                      contact, cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
                      unmask_mode=unmask_mode, cached=cached, return_logits=return_logits)

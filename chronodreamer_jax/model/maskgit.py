@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax.model.config import WorldModelConfig
-from chronodreamer_jax.model.transformer import check_inputs, check_tokens, factorize, heads, trunk, unfactorize
+from chronodreamer_jax.model.transformer import (check_inputs, check_tokens, copy_sources, factorize, heads, trunk,
+                                                 unfactorize)
 
 f32 = jnp.float32
 
@@ -145,4 +146,6 @@ def _loss(params, batch, key, *, cfg, train, history_frames):
     inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, batch["video_tokens"], history_frames)
     x_BTPD = trunk(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
                    history_frames=history_frames, contact_tokens_BTS=batch["contact_tokens"])
-    return masked_losses(heads(params, cfg, x_BTPD), batch, mask_BTS, cfg, history_frames)
+    copy = (copy_sources(cfg, inputs_BTS, batch["contact_tokens"], history_frames=history_frames)
+            if cfg.copy_prior else None)
+    return masked_losses(heads(params, cfg, x_BTPD, copy), batch, mask_BTS, cfg, history_frames)

@@ -298,8 +298,17 @@ class Heads(nn.Module):
 
     cfg: WorldModelConfig
 
+    def _copy_bias(self, name, h_BTSD, source_BTS):
+        """``copy_prior``: gate g_k(h) (B,T,S,K) on the logit of each factor of ``source`` (-1: none)."""
+        cfg = self.cfg
+        K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
+        gate_BTSK = nn.Dense(K, dtype=f32, name=name)(h_BTSD.astype(f32))
+        factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
+        hit_BTSKV = (jnp.arange(Vf, dtype=jnp.int32) == factors_BTSK[..., None]) & (source_BTS >= 0)[..., None, None]
+        return jnp.where(hit_BTSKV, gate_BTSK[..., None], 0.0)
+
     @nn.compact
-    def __call__(self, x_BTPD, factor_table_KVD=None):
+    def __call__(self, x_BTPD, factor_table_KVD=None, copy_BTS=None):
         cfg = self.cfg
         dt = cfg.compute_dtype
         B, T, P, D = x_BTPD.shape
@@ -316,11 +325,44 @@ class Heads(nn.Module):
             video = nn.Dense(K * Vf, dtype=dt, name="video_head")(h[:, :, 1:])
         contact = nn.Dense(K * Vf, dtype=dt, name="contact_head")(h[:, :, 1:])
         joints = nn.Dense(cfg.num_joints, dtype=dt, name="joint_head")(h[:, :, 0])
-        return {
-            "video_logits": video.astype(f32).reshape(B, T, P - 1, K, Vf),  # reshape: no-op when tied
-            "contact_logits": contact.astype(f32).reshape(B, T, P - 1, K, Vf),
-            "joints": joints.astype(f32),
-        }
+        video = video.astype(f32).reshape(B, T, P - 1, K, Vf)  # reshape: no-op when tied
+        contact = contact.astype(f32).reshape(B, T, P - 1, K, Vf)
+        if cfg.copy_prior:
+            if copy_BTS is None:
+                raise ValueError("this world model has copy_prior=True: its heads need the copy sources "
+                                 "(copy_sources(...) of the input tokens)")
+            video = video + self._copy_bias("video_copy_gate", h[:, :, 1:], copy_BTS["video"])
+            if cfg.contact_input:
+                contact = contact + self._copy_bias("contact_copy_gate", h[:, :, 1:], copy_BTS["contact"])
+        return {"video_logits": video, "contact_logits": contact, "joints": joints.astype(f32)}
+
+
+def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=None, *, history_frames=None,
+                 prev_video_BS=None):
+    """What the ``copy_prior`` points at per position of frames t = 0..T-1 (ids, -1 for none).
+
+    "video" (B, T, S): the token at the same position in the latest frame t' < t where it is not
+    masked (``prev_video_BS``, when given, is a frame before frame 0). "contact" (B, T, S), only with
+    ``cfg.contact_input``: the contact token of frame min(t, T_h) - 1, the last frame whose contact is
+    known before t. Both read only frames < t, so the prior keeps the model causal.
+    """
+    history_frames = cfg.num_history_frames if history_frames is None else history_frames
+    video_BTS = jnp.asarray(video_tokens_BTS, jnp.int32)
+    B, T, S = video_BTS.shape
+    first_BS = jnp.full((B, S), cfg.mask_id, jnp.int32) if prev_video_BS is None else jnp.asarray(prev_video_BS, jnp.int32)
+    ext_BTS = jnp.concatenate([first_BS[:, None], video_BTS], axis=1)  # frame t is ext[t + 1]
+    seen_BTS = jnp.where(ext_BTS != cfg.mask_id, jnp.arange(T + 1)[None, :, None], -1)
+    latest_BTS = jax.lax.cummax(seen_BTS, axis=1)[:, :-1]  # latest visible ext index <= t, i.e. frame < t
+    video_src = jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
+    out = {"video": video_src}
+    if cfg.contact_input:
+        if contact_tokens_BTS is None:
+            raise ValueError("copy_sources: a contact_input model's copy prior needs the contact tokens")
+        src_T = jnp.minimum(jnp.arange(T), history_frames) - 1
+        contact_BTS = jnp.asarray(contact_tokens_BTS, jnp.int32)
+        gathered = jnp.take(contact_BTS, jnp.maximum(src_T, 0), axis=1)
+        out["contact"] = jnp.where((src_T >= 0)[None, :, None], gathered, -1)
+    return out
 
 
 # ----------------------------------------------------------------------------- pure functions
@@ -344,7 +386,8 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
         blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(
             jax.random.split(k_blocks, cfg.num_layers))
         table = embed["factor_embed"] if cfg.tie_video_head else None
-        return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy, table)["params"]}
+        copy = {"video": jnp.zeros((1, 1, 1), jnp.int32), "contact": jnp.zeros((1, 1, 1), jnp.int32)}
+        return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy, table, copy)["params"]}
 
     return jax.eval_shape(build, jax.random.key(0))
 
@@ -355,6 +398,7 @@ _ZERO_EMBEDDINGS = ("contact_factor_embed", "unknown_contact_embed")
 
 
 _TEMPORAL_VALUE_MODULES = {"temporal_qkv", "temporal_out"}
+_COPY_GATE_MODULES = {"video_copy_gate", "contact_copy_gate"}
 _RESIDUAL_OUTPUT_MODULES = {"spatial_out", "ffn_out"}
 
 
@@ -385,6 +429,8 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
+        elif modules & _COPY_GATE_MODULES:  # the gate starts constant: zero kernel, bias copy_gate_init
+            leaves.append(jnp.full(leaf.shape, cfg.copy_gate_init if name == "bias" else 0.0, f32))
         elif name in ("bias", "video_bias") or name in _ZERO_EMBEDDINGS:
             leaves.append(jnp.zeros(leaf.shape, f32))
         elif name == "kernel" and cfg.zero_init_residual and modules & _RESIDUAL_OUTPUT_MODULES:
@@ -505,10 +551,12 @@ def trunk(params, cfg: WorldModelConfig, video_tokens_BTS, actions_BTA, joints_B
     return x_BTPD
 
 
-def heads(params, cfg: WorldModelConfig, x_BTPD):
-    """Output heads on trunk activations: video/contact logits (B,T,S,K,V_f) fp32, joints (B,T,J)."""
+def heads(params, cfg: WorldModelConfig, x_BTPD, copy_BTS=None):
+    """Output heads on trunk activations: video/contact logits (B,T,S,K,V_f) fp32, joints (B,T,J).
+
+    ``copy_BTS``: ``copy_sources`` of the same frames; needed (only) with ``cfg.copy_prior``."""
     table = params["embed"]["factor_embed"] if cfg.tie_video_head else None
-    return Heads(cfg).apply({"params": params["heads"]}, x_BTPD, table)
+    return Heads(cfg).apply({"params": params["heads"]}, x_BTPD, table, copy_BTS)
 
 
 def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train: bool = False, key=None,
@@ -543,7 +591,8 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
 def _apply(params, video_tokens, actions, joints, key, contact_tokens, *, cfg, train, history_frames):
     x_BTPD = trunk(params, cfg, video_tokens, actions, joints, train=train, key=key,
                    history_frames=history_frames, contact_tokens_BTS=contact_tokens)
-    return heads(params, cfg, x_BTPD)
+    copy = copy_sources(cfg, video_tokens, contact_tokens, history_frames=history_frames) if cfg.copy_prior else None
+    return heads(params, cfg, x_BTPD, copy)
 
 
 # ----------------------------------------------------------------------------- cached decoding
@@ -554,8 +603,11 @@ def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
-                 *, history_frames, with_heads=True, contact_tokens_BCS=None):
+                 *, history_frames, with_heads=True, contact_tokens_BCS=None, copy_BCS=None):
     """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
+
+    ``copy_BCS``: the chunk's ``copy_sources`` (they may point before ``t0``, so the caller gives
+    them); needed with ``cfg.copy_prior`` and ``with_heads``.
 
     Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
     keys and values with ``write_cache`` once its tokens are final.
@@ -569,7 +621,7 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
         return x, (k, v)
 
     x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, (cache["k"], cache["v"]))
-    outputs = heads(params, cfg, x_BCPD) if with_heads else None
+    outputs = heads(params, cfg, x_BCPD, copy_BCS) if with_heads else None
     return outputs, {"k": k_L, "v": v_L}
 
 

@@ -41,7 +41,10 @@ class StepRecord(NamedTuple):
     tip: jax.Array  # (3,) tool tip, world
     collision: jax.Array  # () arm-object contact
     finite: jax.Array  # () state finite
-    splat: jax.Array  # (H, W, 3) uint8 contact splat in the ego camera, as the dataset records it
+    contacts: object  # the frame's arm-object contacts (``extract_contacts``)
+    # (H, W, 3) uint8 contact splat in the ego camera, as the dataset records it; rendered for the
+    # real environment only (``SimFunctions.step``), None from the batched step.
+    splat: jax.Array | None = None
 
 
 def _ou_params(cfg: SimConfig, params: ep.EpisodeParams):
@@ -50,7 +53,10 @@ def _ou_params(cfg: SimConfig, params: ep.EpisodeParams):
 
 def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.EpisodeParams, carry: ep.FrameCarry,
                  command):
-    """One frame driven by a given joystick ``command`` (3,): target update, IK, substeps."""
+    """One frame driven by a given joystick ``command`` (3,): target update, IK, substeps.
+
+    The record has no splat: the batch of environments stepped together is mostly oracle replays
+    and copies of the real environment, whose splats nobody reads."""
     ou = _ou_params(cfg, params)
     target = update_target(carry.target, command, ou)
     q_target, _ = solve_ik(target, carry.q_target, cfg.ik_iterations, cfg.ik_damping, cfg.ik_nullspace_gain)
@@ -60,8 +66,7 @@ def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.Episo
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts, cfg.slip_speed,
                            cfg.separating_speed)
     finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-    splat = ep.ego_contact_splat(scene, cfg, d, con)
-    record = StepRecord(d.qpos, d.qpos[scenes.ARM_QPOS], d.site_xpos[scene.tip_site], con.collision, finite, splat)
+    record = StepRecord(d.qpos, d.qpos[scenes.ARM_QPOS], d.site_xpos[scene.tip_site], con.collision, finite, con)
     return carry._replace(d=d, target=target, q_target=q_target), record
 
 
@@ -81,6 +86,7 @@ class SimFunctions:
     step_batch: object  # (params, carries (batch), commands (batch, 3)) -> (carries, StepRecord (batch))
     nominal: object  # (params, carry, key, ou_x) -> (commands (T_f, 3), OU states after each (T_f, 3))
     settle_frames: int
+    splat_fn: object  # (mjx.Data, contacts) -> (H, W, 3) uint8 ego contact splat of one environment
 
     def _tile(self, tree):
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (self.batch,) + jnp.shape(x)), tree)
@@ -95,7 +101,8 @@ class SimFunctions:
         """The real environment: one frame with ``command`` -> ``(carry, StepRecord)``."""
         carries, recs = self.step_batch(params, self._tile(carry), jnp.broadcast_to(command, (self.batch, 3)))
         first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
-        return first(carries), first(recs)
+        carry, rec = first(carries), first(recs)
+        return carry, rec._replace(splat=self.splat_fn(carry.d, rec.contacts))
 
     def replay(self, params, carry, candidates_NFA):
         """``(N <= batch, T_f, 3)`` candidates from the true state -> ``(N,)`` arm-object contact."""
@@ -140,7 +147,8 @@ def sim_functions(scenario: str, cfg: SimConfig, horizon: int, batch: int = 8) -
         _, (commands, xs) = jax.lax.scan(body, (ou_x, carry.target), keys)
         return commands, xs
 
-    return SimFunctions(scene, batch, init, step_batch, nominal, cfg.settle_frames)
+    splat_fn = jax.jit(lambda d, con: ep.ego_contact_splat(scene, cfg, d, con))
+    return SimFunctions(scene, batch, init, step_batch, nominal, cfg.settle_frames, splat_fn)
 
 
 @dataclasses.dataclass

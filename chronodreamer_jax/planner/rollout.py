@@ -45,19 +45,13 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
 
+    @jax.jit
     def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
                 history_contact_tokens_HS=None):
+        # (None or not is part of the jit signature: this check runs while tracing.)
         if cfg.contact_input and history_contact_tokens_HS is None:
             raise ValueError("the world model has contact_input=True: rollout needs history_contact_tokens "
                              "(the tokenized contact splats of the history frames)")
-        if history_contact_tokens_HS is None:
-            history_contact_tokens_HS = jnp.zeros_like(history_tokens_HS)
-        return _rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
-                        history_contact_tokens_HS)
-
-    @jax.jit
-    def _rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
-                 history_contact_tokens_HS):
         n = candidates_NFA.shape[0]
         t_h = history_tokens_HS.shape[0]
         actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
@@ -67,14 +61,12 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
                           num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
                           unmask_mode=unmask_mode, cached=True,
                           prompt_contact=jnp.broadcast_to(history_contact_tokens_HS, (n, t_h, cfg.S))
-                          if cfg.contact_input else None)
+                          if cfg.contact_input else None)  # a contact-blind model reads none
         flat = n * num_frames
         rgb = tok.decode(models.tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side))
         splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
         shape = (n, num_frames) + rgb.shape[1:]
         return rgb.reshape(shape), splat.reshape(shape), out["joints"]
-
-    rollout._cache_size = _rollout._cache_size  # compiled variants (one per shape), for the no-recompile checks
 
     @jax.jit
     def encode_history(frames_HHW3):
