@@ -81,7 +81,9 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
 
     For each t in [T_h, T) one forward pass sees the clean frames < t and frame t fully masked
     (frames after t are masked too; causality hides them anyway) and predicts every token of
-    frame t, video and contact; no corruption. Baseline: frame t-1's clean tokens. Returns
+    frame t, video and contact; no corruption. Baseline: frame t-1's clean tokens; for contact also
+    the last history frame's (``contact_copy_known_correct``: contact tokens of frames >= T_h are
+    never a model input, so frame t-1's are more than the model can know for t > T_h). Returns
     ``tokens`` (predicted positions), ``video_correct``, ``contact_correct``, ``video_nll``,
     ``contact_nll``, ``video_copy_correct``, ``contact_copy_correct``, and per future frame
     ``video_correct_T`` / ``video_copy_correct_T`` (T_f,).
@@ -105,13 +107,17 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
         c_ok, c_nll = score(at_t(out["contact_logits"]), at_t(contact))
         v_copy = jnp.sum(at_t(video) == jax.lax.dynamic_index_in_dim(video, t - 1, axis=1, keepdims=False))
         c_copy = jnp.sum(at_t(contact) == jax.lax.dynamic_index_in_dim(contact, t - 1, axis=1, keepdims=False))
-        return jnp.stack([v_ok, c_ok, v_copy, c_copy]).astype(jnp.float32), jnp.stack([v_nll, c_nll])
+        # The contact the model can know: frames >= T_h have no contact input, so copy frame T_h - 1's.
+        known = jax.lax.dynamic_index_in_dim(contact, jnp.minimum(t, t_h) - 1, axis=1, keepdims=False)
+        c_copy_known = jnp.sum(at_t(contact) == known)
+        return jnp.stack([v_ok, c_ok, v_copy, c_copy, c_copy_known]).astype(jnp.float32), jnp.stack([v_nll, c_nll])
 
     counts_FX, nll_FX = jax.lax.map(one_frame, jnp.arange(t_h, T))
     return {
         "tokens": jnp.asarray((T - t_h) * B * S, jnp.float32),
         "video_correct": counts_FX[:, 0].sum(), "contact_correct": counts_FX[:, 1].sum(),
         "video_copy_correct": counts_FX[:, 2].sum(), "contact_copy_correct": counts_FX[:, 3].sum(),
+        "contact_copy_known_correct": counts_FX[:, 4].sum(),
         "video_nll": nll_FX[:, 0].sum(), "contact_nll": nll_FX[:, 1].sum(),
         "video_correct_T": counts_FX[:, 0], "video_copy_correct_T": counts_FX[:, 2],
     }

@@ -1,7 +1,7 @@
 """Evaluate a trained world model: ``python -m experiments.eval --checkpoint RUN [--tokenizer RUN]``.
 
 On the held-out archives of the training run (its ``data.holdout_every`` rule), per scenario,
-each number beside its copy-last-frame baseline:
+each number beside its copy-last-frame baseline (two of them where it matters: see ``results_table``):
 
 * teacher-forced next-frame accuracy and cross-entropy, video and contact: each future frame
   predicted in one step from the clean earlier frames, against copying the previous clean frame
@@ -151,6 +151,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
                    "video_acc_copy_last": float(nf_sums["video_copy_correct"]) / n,
                    "contact_acc": float(nf_sums["contact_correct"]) / n,
                    "contact_acc_copy_last": float(nf_sums["contact_copy_correct"]) / n,
+                   "contact_acc_copy_known": float(nf_sums["contact_copy_known_correct"]) / n,
                    "video_ce": float(nf_sums["video_nll"]) / n, "contact_ce": float(nf_sums["contact_nll"]) / n,
                    "video_acc_by_frame": (nf_sums["video_correct_T"] / per_frame).tolist(),
                    "video_acc_copy_last_by_frame": (nf_sums["video_copy_correct_T"] / per_frame).tolist(),
@@ -189,15 +190,21 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         true_collision = np.stack(true_collision)
         future_collision = true_collision[:, t_h:]
         last_rgb = np.repeat(viz.to_float01(np.stack(prompt_rgb)[:, -1:]), t_f, axis=1)
+        # Copy-last through the tokenizer: the last prompt frame's tokens decoded, i.e. what a model
+        # that copies its input produces (the raw-frame copy above skips the tokenizer's own loss).
+        last_tok_rgb = np.repeat(np.asarray(decode(b["video_tokens"][:n, t_h - 1].reshape(n, h, w)))[:, None], t_f, 1)
+        last_tok_splat = np.asarray(decode(b["contact_tokens"][:n, t_h - 1].reshape(n, h, w)))
         flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
         p_pred = np.asarray(psnr(flat(pred_rgb), flat(true_rgb))).reshape(n, t_f)
         p_copy = np.asarray(psnr(flat(last_rgb), flat(true_rgb))).reshape(n, t_f)
+        p_copy_tok = np.asarray(psnr(flat(last_tok_rgb), flat(true_rgb))).reshape(n, t_f)
         win = min(11, true_rgb.shape[2])
         s_pred = np.asarray(ssim(flat(pred_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
         s_copy = np.asarray(ssim(flat(last_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
         after = ev.first_contact_split(future_collision)
         pred_events = ev.contact_event_scores(pred_splat) > threshold
         copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
+        copy_tok_events = np.repeat((ev.contact_event_scores(last_tok_splat) > threshold)[:, None], t_f, axis=1)
         joints_true = b["joints"][:n, t_h:]
         rmse = float(np.sqrt(np.mean((gen["joints"][:n] - joints_true) ** 2)))
         rmse_copy = float(np.sqrt(np.mean((b["joints"][:n, t_h - 1 : t_h] - joints_true) ** 2)))
@@ -208,6 +215,9 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
             "ssim": _summ(s_pred), "ssim_copy_last": _summ(s_copy),
             "contact_event": ev.precision_recall_f1(pred_events, future_collision),
             "contact_event_copy_last": ev.precision_recall_f1(copy_events, future_collision),
+            "psnr_before_contact_copy_last_tokens": _summ(p_copy_tok[~after]),
+            "psnr_after_contact_copy_last_tokens": _summ(p_copy_tok[after]),
+            "contact_event_copy_last_tokens": ev.precision_recall_f1(copy_tok_events, future_collision),
             "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy,
         }
         results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout}
@@ -224,18 +234,28 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
 
 
 def results_table(results: dict) -> str:
-    """A markdown table of the headline numbers (model / copy-last-frame)."""
-    lines = ["| scenario | video acc (TF) | contact acc (TF) | PSNR pre-contact | PSNR post-contact | SSIM | contact F1 | joint RMSE |",
+    """A markdown table of the headline numbers: model / copy-last-frame baselines.
+
+    Two copies where they differ: contact accuracy against the previous frame's tokens and against
+    the last history frame's (all the contact a model is given); PSNR and contact F1 against the last
+    prompt frame's tokens decoded by the tokenizer (what a copying model outputs) and against the
+    raw frame and the simulator's contact flag (no tokenizer in the way)."""
+    lines = ["| scenario | video acc (TF) | contact acc (TF): model / prev / last known | "
+             "PSNR pre-contact: model / tokens / raw | PSNR post-contact: model / tokens / raw | SSIM | "
+             "contact F1: model / tokens / sim flag | joint RMSE |",
              "|---|---|---|---|---|---|---|---|"]
     for scenario, r in results["scenarios"].items():
         t, o = r["teacher_forced"], r["rollout"]
         lines.append(
             f"| {scenario} | {t['video_acc']:.3f} / {t['video_acc_copy_last']:.3f} | "
-            f"{t['contact_acc']:.3f} / {t['contact_acc_copy_last']:.3f} | "
-            f"{o['psnr_before_contact']:.2f} / {o['psnr_before_contact_copy_last']:.2f} | "
-            f"{o['psnr_after_contact']:.2f} / {o['psnr_after_contact_copy_last']:.2f} | "
+            f"{t['contact_acc']:.3f} / {t['contact_acc_copy_last']:.3f} / {t['contact_acc_copy_known']:.3f} | "
+            f"{o['psnr_before_contact']:.2f} / {o['psnr_before_contact_copy_last_tokens']:.2f} / "
+            f"{o['psnr_before_contact_copy_last']:.2f} | "
+            f"{o['psnr_after_contact']:.2f} / {o['psnr_after_contact_copy_last_tokens']:.2f} / "
+            f"{o['psnr_after_contact_copy_last']:.2f} | "
             f"{o['ssim']:.3f} / {o['ssim_copy_last']:.3f} | "
-            f"{o['contact_event']['f1']:.3f} / {o['contact_event_copy_last']['f1']:.3f} | "
+            f"{o['contact_event']['f1']:.3f} / {o['contact_event_copy_last_tokens']['f1']:.3f} / "
+            f"{o['contact_event_copy_last']['f1']:.3f} | "
             f"{o['joint_rmse']:.4f} / {o['joint_rmse_copy_last']:.4f} |")
     return "\n".join(lines)
 

@@ -72,11 +72,14 @@ def test_next_frame_metrics_equals_one_pass_per_frame_and_copy_baseline():
     B, T, S, t_h = 2, cfg.T, cfg.S, cfg.num_history_frames
     video = rng.integers(0, cfg.vocab_size, (B, T, S)).astype(np.int32)
     video[:, t_h] = video[:, t_h - 1]  # the first future frame repeats the last history frame
-    contact = rng.integers(0, cfg.vocab_size, (B, T, S)).astype(np.int32)
+    contact = rng.integers(0, 4, (B, T, S)).astype(np.int32)  # few ids: copies often right
     batch = {"video_tokens": video, "contact_tokens": contact,
              "actions": rng.normal(size=(B, T, 3)).astype(np.float32),
              "joints": rng.normal(size=(B, T, cfg.num_joints)).astype(np.float32)}
     out = jax.device_get(ev.next_frame_metrics(params, cfg, batch))
+    assert out["contact_copy_correct"] == sum(int((contact[:, t] == contact[:, t - 1]).sum()) for t in range(t_h, T))
+    assert out["contact_copy_known_correct"] == sum(int((contact[:, t] == contact[:, t_h - 1]).sum())
+                                                    for t in range(t_h, T))
     assert out["tokens"] == (T - t_h) * B * S
     want_ok, want_nll, want_copy = 0, 0.0, 0
     for t in range(t_h, T):

@@ -51,14 +51,19 @@ DEMO = copy.deepcopy(PAPER)
 DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_ff=512, T=8, S=64,
                      num_history_frames=4, dtype="float32",
                      # Copy-friendly initialisation for a 600-step CPU budget (docs/results.md, third
-                     # session): unit-scale embeddings, a tied video head, identity temporal value/output
-                     # projections, zero-initialised spatial/FFN outputs; the equations are the paper's.
-                     init_std=1.0, tie_video_head=True, temporal_identity_init=True, zero_init_residual=True,
+                     # session): a tied video head, identity temporal value/output projections,
+                     # zero-initialised spatial/FFN outputs; the equations are the paper's.
+                     tie_video_head=True, temporal_identity_init=True, zero_init_residual=True,
                      # 4 layers unrolled: ~10% faster CPU steps than lax.scan (no stacked residuals).
                      scan_layers=False,
                      # History contact tokens as an input, as the paper's text has it (docs/results.md,
                      # fourth session: contact F1 0.13/0.35 -> 0.51/0.78, gate 50% -> 65% fewer collisions).
-                     contact_input=True)
+                     contact_input=True,
+                     # A learned copy gate on the logits, starting at 5 (docs/results.md, fifth session):
+                     # next-frame video accuracy 0.06 below copy-last -> equal to it. With the copy in
+                     # the gate, small embeddings (init_std 0.02) start the model as copy-last, and the
+                     # paper's random token corruption is off (+0.002-0.007 accuracy without it).
+                     copy_prior=True, copy_gate_init=5.0, max_corruption_rate=0.0)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=3.0)  # docs/results.md: ablation
