@@ -227,6 +227,8 @@ def bench_generate(cfg: WorldModelConfig, prompts: int, prompt_frames: int, futu
         joints = jnp.asarray(rng.normal(size=(prompts, prompt_frames, cfg.num_joints)), jnp.float32)
         actions = jnp.asarray(rng.normal(size=(prompts, prompt_frames + future_frames, cfg.action_dim)), jnp.float32)
         kw = dict(num_frames=future_frames, maskgit_steps=steps, temperature=0.0, unmask_mode="greedy", cached=cached)
+        if getattr(cfg, "contact_input", False):  # (getattr: a --baseline-rev older than the option)
+            kw["prompt_contact"] = jnp.asarray(rng.integers(0, cfg.vocab_size, video.shape), jnp.int32)
         call = lambda: generate(params, cfg, video, joints, actions, jax.random.key(3), **kw)  # noqa: E731
         t0 = time.perf_counter()
         out = jax.block_until_ready(call())
