@@ -66,7 +66,9 @@ DEMO["model"].update(preset="paper", num_layers=4, d_model=128, num_heads=4, d_f
                      copy_prior=True, copy_gate_init=5.0, max_corruption_rate=0.0)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
-DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=3.0)  # docs/results.md: ablation
+# No contact oversampling with the copy prior (docs/results.md, fifth session: contact F1 up in all
+# three scenarios with contact, the gate 58% -> 85% fewer collisions); it helped without the prior.
+DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=1.0)
 
 # Synthetic tokens with the tiny model: seconds on a CPU (tests, smoke runs).
 TINY = copy.deepcopy(PAPER)
