@@ -29,6 +29,7 @@ import numpy as np
 from chronodreamer_jax import model as wm
 from chronodreamer_jax import viz
 from chronodreamer_jax.model.maskgit import factorized_cross_entropy
+from chronodreamer_jax.model.transformer import last_visible_tokens  # the copy-visible baseline
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -61,18 +62,6 @@ def teacher_forced_metrics(params, cfg: wm.WorldModelConfig, batch: dict, key) -
         "contact_copy_correct": jnp.sum((prev_c == batch["contact_tokens"]) * mask),
         "video_copy_visible_correct": jnp.sum((visible_v == batch["video_tokens"]) * mask),
     }
-
-
-def last_visible_tokens(inputs_BTS, *, mask_id: int):
-    """``(B, T, S)`` model inputs -> for each (t, s), the input token of the latest frame t' < t at
-    which position s was not masked (-1 where there is none): what a copy baseline can see."""
-
-    def step(last_BS, x_BS):
-        return jnp.where(x_BS == mask_id, last_BS, x_BS), last_BS
-
-    init = jnp.full(inputs_BTS[:, 0].shape, -1, inputs_BTS.dtype)
-    _, before_TBS = jax.lax.scan(step, init, jnp.swapaxes(inputs_BTS, 0, 1))
-    return jnp.swapaxes(before_TBS, 0, 1)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "history_frames"))

@@ -337,6 +337,20 @@ class Heads(nn.Module):
         return {"video_logits": video, "contact_logits": contact, "joints": joints.astype(f32)}
 
 
+def last_visible_tokens(tokens_BTS, *, mask_id: int, prev_BS=None):
+    """``(B, T, S)`` tokens -> for each (t, s), the token of the latest frame t' < t at which position
+    s is not ``mask_id`` (``prev_BS``, when given, is a frame before frame 0), -1 where there is none
+    (int32). What a copy of the visible past can see: the copy prior's source and the evaluation's
+    copy-visible baseline."""
+    tokens_BTS = jnp.asarray(tokens_BTS, jnp.int32)
+    B, T, S = tokens_BTS.shape
+    first_BS = jnp.full((B, S), mask_id, jnp.int32) if prev_BS is None else jnp.asarray(prev_BS, jnp.int32)
+    ext_BTS = jnp.concatenate([first_BS[:, None], tokens_BTS], axis=1)  # frame t is ext[t + 1]
+    seen_BTS = jnp.where(ext_BTS != mask_id, jnp.arange(T + 1)[None, :, None], -1)
+    latest_BTS = jax.lax.cummax(seen_BTS, axis=1)[:, :-1]  # latest visible ext index <= t, i.e. frame < t
+    return jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
+
+
 def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=None, *, history_frames=None,
                  prev_video_BS=None):
     """What the ``copy_prior`` points at per position of frames t = 0..T-1 (ids, -1 for none).
@@ -347,14 +361,8 @@ def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=Non
     known before t. Both read only frames < t, so the prior keeps the model causal.
     """
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
-    video_BTS = jnp.asarray(video_tokens_BTS, jnp.int32)
-    B, T, S = video_BTS.shape
-    first_BS = jnp.full((B, S), cfg.mask_id, jnp.int32) if prev_video_BS is None else jnp.asarray(prev_video_BS, jnp.int32)
-    ext_BTS = jnp.concatenate([first_BS[:, None], video_BTS], axis=1)  # frame t is ext[t + 1]
-    seen_BTS = jnp.where(ext_BTS != cfg.mask_id, jnp.arange(T + 1)[None, :, None], -1)
-    latest_BTS = jax.lax.cummax(seen_BTS, axis=1)[:, :-1]  # latest visible ext index <= t, i.e. frame < t
-    video_src = jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
-    out = {"video": video_src}
+    T = jnp.shape(video_tokens_BTS)[1]
+    out = {"video": last_visible_tokens(video_tokens_BTS, mask_id=cfg.mask_id, prev_BS=prev_video_BS)}
     if cfg.contact_input:
         if contact_tokens_BTS is None:
             raise ValueError("copy_sources: a contact_input model's copy prior needs the contact tokens")

@@ -93,15 +93,18 @@ class SimFunctions:
 
     def init(self, raw_key):
         params, carry = self.init_fn(raw_key)
-        for _ in range(self.settle_frames):
-            carry, _ = self.step(params, carry, jnp.zeros(3))
+        for _ in range(self.settle_frames):  # settling records nothing: no splat
+            carry, _ = self._step_one(params, carry, jnp.zeros(3))
         return params, carry
+
+    def _step_one(self, params, carry, command):
+        carries, recs = self.step_batch(params, self._tile(carry), jnp.broadcast_to(command, (self.batch, 3)))
+        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+        return first(carries), first(recs)
 
     def step(self, params, carry, command):
         """The real environment: one frame with ``command`` -> ``(carry, StepRecord)``."""
-        carries, recs = self.step_batch(params, self._tile(carry), jnp.broadcast_to(command, (self.batch, 3)))
-        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
-        carry, rec = first(carries), first(recs)
+        carry, rec = self._step_one(params, carry, command)
         return carry, rec._replace(splat=self.splat_fn(carry.d, rec.contacts))
 
     def replay(self, params, carry, candidates_NFA):
