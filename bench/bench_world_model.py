@@ -142,6 +142,20 @@ def _timed(fn, warmup: int, repeats: int):
     return statistics.median(times), min(times)
 
 
+def _memory_analysis(compiled) -> dict:
+    """The compiled step's buffer sizes (GiB): temporaries (activations kept for the backward pass
+    and scratch), arguments and outputs; {} where the back end does not report them."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001
+        return {}
+    if ma is None:
+        return {}
+    g = lambda n: round(getattr(ma, n, 0) / 2**30, 2)  # noqa: E731
+    return {"temp_gib": g("temp_size_in_bytes"), "args_gib": g("argument_size_in_bytes"),
+            "out_gib": g("output_size_in_bytes")}
+
+
 def _peak_bytes():
     try:
         stats = jax.devices()[0].memory_stats() or {}
@@ -188,6 +202,7 @@ def bench_train(cfg: WorldModelConfig, batch: int, warmup: int, repeats: int, pe
         t0 = time.perf_counter()
         compiled = step.lower(params, opt_state, data, jax.random.key(2)).compile()
         row["compile_s"] = round(time.perf_counter() - t0, 2)
+        row.update(_memory_analysis(compiled))
         state = {"p": params, "o": opt_state, "i": 0}
         del params, opt_state
 
@@ -210,6 +225,9 @@ def bench_train(cfg: WorldModelConfig, batch: int, warmup: int, repeats: int, pe
         row["status"] = "ok" if np.isfinite(loss) else "non-finite loss"
     except Exception as err:  # noqa: BLE001 - OOM (or a back end refusing a shape): report, move on
         row["status"] = "OOM" if _is_oom(err) else f"error: {type(err).__name__}: {str(err)[:300]}"
+        if row["status"] == "OOM":  # what could not be allocated, for the table's readers
+            row["error"] = " ".join(str(err).split())[:400]
+            print(f"  OOM at batch {batch}: {row['error'][:300]}", flush=True)
     finally:
         state = None  # noqa: F841 - drop device buffers before the next batch size
         gc.collect()
@@ -290,15 +308,17 @@ def main(args) -> dict:
         spatial, temporal = variant.split(":")
         cfg = build_config(args.config, spatial_attn_impl=spatial, temporal_attn_impl=temporal, dtype=args.dtype,
                            scan_layers=None if args.scan_layers is None else bool(args.scan_layers),
-                           remat=None if args.remat is None else bool(args.remat))
+                           remat=None if args.remat is None else bool(args.remat), remat_policy=args.remat_policy)
         n_params = count_params(jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0)))
         result["num_params"] = n_params
-        print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}, remat={cfg.remat}]: "
+        print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}, "
+              f"remat={cfg.remat}{'/' + cfg.remat_policy if cfg.remat else ''}]: "
               f"{n_params:,} parameters (L={cfg.num_layers}, D={cfg.d_model}, T={cfg.T}, S={cfg.S})", flush=True)
         if not args.skip_train:
             for b in batch_sizes:
                 row = bench_train(cfg, b, warmup, repeats, peak)
                 row["variant"] = variant
+                row["remat"] = cfg.remat_policy if cfg.remat else "off"
                 result["train"].append(row)
                 print(f"  train batch {b}: {row.get('ms', '-')} ms, {row.get('tokens_per_s', '-')} tokens/s, "
                       f"MFU {row.get('mfu', '-')}, {row['status']}", flush=True)
@@ -321,8 +341,8 @@ def main(args) -> dict:
             print(f"[{variant}] cached speed-up: {gens[False]['ms'] / gens[True]['ms']:.1f}x; token agreement with "
                   f"uncached: {agree:.2%} (exact in fp32; bf16 rounding differs between the two paths)")
     print("\nTraining step (forward + backward + AdamW):")
-    print_table(result["train"], ["variant", "batch", "ms", "tokens_per_s", "mfu", "model_tflops", "peak_gib",
-                                  "compile_s", "status"])
+    print_table(result["train"], ["variant", "remat", "batch", "ms", "tokens_per_s", "mfu", "model_tflops",
+                                  "peak_gib", "temp_gib", "compile_s", "status"])
     print("\nGeneration (greedy unmasking, temperature 0; ms per generate call):")
     print_table(result["generate"], ["variant", "cached", "prompts", "prompt_frames", "future_frames",
                                      "maskgit_steps", "ms", "ms_per_model_call", "speedup_vs_uncached", "compile_s", "status"])
@@ -357,6 +377,8 @@ def parse_args(argv=None):
     p.add_argument("--dtype", default=None, help="compute dtype (default: the config's, bf16 for paper)")
     p.add_argument("--scan-layers", type=int, choices=(0, 1), default=None)
     p.add_argument("--remat", type=int, choices=(0, 1), default=None)
+    p.add_argument("--remat-policy", choices=("nothing", "dots"), default=None,
+                   help="what a remat block keeps (default: the config's, 'nothing')")
     p.add_argument("--warmup", type=int, default=None, help="untimed calls after compiling (default 3; tiny: 1)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls, median reported (default 10; tiny: 5)")
     p.add_argument("--peak-tflops", type=float, default=None, help="MFU peak; default: measure a bf16 matmul")

@@ -164,6 +164,24 @@ def test_attention_implementations_agree(params):
         np.testing.assert_allclose(out, ref, atol=1e-5, err_msg=str(kw))
 
 
+@pytest.mark.parametrize("policy", ["nothing", "dots"])
+def test_remat_policies_give_the_same_gradients(params, policy):
+    from chronodreamer_jax.model import loss_fn
+
+    v, a, j = _inputs(CFG)
+    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
+    grad = lambda cfg: jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    ref, got = grad(CFG), grad(CFG.replace(remat=True, remat_policy=policy))
+    for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)  # fp32 reassociation
+    assert any(float(jnp.abs(r).max()) > 0 for r in jax.tree_util.tree_leaves(ref))
+
+
+def test_remat_policy_is_validated():
+    with pytest.raises(ValueError, match="remat_policy"):
+        CFG.replace(remat_policy="everything")
+
+
 def test_temporal_prenorm_flag_adds_a_norm(params):
     p = jax.eval_shape(lambda k: init(k, CFG.replace(temporal_prenorm=True)), jax.random.key(0))
     assert "temporal_norm" in p["blocks"] and "temporal_norm" not in params["blocks"]

@@ -13,6 +13,8 @@ import math
 import jax.numpy as jnp
 
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum")
+# remat_policy name -> jax.checkpoint_policies attribute.
+REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +62,11 @@ class WorldModelConfig:
     spatial_attn_impl: str = "auto"
     temporal_attn_impl: str = "einsum"
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
-    remat: bool = False  # rematerialize each block in the backward pass (less memory, ~1/3 more compute)
+    remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
+    # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
+    # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch
+    # dimensions; recompute LayerNorms, GELU and attention: most of the memory saved for little compute).
+    remat_policy: str = "nothing"
     init_std: float = 0.02
     # Video logits as dot products with the input token embeddings (plus a bias) instead of a
     # separate Dense head; off in the paper preset (its heads are not tied), on in the demo config.
@@ -106,6 +112,8 @@ class WorldModelConfig:
         for name in ("spatial_attn_impl", "temporal_attn_impl"):
             if getattr(self, name) not in _ATTN_IMPLS:
                 bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
+        if self.remat_policy not in REMAT_POLICIES:
+            bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:
             bad(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.max_corruption_rate <= 1.0 or not 0.0 <= self.non_mlm_prob <= 1.0:

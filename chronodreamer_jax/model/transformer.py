@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from chronodreamer_jax.model.config import WorldModelConfig
+from chronodreamer_jax.model.config import REMAT_POLICIES, WorldModelConfig
 
 Params = Any
 f32 = jnp.float32
@@ -500,7 +500,8 @@ def check_inputs(cfg: WorldModelConfig, video_tokens, actions, joints, *, max_T=
 def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
     """Applies ``body(params_l, x, extra_l, layer) -> (x, y_l)`` over the L layers; ys stacked on L."""
     if cfg.remat:
-        body = jax.checkpoint(body, static_argnums=())
+        policy = getattr(jax.checkpoint_policies, REMAT_POLICIES[cfg.remat_policy])
+        body = jax.checkpoint(body, policy=policy)
     layers = jnp.arange(cfg.num_layers)
     if cfg.scan_layers:
         def scan_body(x, inp):

@@ -1,0 +1,221 @@
+"""Where the GPU time goes: device-kernel profiles and ablations of the project's hot paths.
+
+    python -m bench.profile_gpu --parts generate,sim,splat --out OUT_DIR
+
+Each part runs its workload under ``jax.profiler.trace`` (a Perfetto trace), sums the device
+kernels' time by kernel name and prints the top entries with their share of the device time, next
+to the wall time of the same calls. The ``sim`` part also times the recording step with one piece
+at a time taken out (per-episode model, ``mjx.forward``, IK, contact splat) and times bare
+``mjx.step`` from the rest state and from the recorded states, so the gap to bare ``mjx.step`` can be
+attributed. Writes ``profile.json`` (the tables) into ``--out``. A diagnostic, not a benchmark
+claim: the claims are the ``bench_*`` scripts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def kernel_table(trace_dir: str, top: int = 20) -> dict:
+    """Device-kernel time by name from the Perfetto trace under ``trace_dir``.
+
+    Returns {"device_ms": total kernel ms on device streams, "rows": [(name, ms, count, share)]}.
+    Kernel names are normalised (trailing ``.N`` / ``_N`` ids dropped) so that the same fusion kind
+    in every layer adds up.
+    """
+    files = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not files:
+        return {"device_ms": None, "rows": [], "note": "no perfetto trace written"}
+    with gzip.open(sorted(files)[-1]) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    proc, thread = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            proc[e["pid"]] = e["args"]["name"]
+        if e.get("ph") == "M" and e.get("name") == "thread_name":
+            thread[(e["pid"], e.get("tid"))] = e["args"]["name"]
+    device_pids = {p for p, n in proc.items() if "/device:" in n}
+    per_thread = collections.Counter()
+    total = collections.Counter()
+    count = collections.Counter()
+    for e in events:
+        if e.get("ph") != "X" or e.get("pid") not in device_pids:
+            continue
+        tname = thread.get((e["pid"], e.get("tid")), "")
+        per_thread[tname] += e.get("dur", 0.0)
+        if "Stream" not in tname:  # XLA op / module lines repeat the kernels' time
+            continue
+        name = re.sub(r"([._]\d+)+$", "", e["name"])
+        total[name] += e.get("dur", 0.0)
+        count[name] += 1
+    device_us = sum(total.values())
+    rows = [(n, round(us / 1e3, 3), count[n], round(us / device_us, 4) if device_us else None)
+            for n, us in total.most_common(top)]
+    return {"device_ms": round(device_us / 1e3, 3), "rows": rows,
+            "threads_ms": {k: round(v / 1e3, 3) for k, v in per_thread.most_common(8)}}
+
+
+def profile_call(label: str, fn, *, calls: int = 3) -> dict:
+    """Warm ``fn`` up, then trace ``calls`` calls; prints and returns the kernel table per call."""
+    jax.block_until_ready(fn())
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        jax.block_until_ready(fn())
+    wall_ms = (time.perf_counter() - t0) * 1e3 / calls
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            for _ in range(calls):
+                jax.block_until_ready(fn())
+        table = kernel_table(d)
+    per_call = lambda v: None if v is None else round(v / calls, 3)  # noqa: E731
+    print(f"\n== {label}: wall {wall_ms:.2f} ms/call, device kernels {per_call(table['device_ms'])} ms/call")
+    print(f"{'kernel':70s} {'ms/call':>9s} {'n/call':>7s} {'share':>6s}")
+    for name, ms, n, share in table["rows"]:
+        print(f"{name[:70]:70s} {ms / calls:9.3f} {n / calls:7.1f} {share:6.1%}")
+    return {"label": label, "wall_ms": round(wall_ms, 3), "device_ms": per_call(table["device_ms"]),
+            "rows": [(n, round(ms / calls, 4), c / calls, s) for n, ms, c, s in table["rows"]],
+            "threads_ms": table.get("threads_ms")}
+
+
+def part_generate(scan_layers: bool, smoke: bool = False) -> list:
+    from chronodreamer_jax.model import WorldModelConfig, generate, init
+
+    cfg = (WorldModelConfig.tiny().replace(T=16) if smoke else WorldModelConfig.paper()).replace(scan_layers=scan_layers)
+    params = init(jax.random.key(0), cfg)
+    rng = np.random.default_rng(0)
+    video = jnp.asarray(rng.integers(0, cfg.vocab_size, (8, 8, cfg.S)), jnp.int32)
+    joints = jnp.asarray(rng.normal(size=(8, 8, cfg.num_joints)), jnp.float32)
+    actions = jnp.asarray(rng.normal(size=(8, 16, cfg.action_dim)), jnp.float32)
+    call = lambda: generate(params, cfg, video, joints, actions, jax.random.key(3), num_frames=8,  # noqa: E731
+                            maskgit_steps=2, temperature=0.0, unmask_mode="greedy", cached=True)
+    return [profile_call(f"generate cached, paper, 8x8->8, 2 steps, scan_layers={scan_layers}", call)]
+
+
+def part_sim(batch: int, frames: int) -> list:
+    from mujoco import mjx
+
+    from chronodreamer_jax.sim import SimConfig, episode
+
+    cfg = SimConfig.demo().replace(batch_size=batch, segment_frames=frames)
+    results = []
+    real = {"episode_model": episode.episode_model, "solve_ik": episode.solve_ik,
+            "ego_contact_splat": episode.ego_contact_splat, "mjx": episode.mjx}
+
+    class _NoForward:  # mjx with forward() a no-op (contacts then come from the last substep)
+        def __getattr__(self, name):
+            return (lambda m, d: d) if name == "forward" else getattr(mjx, name)
+
+    variants = {
+        "record (full)": {},
+        "record, shared model": {"episode_model": lambda scene, params: scene.mjx_model},
+        "record, no mjx.forward": {"mjx": _NoForward()},
+        "record, no IK": {"solve_ik": lambda target, q, *a, **k: (q, jnp.zeros(()))},
+        "record, no splat": {"ego_contact_splat": lambda scene, cfg, d, con, cam=None: jnp.zeros(
+            (cfg.image_size, cfg.image_size, 3), jnp.uint8)},
+    }
+    raw = jnp.asarray(np.stack([episode.seed_key(s) for s in range(batch)]))
+    ids = jnp.arange(cfg.settle_frames, cfg.settle_frames + frames, dtype=jnp.int32)
+    carry_out = None
+    for label, patch in variants.items():
+        for k, v in patch.items():
+            setattr(episode, k, v)
+        try:
+            episode.compiled_functions.cache_clear()
+            scene, init, segment = episode.compiled_functions("flashlight-box", cfg)
+            params, carry, keys = init(raw)
+            out = segment(params, carry, keys, ids)
+            jax.block_until_ready(out)
+            if carry_out is None:
+                carry_out = out[0]
+            t0 = time.perf_counter()
+            for _ in range(2):
+                jax.block_until_ready(segment(params, carry, keys, ids))
+            ms = (time.perf_counter() - t0) * 1e3 / 2
+            row = {"label": label, "ms_per_segment": round(ms, 2),
+                   "env_steps_per_s": round(batch * frames * cfg.substeps_per_frame / (ms * 1e-3))}
+            if label == "record (full)":
+                row.update(profile_call(f"sim {label}, batch {batch}, {frames} frames",
+                                        lambda: segment(params, carry, keys, ids), calls=2))
+            print(f"{label:28s} {ms:9.2f} ms/segment  {row['env_steps_per_s']:>10,d} env-steps/s", flush=True)
+            results.append(row)
+        finally:
+            for k, v in real.items():
+                setattr(episode, k, v)
+            episode.compiled_functions.cache_clear()
+    # Bare mjx.step from the rest state (as bench_sim) and from the recorded states: the solver's
+    # while loop stops early when converged (a vmapped loop at the slowest env), so states matter.
+    m = scene.mjx_model
+    n_steps = frames * cfg.substeps_per_frame
+    step_n = jax.jit(jax.vmap(lambda d: jax.lax.scan(lambda c, _: (mjx.step(m, c), None), d, None,
+                                                     length=n_steps)))
+    from chronodreamer_jax.sim import scenes
+    qpos = np.array(scene.mj_model.qpos0, np.float32)
+    qpos[:4] = scenes.Q_REST
+    d_rest = mjx.make_data(m).replace(qpos=jnp.asarray(qpos), ctrl=jnp.asarray(scenes.Q_REST, jnp.float32))
+    d_rest = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d_rest)
+    for label, d in (("bare, rest state", d_rest), ("bare, recorded states", carry_out.d)):
+        jax.block_until_ready(step_n(d))
+        t0 = time.perf_counter()
+        for _ in range(2):
+            jax.block_until_ready(step_n(d))
+        ms = (time.perf_counter() - t0) * 1e3 / 2
+        row = {"label": label, "ms_per_segment": round(ms, 2),
+               "env_steps_per_s": round(batch * n_steps / (ms * 1e-3))}
+        print(f"{label:28s} {ms:9.2f} ms/segment  {row['env_steps_per_s']:>10,d} env-steps/s", flush=True)
+        results.append(row)
+    return results
+
+
+def part_splat(n: int, batch: int) -> list:
+    from bench.bench_splat import random_scenes, renderer
+    from chronodreamer_jax.splat import SplatConfig
+
+    cfg = SplatConfig()
+    p, f, v, c = random_scenes(np.random.default_rng(0), batch, n, cfg)
+    fn = renderer("auto", cfg)
+    args = jax.tree.map(jnp.asarray, (p, f, v, c))
+    return [profile_call(f"splat 256x256, N={n}, batch {batch}", lambda: fn(*args))]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--parts", default="generate,sim,splat")
+    ap.add_argument("--sim-batch", type=int, default=1024)
+    ap.add_argument("--sim-frames", type=int, default=4)
+    ap.add_argument("--smoke", action="store_true", help="tiny shapes: a CPU check of the script")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
+    out = {}
+    for part in args.parts.split(","):
+        if part == "generate":
+            out["generate"] = part_generate(True, args.smoke) + part_generate(False, args.smoke)
+        elif part == "sim":
+            out["sim"] = part_sim(args.sim_batch, args.sim_frames)
+        elif part == "splat":
+            b = 4 if args.smoke else 1024
+            out["splat"] = part_splat(256, b) + part_splat(64, b)
+        else:
+            raise SystemExit(f"unknown part {part!r}")
+        if args.out:
+            os.makedirs(args.out, exist_ok=True)
+            with open(os.path.join(args.out, "profile.json"), "w") as f:
+                json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
