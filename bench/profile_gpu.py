@@ -1,6 +1,6 @@
 """Where the GPU time goes: device-kernel profiles and ablations of the project's hot paths.
 
-    python -m bench.profile_gpu --parts generate,sim,splat --out OUT_DIR
+    python -m bench.profile_gpu --parts generate,sim,splat,train --out OUT_DIR
 
 Each part runs its workload under ``jax.profiler.trace`` (a Perfetto trace), sums the device
 kernels' time by kernel name and prints the top entries with their share of the device time, next
@@ -104,6 +104,27 @@ def part_generate(scan_layers: bool, smoke: bool = False) -> list:
     return [profile_call(f"generate cached, paper, 8x8->8, 2 steps, scan_layers={scan_layers}", call)]
 
 
+def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:
+    import optax
+
+    from bench.bench_world_model import build_train_step, random_batch
+    from chronodreamer_jax.model import WorldModelConfig, init
+
+    cfg = (WorldModelConfig.tiny() if smoke else WorldModelConfig.paper()).replace(
+        remat=remat_policy != "off", remat_policy="nothing" if remat_policy == "off" else remat_policy)
+    params = init(jax.random.key(0), cfg)
+    optimizer = optax.adamw(1e-4, b1=0.9, b2=0.95, weight_decay=0.05)
+    state = {"p": params, "o": optimizer.init(params)}
+    data = random_batch(cfg, batch, jax.random.key(1))
+    step = build_train_step(cfg, optimizer)
+
+    def one():
+        state["p"], state["o"], loss = step(state["p"], state["o"], data, jax.random.key(2))
+        return loss
+
+    return [profile_call(f"train step, paper, batch {batch}, remat {remat_policy}", one, calls=2)]
+
+
 def part_sim(batch: int, frames: int) -> list:
     from mujoco import mjx
 
@@ -194,6 +215,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", default="generate,sim,splat")
     ap.add_argument("--sim-batch", type=int, default=1024)
+    ap.add_argument("--train-batch", type=int, default=16)
+    ap.add_argument("--generate-unrolled", action="store_true", help="also profile generate with unrolled layers")
+    ap.add_argument("--train-remat", default="nothing", choices=("off", "nothing", "dots"))
     ap.add_argument("--sim-frames", type=int, default=4)
     ap.add_argument("--smoke", action="store_true", help="tiny shapes: a CPU check of the script")
     ap.add_argument("--out", default=None)
@@ -202,7 +226,10 @@ def main(argv=None):
     out = {}
     for part in args.parts.split(","):
         if part == "generate":
-            out["generate"] = part_generate(True, args.smoke) + part_generate(False, args.smoke)
+            out["generate"] = part_generate(True, args.smoke) + (
+                part_generate(False, args.smoke) if args.generate_unrolled else [])
+        elif part == "train":
+            out["train"] = part_train(2 if args.smoke else args.train_batch, args.train_remat, args.smoke)
         elif part == "sim":
             out["sim"] = part_sim(args.sim_batch, args.sim_frames)
         elif part == "splat":

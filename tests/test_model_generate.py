@@ -185,3 +185,23 @@ def test_generate_rejects_bad_inputs(params):
         generate(params, CFG, v, j, a, key, num_frames=2, temperature=-1.0)
     with pytest.raises(ValueError, match="maskgit_steps"):
         generate(params, CFG, v, j, a, key, num_frames=2, maskgit_steps=0)
+
+
+def test_cast_matmul_params_is_bit_exact_in_bf16():
+    from chronodreamer_jax.model import apply
+    from chronodreamer_jax.model.generate import cast_matmul_params
+
+    cfg = CFG.replace(dtype="bfloat16", copy_prior=True, copy_gate_init=1.0)
+    p = init(jax.random.key(1), cfg)
+    cast = cast_matmul_params(p, cfg.compute_dtype)
+    assert cast["blocks"]["ffn_in"]["kernel"].dtype == jnp.bfloat16
+    assert cast["blocks"]["ffn_norm"]["scale"].dtype == jnp.float32  # LayerNorms stay float32
+    assert cast["embed"]["action_proj"]["kernel"].dtype == jnp.float32  # a float32 layer
+    assert cast["heads"]["video_copy_gate"]["kernel"].dtype == jnp.float32
+    rng = np.random.default_rng(0)
+    v = jnp.asarray(rng.integers(0, cfg.vocab_size, (2, cfg.T, cfg.S)), jnp.int32)
+    a = jnp.asarray(rng.normal(size=(2, cfg.T, cfg.action_dim)), jnp.float32)
+    j = jnp.asarray(rng.normal(size=(2, cfg.T, cfg.num_joints)), jnp.float32)
+    ref, got = apply(p, cfg, v, a, j), apply(cast, cfg, v, a, j)
+    for name in ("video_logits", "contact_logits", "joints"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)

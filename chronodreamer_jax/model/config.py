@@ -60,6 +60,9 @@ class WorldModelConfig:
     # Numerics and performance.
     dtype: str = "bfloat16"
     spatial_attn_impl: str = "auto"
+    # cuDNN flash attention gets the spatial sequence (S + 1) padded to a multiple of this, the
+    # padded keys masked by sequence length (exact); 0 passes the odd length as it is.
+    attn_pad_multiple: int = 64
     temporal_attn_impl: str = "einsum"
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
@@ -112,6 +115,8 @@ class WorldModelConfig:
         for name in ("spatial_attn_impl", "temporal_attn_impl"):
             if getattr(self, name) not in _ATTN_IMPLS:
                 bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
+        if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
+            bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:

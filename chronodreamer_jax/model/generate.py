@@ -114,10 +114,36 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         state, _ = step(state, (0, counts[0]), first_outputs)
         first = 1
     if steps > first:
-        state, _ = jax.lax.scan(step, state, (jnp.arange(first, steps), counts[first:]))
+        # Unrolled when short (the planner's 2 steps leave one after the first): a while loop
+        # around the model would take the key/value cache as a loop operand, and XLA copies such
+        # an operand (on an H100, one 67 MB copy per layer, key and value, per frame).
+        state, _ = jax.lax.scan(step, state, (jnp.arange(first, steps), counts[first:]),
+                                unroll=steps - first <= 2)
     out = {"video_tokens": state["tokens"], "contact_tokens": state["contact"], "joints": state["joints"]}
     if return_logits:
         out["video_logits"], out["contact_logits"] = state["video_logits"], state["contact_logits"]
+    return out
+
+
+def cast_matmul_params(params, dtype):
+    """``params`` with the matmul weights that run in the compute dtype cast to ``dtype`` once.
+
+    Those are every ``kernel``/``bias`` of the ST blocks and of the video, contact and joint heads:
+    their layers cast them to the compute dtype at every call anyway (the same rounding, so the
+    outputs are bit-identical). Casting once before decoding saves a conversion per weight per
+    layer per model pass (on an H100, ~4,000 small kernels per planner-sized ``generate`` call).
+    The float32 layers (action/joint projections, copy gates), LayerNorms and embeddings stay as
+    they are.
+    """
+    def cast_dense(tree):
+        if isinstance(tree, dict) and "kernel" in tree:
+            return {k: (v.astype(dtype) if k in ("kernel", "bias") else v) for k, v in tree.items()}
+        return tree
+
+    out = dict(params)
+    out["blocks"] = {name: cast_dense(p) for name, p in params["blocks"].items()}
+    out["heads"] = {name: (cast_dense(p) if name in ("video_head", "contact_head", "joint_head") else p)
+                    for name, p in params["heads"].items()}
     return out
 
 
@@ -132,6 +158,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
               num_frames, maskgit_steps, temperature, unmask_mode, cached, return_logits):
     B, Th, S = prompt_video_BHS.shape
     T_total = Th + num_frames
+    params = cast_matmul_params(params, cfg.compute_dtype)
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
     # Contact input of the prompt frames (None for a contact-blind model; future frames are never read).

@@ -48,12 +48,14 @@ def _half(dtype) -> bool:
     return jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
 
 
-def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool, impl: str):
+def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool, impl: str,
+                          pad_multiple: int = 64):
     """Multi-head attention over (N, seq, H, d) inputs; fp32 logits and softmax statistics.
 
     ``impl``: "einsum" (plain einsum, fp32 softmax), "xla" / "cudnn" (``jax.nn.dot_product_attention``
     with that implementation) or "auto" (cuDNN flash attention on a GPU for bf16/fp16 inputs, where
-    it supports the shape, else ``implementation=None``, i.e. XLA).
+    it supports the shape, else ``implementation=None``, i.e. XLA). cuDNN gets the sequence padded
+    to a multiple of ``pad_multiple`` (0: unpadded; see :func:`padded_dot_product_attention`).
     """
     if impl == "einsum":
         logits = jnp.einsum("nqhd,nkhd->nhqk", q_NQHd, k_NKHd, preferred_element_type=f32) * scale
@@ -67,18 +69,21 @@ def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool,
     if impl == "auto":
         if jax.default_backend() == "gpu" and _half(q_NQHd.dtype):
             try:
-                return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
+                return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn",
+                                                    multiple=pad_multiple, **kwargs)
             except Exception:  # noqa: BLE001 - unsupported shape/cuDNN version: fall back to XLA
                 pass
         return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=None, **kwargs)
     if impl == "cudnn":
-        return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", **kwargs)
+        return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", multiple=pad_multiple,
+                                            **kwargs)
     return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=impl, **kwargs)
 
 
-# cuDNN's fused attention rejects odd sequence lengths in training (the spatial sequence is
-# S + 1 = 1025 with the control token); padding to a multiple of 64 with the padded keys masked
-# out by sequence lengths keeps the result exact and the kernels on their fast path.
+# The spatial sequence is S + 1 = 1025 with the control token. cuDNN's fused attention was
+# documented to want even / 64-aligned lengths in training; padding to a multiple of 64 with the
+# padded keys masked out by sequence lengths keeps the result exact either way.
+# ``WorldModelConfig.attn_pad_multiple = 0`` passes the odd length as it is (docs/benchmarks.md).
 ATTN_PAD_MULTIPLE = 64
 
 
@@ -88,7 +93,7 @@ def padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, is_cau
     padded keys are excluded by ``key_value_seq_lengths``, padded query rows are cut off."""
     n, q_len = q_NQHd.shape[:2]
     k_len = k_NKHd.shape[1]
-    pad_q, pad_k = (-q_len) % multiple, (-k_len) % multiple
+    pad_q, pad_k = ((-q_len) % multiple, (-k_len) % multiple) if multiple else (0, 0)
     if not pad_q and not pad_k:
         return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, scale=scale, is_causal=is_causal,
                                             implementation=implementation)
@@ -116,22 +121,29 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
 def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float):
     """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
 
-    One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
-    read, never copied with the chunk inserted, and its (B, P, H, T, d) layout makes the cache part a
-    plain batched matmul over (B, P, H).
+    One softmax over [cache keys at times < t0, chunk keys at times <= the query's], taken in two
+    parts with a shared maximum (no concatenation). The cache is only read, never copied with the
+    chunk inserted. Each (b, p, h) holds a (C x d) by (d x T) product with C <= 2, far too small for
+    a matrix unit (on an H100 a batched matmul of 65k such products took 0.27 ms per layer, 10x the
+    time to read the cache once); written as broadcast multiply-and-sum in float32, each product
+    fuses into one pass over the cache.
     """
     C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
-    dt = q_BCPHd.dtype
-    q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
-    logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
-                              preferred_element_type=f32) * scale
+    q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32) * scale
+    k_BPHCd = k_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
+    v_BPHCd = v_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
+    k_cache, v_cache = k_cache_BPHTd.astype(f32), v_cache_BPHTd.astype(f32)
+    logits_cache = jnp.sum(q_BPHCd[..., :, None, :] * k_cache[..., None, :, :], axis=-1)  # (B,P,H,C,T)
     logits_cache = jnp.where((jnp.arange(T) < t0)[None, :], logits_cache, -jnp.inf)
-    logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
+    logits_chunk = jnp.sum(q_BPHCd[..., :, None, :] * k_BPHCd[..., None, :, :], axis=-1)  # (B,P,H,C,C)
     logits_chunk = jnp.where(jnp.arange(C)[None, :] <= jnp.arange(C)[:, None], logits_chunk, -jnp.inf)
-    probs = jax.nn.softmax(jnp.concatenate([logits_cache, logits_chunk], axis=-1), axis=-1).astype(dt)
-    out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", probs[..., :T], v_cache_BPHTd.astype(dt))
-                 + jnp.einsum("bphqk,bkphd->bphqd", probs[..., T:], v_BCPHd))
-    return out_BPHCd.transpose(0, 3, 1, 2, 4)
+    # The chunk's own diagonal is always allowed, so the maximum is finite.
+    top = jax.lax.stop_gradient(jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1)))[..., None]
+    e_cache, e_chunk = jnp.exp(logits_cache - top), jnp.exp(logits_chunk - top)
+    denom = e_cache.sum(-1) + e_chunk.sum(-1)  # (B,P,H,C)
+    out_BPHCd = (jnp.sum(e_cache[..., None] * v_cache[..., None, :, :], axis=-2)
+                 + jnp.sum(e_chunk[..., None] * v_BPHCd[..., None, :, :], axis=-2)) / denom[..., None]
+    return out_BPHCd.astype(q_BCPHd.dtype).transpose(0, 3, 1, 2, 4)
 
 
 # ----------------------------------------------------------------------------- modules
@@ -246,7 +258,8 @@ class STBlock(nn.Module):
         h_NPD = self.spatial_norm(x_BTPD.reshape(B * T, P, D))
         q, k, v = self._qkv(h_NPD, self.spatial_qkv,
                             *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)))
-        o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl)
+        o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl,
+                                       pad_multiple=cfg.attn_pad_multiple)
         return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
 
     def _temporal_qkv(self, x_BTPD):
