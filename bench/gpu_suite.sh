@@ -32,11 +32,11 @@ want wm_train && TAIL=4 run wm 50 --batch-sizes 16 --variants cudnn:einsum --rem
   --peak-tflops 605.5 --out "$out/wm_train_pad0.json"
 # 3. Generation cached/uncached (the planner's call), padded and unpadded spatial attention.
 want wm_generate && TAIL=5 run wm 120 --skip-train --variants auto:einsum --matmul-size 0 --out "$out/wm_generate.json"
-want wm_generate && TAIL=5 run wm 90 --skip-train --variants auto:einsum --matmul-size 0 --attn-pad 0 \
+want wm_generate && TAIL=5 run wm 80 --skip-train --variants auto:einsum --matmul-size 0 --attn-pad 0 \
   --out "$out/wm_generate_pad0.json"
 # 4. Simulation: bare mjx.step (rest and episode states) vs the recording step, batch 1024/4096 (issue 3).
 want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashlight-box --batch 1024 4096 --no-render \
   --out "$out/sim.json"
-# 5. Kernel profiles of the train step and of generate (diagnostics for the next optimisation).
-want profile && TAIL=60 run timeout 150 python3 -m bench.profile_gpu --parts train,generate --out "$out"
+# 5. The planner's rollout (issue 7), and kernel profiles of the train step and of generate.
+want profile && TAIL=70 run timeout 170 python3 -m bench.profile_gpu --parts rollout,generate,train --out "$out"
 exit 0

@@ -104,6 +104,27 @@ def part_generate(scan_layers: bool, smoke: bool = False) -> list:
     return [profile_call(f"generate cached, paper, 8x8->8, 2 steps, scan_layers={scan_layers}", call)]
 
 
+def part_rollout(smoke: bool = False) -> list:
+    """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
+    frames x 2 MaskGIT steps, cached generate plus tokenizer decoding of the 64 RGB and 64 contact
+    frames, paper world model and paper tokenizer (random weights: the speed does not depend on them)."""
+    from chronodreamer_jax import tokenizer as tok
+    from chronodreamer_jax.model import WorldModelConfig, init
+    from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
+
+    wm_cfg, tok_cfg = ((WorldModelConfig.tiny().replace(T=16), tok.TokenizerConfig.small()) if smoke
+                       else (WorldModelConfig.paper(), tok.TokenizerConfig.paper()))
+    models = RolloutModels(init(jax.random.key(0), wm_cfg), wm_cfg, tok.init(jax.random.key(1), tok_cfg), tok_cfg)
+    rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy")
+    rng = np.random.default_rng(0)
+    hist = jnp.asarray(rng.integers(0, wm_cfg.vocab_size, (8, wm_cfg.S)), jnp.int32)
+    joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
+    acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
+    cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
+    call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
+    return [profile_call("planner rollout: 8 candidates x 8 frames x 2 steps + decode, paper models", call)]
+
+
 def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:
     import optax
 
@@ -228,6 +249,8 @@ def main(argv=None):
         if part == "generate":
             out["generate"] = part_generate(True, args.smoke) + (
                 part_generate(False, args.smoke) if args.generate_unrolled else [])
+        elif part == "rollout":
+            out["rollout"] = part_rollout(args.smoke)
         elif part == "train":
             out["train"] = part_train(2 if args.smoke else args.train_batch, args.train_remat, args.smoke)
         elif part == "sim":
