@@ -4,12 +4,12 @@
 # On the device machine, from the repository root, with the mujoco wheels carried in .whl/
 # (see docs/benchmarks.md for how to fetch them):
 #   bash bench/gpu_suite.sh "$OUT" [COMMIT] [PARTS]
-# PARTS is a comma list of splat,wm_train,wm_generate,sim,profile (default: all; the whole suite
-# needs about 9 minutes, one call's limit is 10). Writes one JSON and one log per benchmark into the
+# PARTS is a comma list of splat,wm_train,wm_generate,sim,profile,train_loop (default: all; the
+# whole suite needs about 11 minutes, one call's limit is 10: split it over two calls). Writes one JSON and one log per benchmark into the
 # output folder and prints each table.
 set -u
 out=${1:?output folder}
-parts=${3:-splat,wm_train,wm_generate,sim,profile}
+parts=${3:-splat,wm_train,wm_generate,sim,profile,train_loop}
 export BENCH_COMMIT=${2:-unknown} PYTHONPATH=. PYTHONUNBUFFERED=1
 mkdir -p "$out"
 quiet() { grep -v -i "warp\|^W12\|^I12\|allocation summary\|^\*"; }
@@ -39,4 +39,11 @@ want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashl
   --out "$out/sim.json"
 # 5. The planner's rollout (issue 7), and kernel profiles of the train step and of generate.
 want profile && TAIL=70 run timeout 170 python3 -m bench.profile_gpu --parts rollout,generate,train --out "$out"
+# 6. The training loop (experiments.train: data loading, logging, a checkpoint) vs the bare step
+#    of wm_train at the same batch (issue 6: within 10%); synthetic tokens, no dataset needed.
+if want train_loop; then
+  TAIL=6 run timeout 150 python3 -m experiments.train --config paper --set data.source=synthetic \
+    --set train.steps=60 --set train.log_every=10 --set train.ckpt_every=30 --out /tmp/train_loop
+  cp /tmp/train_loop/metrics.jsonl "$out/train_loop_metrics.jsonl"; cp /tmp/train_loop/summary.json "$out/train_loop_summary.json"
+fi
 exit 0

@@ -159,6 +159,10 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     B, Th, S = prompt_video_BHS.shape
     T_total = Th + num_frames
     params = cast_matmul_params(params, cfg.compute_dtype)
+    # No gradient flows here, and cuDNN's forward kernel takes the odd spatial length (1025) that its
+    # training kernels reject: the padding to 1088 is only a cost (an H100: 203 -> 199 ms per
+    # planner-sized call). Exact either way (padded keys are masked out).
+    cfg = cfg.replace(attn_pad_multiple=0)
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
     # Contact input of the prompt frames (None for a contact-blind model; future frames are never read).

@@ -80,10 +80,11 @@ def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool,
     return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=impl, **kwargs)
 
 
-# The spatial sequence is S + 1 = 1025 with the control token. cuDNN's fused attention was
-# documented to want even / 64-aligned lengths in training; padding to a multiple of 64 with the
-# padded keys masked out by sequence lengths keeps the result exact either way.
-# ``WorldModelConfig.attn_pad_multiple = 0`` passes the odd length as it is (docs/benchmarks.md).
+# The spatial sequence is S + 1 = 1025 with the control token. cuDNN's fused attention rejects
+# that length in training (seen on an H100, jax 0.11.2: "Unsupported sequence length Q 1025, KV
+# 1025"); padding to a multiple of 64 with the padded keys masked out by sequence lengths keeps the
+# result exact. Its forward-only kernel takes 1025, so ``generate`` passes it unpadded
+# (``WorldModelConfig.attn_pad_multiple = 0``).
 ATTN_PAD_MULTIPLE = 64
 
 
