@@ -159,7 +159,8 @@ def test_attention_implementations_agree(params):
     v, a, j = _inputs(CFG)
     ref = apply(params, CFG, v, a, j)["video_logits"]
     for kw in (dict(spatial_attn_impl="einsum", temporal_attn_impl="xla"),
-               dict(scan_layers=False, remat=True, spatial_attn_impl="xla", temporal_attn_impl="auto")):
+               dict(scan_layers=False, remat=True, spatial_attn_impl="xla", temporal_attn_impl="auto"),
+               dict(temporal_attn_impl="reduce")):
         out = apply(params, CFG.replace(**kw), v, a, j)["video_logits"]
         np.testing.assert_allclose(out, ref, atol=1e-5, err_msg=str(kw))
 
@@ -175,6 +176,19 @@ def test_remat_policies_give_the_same_gradients(params, policy):
     for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
         np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)  # fp32 reassociation
     assert any(float(jnp.abs(r).max()) > 0 for r in jax.tree_util.tree_leaves(ref))
+
+
+def test_reduce_temporal_attention_has_the_same_gradients(params):
+    from chronodreamer_jax.model import loss_fn
+
+    v, a, j = _inputs(CFG)
+    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
+    grad = lambda cfg: jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    for r, g in zip(jax.tree_util.tree_leaves(grad(CFG)),
+                    jax.tree_util.tree_leaves(grad(CFG.replace(temporal_attn_impl="reduce")))):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="reduce"):
+        CFG.replace(spatial_attn_impl="reduce")
 
 
 def test_remat_policy_is_validated():

@@ -12,7 +12,7 @@ import math
 
 import jax.numpy as jnp
 
-_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum")
+_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce")
 # remat_policy name -> jax.checkpoint_policies attribute.
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable"}
 
@@ -32,7 +32,8 @@ class WorldModelConfig:
     Attention back ends (``spatial_attn_impl``, ``temporal_attn_impl``): "auto" uses
     ``jax.nn.dot_product_attention`` with the cuDNN flash kernel on a GPU in bf16/fp16 and XLA
     elsewhere; "cudnn" / "xla" force that implementation; "einsum" is a plain fp32-softmax einsum
-    (often the fastest for the short temporal axis, T = 16).
+    (often the fastest for the short temporal axis, T = 16); "reduce" (temporal only) writes the
+    temporal products as fused float32 multiply-and-sum reductions.
     """
 
     # Architecture (paper defaults).
@@ -115,6 +116,8 @@ class WorldModelConfig:
         for name in ("spatial_attn_impl", "temporal_attn_impl"):
             if getattr(self, name) not in _ATTN_IMPLS:
                 bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
+        if self.spatial_attn_impl == "reduce":
+            bad("spatial_attn_impl='reduce' is not offered (it is for the short temporal axis)")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.remat_policy not in REMAT_POLICIES:

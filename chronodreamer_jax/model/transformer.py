@@ -106,6 +106,23 @@ def padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, is_cau
     return out[:, :q_len]
 
 
+def temporal_attention_reduce(q_BQPHd, k_BKPHd, v_BKPHd, *, scale: float):
+    """Causal temporal attention over the full sequence as broadcast multiply-and-sum in float32.
+
+    The same function as :func:`temporal_attention` (``temporal_attn_impl="reduce"``): per (b, p, h)
+    the products are (T x d)(d x T) with T = 16, too small for a matrix unit; written as fused
+    reductions, each pass reads q, k and v once (an experiment for the GPU train step).
+    """
+    T = q_BQPHd.shape[1]
+    q = q_BQPHd.astype(f32) * scale
+    logits_BQKPH = jnp.sum(q[:, :, None] * k_BKPHd.astype(f32)[:, None], axis=-1)
+    allowed_QK = jnp.arange(T)[None, :] <= jnp.arange(T)[:, None]
+    logits_BQKPH = jnp.where(allowed_QK[None, :, :, None, None], logits_BQKPH, -jnp.inf)
+    probs_BQKPH = jax.nn.softmax(logits_BQKPH, axis=2)
+    out_BQPHd = jnp.sum(probs_BQKPH[..., None] * v_BKPHd.astype(f32)[:, None], axis=2)
+    return out_BQPHd.astype(q_BQPHd.dtype)
+
+
 def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: float):
     """Causal attention along time at every position: a query at time t sees keys at times <= t.
 
@@ -283,6 +300,8 @@ class STBlock(nn.Module):
         if cfg.temporal_attn_impl == "einsum":
             time_T = jnp.arange(T)
             o = temporal_attention(q, k, v, time_T, time_T, scale=cfg.attn_scale)
+        elif cfg.temporal_attn_impl == "reduce":
+            o = temporal_attention_reduce(q, k, v, scale=cfg.attn_scale)
         else:
             to_N = lambda a: a.transpose(0, 2, 1, 3, 4).reshape(B * P, T, cfg.num_heads, cfg.head_dim)  # noqa: E731
             o = dot_product_attention(to_N(q), to_N(k), to_N(v), scale=cfg.attn_scale, causal=True,
