@@ -157,3 +157,83 @@ def test_missing_copy_sources_raise(params):
     p = init(jax.random.key(0), video_only)
     assert "contact_copy_gate" not in p["heads"] and "video_copy_gate" in p["heads"]
     assert set(tr.copy_sources(video_only, np.zeros((1, 4, 16), np.int32))) == {"video"}
+
+
+# ----------------------------------------------------------------------------- copy_neighbours
+NCFG = CFG.replace(copy_neighbours=True)
+
+
+def _live_neighbour_gates(params, seed=7):
+    h = dict(params["heads"])
+    g = h["video_neighbour_gate"]
+    h["video_neighbour_gate"] = {"kernel": jax.random.normal(jax.random.key(seed), g["kernel"].shape),
+                                 "bias": g["bias"] + 1.0}
+    return dict(params, heads=h)
+
+
+def test_grid_neighbours_match_a_numpy_reference():
+    rng = np.random.default_rng(0)
+    ids = rng.integers(-1, 50, (2, 3, CFG.S)).astype(np.int32)
+    got = np.asarray(tr.grid_neighbours(ids, CFG))
+    side = 4
+    for b, t, y, x in np.ndindex(2, 3, side, side):
+        for c, (dy, dx) in enumerate(tr.GRID_NEIGHBOURS):
+            yy, xx = y + dy, x + dx
+            want = ids[b, t, yy * side + xx] if 0 <= yy < side and 0 <= xx < side else -1
+            assert got[b, t, y * side + x, c] == want
+
+
+def test_neighbour_gates_start_at_zero_and_change_nothing():
+    p = init(jax.random.key(0), NCFG)
+    assert not np.any(np.asarray(p["heads"]["video_neighbour_gate"]["kernel"]))
+    v, a, j, c = _inputs()
+    p_plain = dict(p, heads={k: w for k, w in p["heads"].items() if k != "video_neighbour_gate"})
+    out, ref = apply(p, NCFG, v, a, j, contact_tokens=c), apply(p_plain, CFG, v, a, j, contact_tokens=c)
+    for k in out:
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(ref[k]))
+
+
+def test_neighbour_bias_against_a_numpy_reference(params):
+    p = _live_neighbour_gates(dict(params, heads=dict(params["heads"], video_neighbour_gate=init(
+        jax.random.key(0), NCFG)["heads"]["video_neighbour_gate"])))
+    v, a, j, c = _inputs(B=1)
+    x = tr.trunk(p, NCFG, v, a, j, contact_tokens_BTS=c)
+    src = tr.copy_sources(NCFG, v, c)
+    with_n = tr.heads(p, NCFG, x, src)["video_logits"]
+    without = tr.heads(p, CFG, x, {k: w for k, w in src.items() if k != "video_neighbours"})["video_logits"]
+    hp = p["heads"]
+    h = np.asarray(x, np.float64)[:, :, 1:]
+    h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-6)
+    h = h * np.asarray(hp["final_norm"]["scale"]) + np.asarray(hp["final_norm"]["bias"])
+    gate = (h @ np.asarray(hp["video_neighbour_gate"]["kernel"]) + np.asarray(hp["video_neighbour_gate"]["bias"]))
+    gate = gate.reshape(*gate.shape[:-1], 8, K)
+    nb = np.asarray(src["video_neighbours"])
+    want = np.zeros(np.shape(with_n))
+    for idx in np.ndindex(*nb.shape):
+        if nb[idx] >= 0:
+            for k in range(K):
+                want[idx[:-1] + (k, (nb[idx] // VF**k) % VF)] += gate[idx + (k,)]
+    np.testing.assert_allclose(np.asarray(with_n) - np.asarray(without), want, atol=3e-4)
+
+
+def test_neighbour_prior_is_causal_and_cached_equals_uncached(params):
+    p = _live_neighbour_gates(dict(params, heads=dict(params["heads"], video_neighbour_gate=init(
+        jax.random.key(0), NCFG)["heads"]["video_neighbour_gate"])))
+    v, a, j, c = _inputs(seed=4, mask_rate=0.0)
+    t = TH + 1
+    v2 = v.copy()
+    v2[:, t:] = (v2[:, t:] + 11) % CFG.vocab_size
+    o1, o2 = apply(p, NCFG, v, a, j, contact_tokens=c), apply(p, NCFG, v2, a, j, contact_tokens=c)
+    np.testing.assert_array_equal(np.asarray(o1["video_logits"][:, :t]), np.asarray(o2["video_logits"][:, :t]))
+    kw = dict(num_frames=CFG.T - TH, maskgit_steps=3, temperature=1.0, return_logits=True, prompt_contact=c[:, :TH])
+    args = (p, NCFG, v[:, :TH], j[:, :TH], a, jax.random.key(7))
+    plain, cached = generate(*args, cached=False, **kw), generate(*args, cached=True, **kw)
+    np.testing.assert_array_equal(np.asarray(cached["video_tokens"]), np.asarray(plain["video_tokens"]))
+    np.testing.assert_allclose(np.asarray(cached["video_logits"]), np.asarray(plain["video_logits"]), atol=1e-4)
+
+
+def test_copy_neighbours_needs_the_copy_prior_and_a_square_grid():
+    with pytest.raises(ValueError, match="copy_prior"):
+        WorldModelConfig.tiny(copy_neighbours=True)
+    with pytest.raises(ValueError, match="square"):
+        WorldModelConfig.tiny(copy_prior=True, copy_neighbours=True, S=12)

@@ -95,6 +95,11 @@ class WorldModelConfig:
     # function as one without; the gate is learned, so the model can also switch copying off.
     copy_prior: bool = False
     copy_gate_init: float = 0.0
+    # With copy_prior, a pointer over the 8 grid neighbours of the copied position too (each has its
+    # own learned gate, zero at init): an ego camera that moves shifts image content across token
+    # cells, and in the demo data 6.7% of the tokens that change between frames take the previous
+    # frame's token one cell away in that frame's most common direction. Off in both presets.
+    copy_neighbours: bool = False
 
     def __post_init__(self):
         def bad(msg):
@@ -120,6 +125,10 @@ class WorldModelConfig:
             bad("spatial_attn_impl='reduce' is not offered (it is for the short temporal axis)")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
+        if self.copy_neighbours and not self.copy_prior:
+            bad("copy_neighbours needs copy_prior=True")
+        if self.copy_neighbours and math.isqrt(self.S) ** 2 != self.S:
+            bad(f"copy_neighbours needs a square token grid, S={self.S}")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:

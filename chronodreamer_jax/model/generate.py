@@ -206,7 +206,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         # The copy prior's sources of a future frame t: frame t-1's final tokens (always fully
         # decoded) and the last prompt frame's contact, i.e. copy_sources of the whole sequence.
         last_contact_B1S = maybe(lambda c: c[:, -1:].astype(jnp.int32), prompt_contact_BHS)
-        copy_of = lambda prev_B1S: {"video": prev_B1S, "contact": last_contact_B1S}  # noqa: E731
+        def copy_of(prev_B1S):
+            sources = {"video": prev_B1S, "contact": last_contact_B1S}
+            if cfg.copy_neighbours:
+                sources["video_neighbours"] = tr.grid_neighbours(prev_B1S, cfg)
+            return sources
         two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
 
         def frame(carry, j):

@@ -340,6 +340,18 @@ class Heads(nn.Module):
         hit_BTSKV = (jnp.arange(Vf, dtype=jnp.int32) == factors_BTSK[..., None]) & (source_BTS >= 0)[..., None, None]
         return jnp.where(hit_BTSKV, gate_BTSK[..., None], 0.0)
 
+    def _neighbour_bias(self, h_BTSD, sources_BTSC):
+        """``copy_neighbours``: one gate per grid neighbour c and factor, g_ck(h) (B,T,S,C,K), on the
+        logit of each factor of that neighbour's token (-1: none, e.g. off the grid)."""
+        cfg = self.cfg
+        K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
+        C = sources_BTSC.shape[-1]
+        gate = nn.Dense(C * K, dtype=f32, name="video_neighbour_gate")(h_BTSD.astype(f32))
+        gate_BTSCK = gate.reshape(*sources_BTSC.shape, K) * (sources_BTSC >= 0)[..., None]
+        factors_BTSCK = factorize(jnp.maximum(sources_BTSC, 0), cfg)
+        onehot = factors_BTSCK[..., None] == jnp.arange(Vf, dtype=jnp.int32)  # (B,T,S,C,K,V)
+        return jnp.sum(jnp.where(onehot, gate_BTSCK[..., None], 0.0), axis=-3)
+
     @nn.compact
     def __call__(self, x_BTPD, factor_table_KVD=None, copy_BTS=None):
         cfg = self.cfg
@@ -365,6 +377,8 @@ class Heads(nn.Module):
                 raise ValueError("this world model has copy_prior=True: its heads need the copy sources "
                                  "(copy_sources(...) of the input tokens)")
             video = video + self._copy_bias("video_copy_gate", h[:, :, 1:], copy_BTS["video"])
+            if cfg.copy_neighbours:
+                video = video + self._neighbour_bias(h[:, :, 1:], copy_BTS["video_neighbours"])
             if cfg.contact_input:
                 contact = contact + self._copy_bias("contact_copy_gate", h[:, :, 1:], copy_BTS["contact"])
         return {"video_logits": video, "contact_logits": contact, "joints": joints.astype(f32)}
@@ -384,18 +398,35 @@ def last_visible_tokens(tokens_BTS, *, mask_id: int, prev_BS=None):
     return jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
 
 
+GRID_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (dy, dx)
+
+
+def grid_neighbours(ids_BTS, cfg: WorldModelConfig):
+    """``(B, T, S)`` ids on the sqrt(S) x sqrt(S) token grid -> ``(B, T, S, 8)``: for each cell (y, x)
+    the ids at (y + dy, x + dx) for :data:`GRID_NEIGHBOURS`, -1 off the grid."""
+    B, T, S = ids_BTS.shape
+    side = int(round(S ** 0.5))
+    grid = jnp.pad(jnp.asarray(ids_BTS, jnp.int32).reshape(B, T, side, side), ((0, 0), (0, 0), (1, 1), (1, 1)),
+                   constant_values=-1)
+    shifted = [grid[:, :, 1 + dy:1 + dy + side, 1 + dx:1 + dx + side] for dy, dx in GRID_NEIGHBOURS]
+    return jnp.stack(shifted, axis=-1).reshape(B, T, S, len(GRID_NEIGHBOURS))
+
+
 def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=None, *, history_frames=None,
                  prev_video_BS=None):
     """What the ``copy_prior`` points at per position of frames t = 0..T-1 (ids, -1 for none).
 
     "video" (B, T, S): the token at the same position in the latest frame t' < t where it is not
-    masked (``prev_video_BS``, when given, is a frame before frame 0). "contact" (B, T, S), only with
+    masked (``prev_video_BS``, when given, is a frame before frame 0). "video_neighbours"
+    (B, T, S, 8), only with ``cfg.copy_neighbours``: "video" of the 8 grid neighbours. "contact" (B, T, S), only with
     ``cfg.contact_input``: the contact token of frame min(t, T_h) - 1, the last frame whose contact is
     known before t. Both read only frames < t, so the prior keeps the model causal.
     """
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
     T = jnp.shape(video_tokens_BTS)[1]
     out = {"video": last_visible_tokens(video_tokens_BTS, mask_id=cfg.mask_id, prev_BS=prev_video_BS)}
+    if cfg.copy_neighbours:
+        out["video_neighbours"] = grid_neighbours(out["video"], cfg)
     if cfg.contact_input:
         if contact_tokens_BTS is None:
             raise ValueError("copy_sources: a contact_input model's copy prior needs the contact tokens")
@@ -427,7 +458,8 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
         blocks = jax.vmap(lambda k: STBlock(cfg).init(k, dummy)["params"])(
             jax.random.split(k_blocks, cfg.num_layers))
         table = embed["factor_embed"] if cfg.tie_video_head else None
-        copy = {"video": jnp.zeros((1, 1, 1), jnp.int32), "contact": jnp.zeros((1, 1, 1), jnp.int32)}
+        copy = {"video": jnp.zeros((1, 1, 1), jnp.int32), "contact": jnp.zeros((1, 1, 1), jnp.int32),
+                "video_neighbours": jnp.zeros((1, 1, 1, len(GRID_NEIGHBOURS)), jnp.int32)}
         return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy, table, copy)["params"]}
 
     return jax.eval_shape(build, jax.random.key(0))
@@ -470,6 +502,8 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
+        elif "video_neighbour_gate" in modules:  # neighbour gates start at 0: no change to the model
+            leaves.append(jnp.zeros(leaf.shape, f32))
         elif modules & _COPY_GATE_MODULES:  # the gate starts constant: zero kernel, bias copy_gate_init
             leaves.append(jnp.full(leaf.shape, cfg.copy_gate_init if name == "bias" else 0.0, f32))
         elif name in ("bias", "video_bias") or name in _ZERO_EMBEDDINGS:
