@@ -205,3 +205,19 @@ def test_cast_matmul_params_is_bit_exact_in_bf16():
     ref, got = apply(p, cfg, v, a, j), apply(cast, cfg, v, a, j)
     for name in ("video_logits", "contact_logits", "joints"):
         np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+
+
+@pytest.mark.parametrize("C", [1, 2])
+def test_cached_attention_formulations_agree(C):
+    from chronodreamer_jax.model.transformer import cached_temporal_attention
+
+    rng = np.random.default_rng(C)
+    B, P, H, T, d = 2, 5, 3, 6, 8
+    q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
+    kc, vc = (jnp.asarray(rng.normal(size=(B, P, H, T, d)), jnp.float32) for _ in range(2))
+    for t0 in (0, 3):
+        ref = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="einsum")
+        got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="reduce")
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="impl"):
+        cached_temporal_attention(q, k, v, kc, vc, 0, scale=0.4, impl="flash")

@@ -136,25 +136,48 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
     return jnp.einsum("bphqk,bkphd->bqphd", probs, v_BKPHd)
 
 
-def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float):
+def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float,
+                              impl: str | None = None):
     """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
 
-    One softmax over [cache keys at times < t0, chunk keys at times <= the query's], taken in two
-    parts with a shared maximum (no concatenation). The cache is only read, never copied with the
-    chunk inserted. Each (b, p, h) holds a (C x d) by (d x T) product with C <= 2, far too small for
-    a matrix unit (on an H100 a batched matmul of 65k such products took 0.27 ms per layer, 10x the
-    time to read the cache once); written as broadcast multiply-and-sum in float32, each product
-    fuses into one pass over the cache.
+    One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
+    read, never copied with the chunk inserted, and its (B, P, H, T, d) layout makes the cache part a
+    batched product over (B, P, H). Two formulations of the same function (``impl``; default by
+    back end, chosen by measurement):
+
+    * ``"reduce"`` (GPU): each (b, p, h) holds a (C x d)(d x T) product with C <= 2, far too small
+      for a matrix unit (on an H100 a batched matmul of 65k such products took 0.27 ms per layer,
+      10x the time to read the cache once); written as broadcast multiply-and-sum in float32 with a
+      two-part softmax (shared maximum, no concatenation), each product fuses into one pass.
+    * ``"einsum"`` (CPU): batched matmuls, bf16/fp32 operands with fp32 accumulation (on the 2-core
+      CPU the reduce form made the demo's cached ``generate`` 1.7x slower).
     """
+    impl = impl or ("einsum" if jax.default_backend() == "cpu" else "reduce")
     C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
+    allowed_cache = (jnp.arange(T) < t0)[None, :]
+    allowed_chunk = jnp.arange(C)[None, :] <= jnp.arange(C)[:, None]
+    if impl == "einsum":
+        dt = q_BCPHd.dtype
+        q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
+        logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
+                                  preferred_element_type=f32) * scale
+        logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
+        logits = jnp.concatenate([jnp.where(allowed_cache, logits_cache, -jnp.inf),
+                                  jnp.where(allowed_chunk, logits_chunk, -jnp.inf)], axis=-1)
+        probs = jax.nn.softmax(logits, axis=-1).astype(dt)
+        out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", probs[..., :T], v_cache_BPHTd.astype(dt))
+                     + jnp.einsum("bphqk,bkphd->bphqd", probs[..., T:], v_BCPHd))
+        return out_BPHCd.transpose(0, 3, 1, 2, 4)
+    if impl != "reduce":
+        raise ValueError(f"cached_temporal_attention: impl must be 'einsum' or 'reduce', got {impl!r}")
     q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32) * scale
     k_BPHCd = k_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
     v_BPHCd = v_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
     k_cache, v_cache = k_cache_BPHTd.astype(f32), v_cache_BPHTd.astype(f32)
     logits_cache = jnp.sum(q_BPHCd[..., :, None, :] * k_cache[..., None, :, :], axis=-1)  # (B,P,H,C,T)
-    logits_cache = jnp.where((jnp.arange(T) < t0)[None, :], logits_cache, -jnp.inf)
+    logits_cache = jnp.where(allowed_cache, logits_cache, -jnp.inf)
     logits_chunk = jnp.sum(q_BPHCd[..., :, None, :] * k_BPHCd[..., None, :, :], axis=-1)  # (B,P,H,C,C)
-    logits_chunk = jnp.where(jnp.arange(C)[None, :] <= jnp.arange(C)[:, None], logits_chunk, -jnp.inf)
+    logits_chunk = jnp.where(allowed_chunk, logits_chunk, -jnp.inf)
     # The chunk's own diagonal is always allowed, so the maximum is finite.
     top = jax.lax.stop_gradient(jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1)))[..., None]
     e_cache, e_chunk = jnp.exp(logits_cache - top), jnp.exp(logits_chunk - top)
