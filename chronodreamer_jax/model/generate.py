@@ -55,11 +55,12 @@ def _sample(u, logits, temperature: float):
 
 def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, steps: int,
                          temperature: float, unmask_mode: str, return_logits: bool = False,
-                         first_outputs=None):
+                         first_outputs=None, unroll_max: int = 0):
     """Decodes one frame with ``steps`` MaskGIT iterations (``lax.scan``).
 
     ``logits_fn(tokens_BS)`` -> (video_logits (B,S,K,V), contact_logits (B,S,K,V), joints (B,J)),
-    with masked positions holding ``cfg.mask_id``. ``first_outputs``: that triple for the all-masked
+    with masked positions holding ``cfg.mask_id``. ``unroll_max``: unroll the step loop when it has at
+    most this many steps (0: never). ``first_outputs``: that triple for the all-masked
     frame of step 0, when the caller already has it (then ``logits_fn`` serves steps 1..N-1 only).
     Returns a dict of video_tokens (B,S), contact_tokens (B,S), joints (B,J) and, with
     ``return_logits``, video_logits / contact_logits (B,S,K,V).
@@ -114,11 +115,8 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         state, _ = step(state, (0, counts[0]), first_outputs)
         first = 1
     if steps > first:
-        # Unrolled when short (the planner's 2 steps leave one after the first): a while loop
-        # around the model would take the key/value cache as a loop operand, and XLA copies such
-        # an operand (on an H100, one 67 MB copy per layer, key and value, per frame).
         state, _ = jax.lax.scan(step, state, (jnp.arange(first, steps), counts[first:]),
-                                unroll=steps - first <= 2)
+                                unroll=steps - first <= unroll_max)
     out = {"video_tokens": state["tokens"], "contact_tokens": state["contact"], "joints": state["joints"]}
     if return_logits:
         out["video_logits"], out["contact_logits"] = state["video_logits"], state["contact_logits"]
@@ -237,7 +235,10 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
                 return _frame_outputs(outputs)
 
-            out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first))
+            # The step loop unrolled when short (the planner's 2 steps leave one after the first): a
+            # while loop around the model takes the key/value cache as a loop operand, and XLA
+            # copied it (an H100: 432 copies of 67 MB per call, 10 ms; 32 once unrolled).
+            out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first), unroll_max=2)
             return (cache, out["video_tokens"]), out
 
         _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1]), jnp.arange(num_frames))
