@@ -309,7 +309,8 @@ def main(args) -> dict:
         cfg = build_config(args.config, spatial_attn_impl=spatial, temporal_attn_impl=temporal, dtype=args.dtype,
                            scan_layers=None if args.scan_layers is None else bool(args.scan_layers),
                            remat=None if args.remat is None else bool(args.remat), remat_policy=args.remat_policy,
-                           attn_pad_multiple=args.attn_pad)
+                           attn_pad_multiple=args.attn_pad,
+                           lean_activations=None if args.lean_activations is None else bool(args.lean_activations))
         n_params = count_params(jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0)))
         result["num_params"] = n_params
         print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}, "
@@ -378,6 +379,8 @@ def parse_args(argv=None):
     p.add_argument("--dtype", default=None, help="compute dtype (default: the config's, bf16 for paper)")
     p.add_argument("--scan-layers", type=int, choices=(0, 1), default=None)
     p.add_argument("--remat", type=int, choices=(0, 1), default=None)
+    p.add_argument("--lean-activations", type=int, choices=(0, 1), default=None,
+                   help="LayerNorm/GELU keeping only their inputs for the backward pass (default: the config's)")
     p.add_argument("--attn-pad", type=int, default=None,
                    help="pad the spatial sequence to a multiple of this for cuDNN (0: unpadded; default 64)")
     p.add_argument("--remat-policy", choices=("nothing", "dots"), default=None,

@@ -395,3 +395,68 @@ def test_qkv_projection_has_dense_parameters_and_splits_columns_q_k_v():
     for i, part in enumerate(proj.apply({"params": p}, x)):
         assert part.shape == (4, 5, 2, 3)
         np.testing.assert_allclose(np.asarray(part).reshape(4, 5, 6), full[..., 6 * i:6 * (i + 1)], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_lean_layer_norm_matches_flax_in_value_and_gradient(dtype):
+    import flax.linen as nn
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(3, 5, 16)) * 3 + 1, dtype)
+    scale = jnp.asarray(rng.normal(size=(16,)), jnp.float32)
+    bias = jnp.asarray(rng.normal(size=(16,)), jnp.float32)
+    flax_ln = lambda x, s, b: nn.LayerNorm(dtype=dtype).apply({"params": {"scale": s, "bias": b}}, x)  # noqa: E731
+    tol = 1e-5 if dtype == jnp.float32 else 2e-2
+    np.testing.assert_allclose(np.asarray(tr.lean_layer_norm(x, scale, bias), np.float32),
+                               np.asarray(flax_ln(x, scale, bias), np.float32), atol=tol, rtol=tol)
+    assert tr.lean_layer_norm(x, scale, bias).dtype == dtype
+    w = jnp.asarray(rng.normal(size=(3, 5, 16)), jnp.float32)
+    loss = lambda f: lambda x, s, b: jnp.sum(f(x, s, b).astype(jnp.float32) * w)  # noqa: E731
+    xf = x.astype(jnp.float32)
+    got = jax.grad(loss(tr.lean_layer_norm), argnums=(0, 1, 2))(xf, scale, bias)
+    want = jax.grad(loss(lambda x, s, b: nn.LayerNorm().apply({"params": {"scale": s, "bias": b}}, x)),
+                    argnums=(0, 1, 2))(xf, scale, bias)
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), atol=1e-4, rtol=1e-4)
+
+
+def test_lean_gelu_matches_the_exact_gelu_in_value_and_gradient():
+    import flax.linen as nn
+
+    x = jnp.linspace(-6.0, 6.0, 301)
+    np.testing.assert_allclose(np.asarray(tr.lean_gelu(x)), np.asarray(nn.gelu(x, approximate=False)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(tr.lean_gelu))(x)),
+                               np.asarray(jax.vmap(jax.grad(lambda v: nn.gelu(v, approximate=False)))(x)), atol=1e-5)
+    assert tr.lean_gelu(x.astype(jnp.bfloat16)).dtype == jnp.bfloat16
+
+
+def test_lean_activations_give_the_same_loss_and_gradients(params):
+    from chronodreamer_jax.model import loss_fn
+
+    v, a, j = _inputs(CFG)
+    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
+    lean = CFG.replace(lean_activations=True)
+    assert jax.tree_util.tree_structure(init(jax.random.key(0), lean)) == jax.tree_util.tree_structure(params)
+    f = lambda cfg: jax.value_and_grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    (l_ref, g_ref), (l_got, g_got) = f(CFG), f(lean)
+    np.testing.assert_allclose(float(l_got), float(l_ref), rtol=1e-5)
+    for r, g in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_got)):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_lean_activations_keep_less_for_the_backward_pass():
+    from jax._src.ad_checkpoint import saved_residuals
+
+    from chronodreamer_jax.model import loss_fn
+
+    cfg = WorldModelConfig.tiny(dtype="bfloat16", T=4, S=64, d_model=64, num_heads=4, d_ff=256)
+    p = init(jax.random.key(0), cfg)
+    v, a, j = _inputs(cfg)
+    batch = {"video_tokens": v, "contact_tokens": v, "actions": a, "joints": j}
+
+    def kept_bytes(c):
+        res = saved_residuals(lambda q: loss_fn(q, c, batch, jax.random.key(1))[0], p)
+        return sum(int(np.prod(aval.shape)) * aval.dtype.itemsize for aval, _ in res)
+
+    plain, lean = kept_bytes(cfg), kept_bytes(cfg.replace(lean_activations=True))
+    assert lean < 0.8 * plain, (lean, plain)

@@ -72,6 +72,10 @@ class WorldModelConfig:
     # dimensions; recompute LayerNorms, GELU and attention: most of the memory saved for little compute).
     remat_policy: str = "nothing"
     init_std: float = 0.02
+    # The blocks' LayerNorms and GELU through custom VJPs that keep only their inputs (and per-row
+    # LayerNorm statistics) for the backward pass instead of float32 intermediates: the same
+    # functions and gradients, less memory (docs/benchmarks.md). Off in both presets.
+    lean_activations: bool = False
     # Video logits as dot products with the input token embeddings (plus a bias) instead of a
     # separate Dense head; off in the paper preset (its heads are not tied), on in the demo config.
     tie_video_head: bool = False

@@ -233,6 +233,77 @@ class Embedder(nn.Module):
         return x_BTPD.astype(cfg.compute_dtype)
 
 
+# ----------------------------------------------------------------------------- lean LayerNorm / GELU
+# Autodiff of LayerNorm and exact GELU keeps their float32 intermediates for the backward pass: in
+# the paper block those are ~60% of what a layer keeps (docs/benchmarks.md). These versions compute
+# the same functions and gradients, keeping only the input (in its own dtype) and, for LayerNorm,
+# the per-row mean and inverse deviation; the backward pass recomputes the rest.
+_LN_EPS = 1e-6  # flax.linen.LayerNorm's default
+
+
+@jax.custom_vjp
+def lean_layer_norm(x, scale, bias):
+    """LayerNorm over the last axis with float32 statistics (as flax's, fast variance); output in x.dtype."""
+    return _lean_ln_fwd(x, scale, bias)[0]
+
+
+def _lean_ln_fwd(x, scale, bias):
+    xf = x.astype(f32)
+    mean = jnp.mean(xf, -1, keepdims=True)
+    var = jnp.maximum(jnp.mean(xf * xf, -1, keepdims=True) - mean * mean, 0.0)
+    rstd = jax.lax.rsqrt(var + _LN_EPS)
+    y = (xf - mean) * rstd * scale.astype(f32) + bias.astype(f32)
+    return y.astype(x.dtype), (x, mean, rstd, scale)
+
+
+def _lean_ln_bwd(res, g):
+    x, mean, rstd, scale = res
+    xhat = (x.astype(f32) - mean) * rstd
+    gf = g.astype(f32)
+    axes = tuple(range(gf.ndim - 1))
+    d_bias, d_scale = jnp.sum(gf, axes), jnp.sum(gf * xhat, axes)
+    dxhat = gf * scale.astype(f32)
+    dx = rstd * (dxhat - jnp.mean(dxhat, -1, keepdims=True) - xhat * jnp.mean(dxhat * xhat, -1, keepdims=True))
+    return dx.astype(x.dtype), d_scale.astype(scale.dtype), d_bias.astype(scale.dtype)
+
+
+lean_layer_norm.defvjp(_lean_ln_fwd, _lean_ln_bwd)
+
+
+@jax.custom_vjp
+def lean_gelu(x):
+    """Exact (erf) GELU, computed in float32, output in x.dtype; its backward keeps only x."""
+    xf = x.astype(f32)
+    return (0.5 * xf * (1.0 + jax.lax.erf(xf * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
+
+
+def _lean_gelu_fwd(x):
+    return lean_gelu(x), x
+
+
+def _lean_gelu_bwd(x, g):
+    xf = x.astype(f32)
+    cdf = 0.5 * (1.0 + jax.lax.erf(xf * np.float32(1 / np.sqrt(2))))
+    pdf = jnp.exp(-0.5 * xf * xf) * np.float32(1 / np.sqrt(2 * np.pi))
+    return ((g.astype(f32) * (cdf + xf * pdf)).astype(x.dtype),)
+
+
+lean_gelu.defvjp(_lean_gelu_fwd, _lean_gelu_bwd)
+
+
+class LeanLayerNorm(nn.Module):
+    """``nn.LayerNorm``'s parameters (``scale``, ``bias``) and function, through :func:`lean_layer_norm`."""
+
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (d,))
+        bias = self.param("bias", nn.initializers.zeros, (d,))
+        return lean_layer_norm(x.astype(self.dtype), scale, bias)
+
+
 class QKVProjection(nn.Module):
     """``x @ W + b`` with ``W`` of shape (D, 3 D) (columns [q | k | v]), returned as q, k, v (..., H, d).
 
@@ -269,7 +340,8 @@ class STBlock(nn.Module):
         dt = cfg.compute_dtype
         D, H, d = cfg.d_model, cfg.num_heads, cfg.head_dim
         dense = lambda n, name: nn.Dense(n, dtype=dt, name=name)  # noqa: E731
-        norm = lambda name: nn.LayerNorm(dtype=dt, name=name)  # noqa: E731 - fp32 statistics
+        layer_norm = LeanLayerNorm if cfg.lean_activations else nn.LayerNorm
+        norm = lambda name: layer_norm(dtype=dt, name=name)  # noqa: E731 - fp32 statistics
         self.spatial_norm = norm("spatial_norm")
         self.spatial_qkv = QKVProjection(H, d, dtype=dt, name="spatial_qkv")
         self.spatial_out = dense(D, "spatial_out")
@@ -310,7 +382,8 @@ class STBlock(nn.Module):
                          *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)))
 
     def _ffn(self, x_BTPD, train: bool):
-        h = nn.gelu(self.ffn_in(self.ffn_norm(x_BTPD)), approximate=False)
+        gelu = lean_gelu if self.cfg.lean_activations else functools.partial(nn.gelu, approximate=False)
+        h = gelu(self.ffn_in(self.ffn_norm(x_BTPD)))
         h = self.ffn_dropout(h, deterministic=not train)
         return x_BTPD + self.ffn_out(h)
 

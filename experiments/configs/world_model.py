@@ -32,7 +32,7 @@ _MODEL_FIELDS_NONE = {
     "spatial_attn_impl": None, "attn_pad_multiple": None, "temporal_attn_impl": None, "temporal_prenorm": None, "init_std": None,
     "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
     "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
-    "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
+    "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None, "lean_activations": None,
 }
 
 PAPER = {
