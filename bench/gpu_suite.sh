@@ -10,7 +10,7 @@
 set -u
 out=${1:?output folder}
 parts=${3:-splat,wm_train,wm_generate,sim,profile,train_loop}
-export BENCH_COMMIT=${2:-unknown} PYTHONPATH=. PYTHONUNBUFFERED=1
+export BENCH_COMMIT=${2:-unknown} PYTHONPATH=. PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.95}
 mkdir -p "$out"
 quiet() { grep -v -i "warp\|^W12\|^I12\|allocation summary\|^\*"; }
 want() { [[ ",$parts," == *",$1,"* ]]; }
@@ -24,16 +24,18 @@ run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep 
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
 # 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2).
 want splat && TAIL=8 run timeout 80 python3 -m bench.bench_splat --out "$out/splat.json"
-# 2. World model, paper config: train step, cuDNN spatial attention, remat (without it batch 8 needs
-#    104 GiB), padded to 1088 and unpadded (issue 5).
-want wm_train && TAIL=6 run wm 110 --batch-sizes 16,32 --variants cudnn:einsum --remat 1 --remat-policy nothing \
+# 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
+#    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
+#    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal
+#    attention, and lean activations without remat at batch 8 (issue 5).
+want wm_train && TAIL=6 run wm 150 --batch-sizes 16 --variants cudnn:einsum,cudnn:reduce --remat 1 \
   --skip-generate --out "$out/wm_train.json"
-want wm_train && TAIL=4 run wm 50 --batch-sizes 16 --variants cudnn:einsum --remat 1 --attn-pad 0 --skip-generate \
-  --peak-tflops 605.5 --out "$out/wm_train_pad0.json"
-# 3. Generation cached/uncached (the planner's call), padded and unpadded spatial attention.
+want wm_train && TAIL=6 run wm 150 --batch-sizes 16 --variants cudnn:einsum,cudnn:reduce --remat 1 \
+  --lean-activations 1 --skip-generate --peak-tflops 605.5 --out "$out/wm_train_lean.json"
+want wm_train && TAIL=4 run wm 60 --batch-sizes 8 --variants cudnn:einsum --remat 0 --lean-activations 1 \
+  --skip-generate --peak-tflops 605.5 --out "$out/wm_train_lean_noremat.json"
+# 3. Generation cached/uncached (the planner's call; generate runs the spatial attention unpadded).
 want wm_generate && TAIL=5 run wm 120 --skip-train --variants auto:einsum --matmul-size 0 --out "$out/wm_generate.json"
-want wm_generate && TAIL=5 run wm 80 --skip-train --variants auto:einsum --matmul-size 0 --attn-pad 0 \
-  --out "$out/wm_generate_pad0.json"
 # 4. Simulation: bare mjx.step (rest and episode states) vs the recording step, batch 1024/4096 (issue 3).
 want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashlight-box --batch 1024 4096 --no-render \
   --out "$out/sim.json"
