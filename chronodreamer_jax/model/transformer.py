@@ -170,21 +170,24 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
         return out_BPHCd.transpose(0, 3, 1, 2, 4)
     if impl != "reduce":
         raise ValueError(f"cached_temporal_attention: impl must be 'einsum' or 'reduce', got {impl!r}")
-    q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32) * scale
-    k_BPHCd = k_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
-    v_BPHCd = v_BCPHd.transpose(0, 2, 3, 1, 4).astype(f32)
-    k_cache, v_cache = k_cache_BPHTd.astype(f32), v_cache_BPHTd.astype(f32)
-    logits_cache = jnp.sum(q_BPHCd[..., :, None, :] * k_cache[..., None, :, :], axis=-1)  # (B,P,H,C,T)
-    logits_cache = jnp.where(allowed_cache, logits_cache, -jnp.inf)
-    logits_chunk = jnp.sum(q_BPHCd[..., :, None, :] * k_BPHCd[..., None, :, :], axis=-1)  # (B,P,H,C,C)
-    logits_chunk = jnp.where(allowed_chunk, logits_chunk, -jnp.inf)
+    # Computed in the chunk's own (B, C, P, H, ...) layout, broadcasting the cache over C: no
+    # transposes in or out (an H100 profile showed one 28 us transpose per layer-pass otherwise).
+    q = q_BCPHd.astype(f32) * scale
+    k_cache, v_cache = k_cache_BPHTd.astype(f32)[:, None], v_cache_BPHTd.astype(f32)[:, None]  # (B,1,P,H,T,d)
+    logits_cache = jnp.sum(q[..., None, :] * k_cache, axis=-1)  # (B,C,P,H,T)
+    logits_cache = jnp.where(allowed_cache[0], logits_cache, -jnp.inf)
+    # Chunk keys: logits_chunk[b, c, p, h, c'] = q[b, c] . k[b, c'].
+    k_BPHCd = k_BCPHd.astype(f32).transpose(0, 2, 3, 1, 4)[:, None]  # (B,1,P,H,C,d); C <= 2: tiny
+    logits_chunk = jnp.sum(q[..., None, :] * k_BPHCd, axis=-1)  # (B,C,P,H,C)
+    logits_chunk = jnp.where(allowed_chunk[:, None, None, :], logits_chunk, -jnp.inf)
     # The chunk's own diagonal is always allowed, so the maximum is finite.
     top = jax.lax.stop_gradient(jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1)))[..., None]
     e_cache, e_chunk = jnp.exp(logits_cache - top), jnp.exp(logits_chunk - top)
-    denom = e_cache.sum(-1) + e_chunk.sum(-1)  # (B,P,H,C)
-    out_BPHCd = (jnp.sum(e_cache[..., None] * v_cache[..., None, :, :], axis=-2)
-                 + jnp.sum(e_chunk[..., None] * v_BPHCd[..., None, :, :], axis=-2)) / denom[..., None]
-    return out_BPHCd.astype(q_BCPHd.dtype).transpose(0, 3, 1, 2, 4)
+    denom = e_cache.sum(-1) + e_chunk.sum(-1)  # (B,C,P,H)
+    v_BPHCd = v_BCPHd.astype(f32).transpose(0, 2, 3, 1, 4)[:, None]  # (B,1,P,H,C,d)
+    out = (jnp.sum(e_cache[..., None] * v_cache, axis=-2)
+           + jnp.sum(e_chunk[..., None] * v_BPHCd, axis=-2)) / denom[..., None]  # (B,C,P,H,d)
+    return out.astype(q_BCPHd.dtype)
 
 
 # ----------------------------------------------------------------------------- modules
