@@ -93,7 +93,8 @@ def profile_call(label: str, fn, *, calls: int = 3) -> dict:
 def part_generate(scan_layers: bool, smoke: bool = False) -> list:
     from chronodreamer_jax.model import WorldModelConfig, generate, init
 
-    cfg = (WorldModelConfig.tiny().replace(T=16) if smoke else WorldModelConfig.paper()).replace(scan_layers=scan_layers)
+    cfg = WorldModelConfig.tiny().replace(T=16) if smoke else WorldModelConfig.paper()
+    cfg = cfg.replace(scan_layers=scan_layers)
     params = init(jax.random.key(0), cfg)
     rng = np.random.default_rng(0)
     video = jnp.asarray(rng.integers(0, cfg.vocab_size, (8, 8, cfg.S)), jnp.int32)

@@ -29,10 +29,11 @@ _MODEL_FIELDS_NONE = {
     "num_layers": None, "d_model": None, "num_heads": None, "d_ff": None, "T": None, "S": None,
     "vocab_size": None, "num_factored_vocabs": None, "factored_vocab_size": None, "num_joints": None,
     "num_history_frames": None, "dtype": None, "remat": None, "remat_policy": None, "dropout": None,
-    "spatial_attn_impl": None, "attn_pad_multiple": None, "temporal_attn_impl": None, "temporal_prenorm": None, "init_std": None,
+    "spatial_attn_impl": None, "attn_pad_multiple": None, "temporal_attn_impl": None,
+    "temporal_prenorm": None, "init_std": None, "lean_activations": None,
     "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
     "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
-    "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None, "lean_activations": None,
+    "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
 }
 
 PAPER = {
