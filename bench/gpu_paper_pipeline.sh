@@ -10,7 +10,8 @@
 # 600]; TOK_S / WM_S training seconds [what the data stage leaves of the budget, less 100 s for
 # the evaluations and token files, split 55/45]; EPISODES per scenario [8], PER_ARCHIVE [2],
 # DATA_CONFIG [paper], TOK_CONFIG [paper], WM_CONFIG [paper], SCENARIOS [all four],
-# WORK [/tmp/pipeline]. A CPU dry run of the same steps at demo sizes (387 s on the 2-core CPU):
+# WORK [/tmp/pipeline]. A CPU dry run of the same steps at demo sizes (387 s on the 2-core CPU;
+# with BUDGET_S=420 and two scenarios, 376 s):
 #   DATA_CONFIG=demo TOK_CONFIG=small WM_CONFIG=demo TOK_S=40 WM_S=40 EPISODES=4 \
 #     bash bench/gpu_paper_pipeline.sh runs/pipeline_dry
 # A stage that fails is reported and the later ones that need it are skipped; what exists is copied.
@@ -24,7 +25,7 @@ budget=${BUDGET_S:-540}
 data_cfg=${DATA_CONFIG:-paper}; tok_cfg=${TOK_CONFIG:-paper}; wm_cfg=${WM_CONFIG:-paper}
 holdout=$(( (episodes + per_archive - 1) / per_archive ))  # hold out the last archive of each scenario
 export PYTHONPATH=${PYTHONPATH:-.} PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
-log="$out/pipeline.log"
+log="$out/pipeline.log"; : > "$log"
 stage() { echo "### $(date +%T) $1" | tee -a "$log"; }
 if ls .gl/*.deb >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v nvidia-smi >/dev/null; then
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
@@ -38,7 +39,7 @@ fi
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name --format=csv,noheader | tee -a "$log"
 rm -rf "$work"; mkdir -p "$work"
 scen=()
-[ -n "${SCENARIOS:-}" ] && scen=(--scenarios ${SCENARIOS//,/ })
+[ -n "${SCENARIOS:-}" ] && scen=(--scenarios "$SCENARIOS")
 t0=$(date +%s)
 stage "data: $data_cfg, $episodes episodes per scenario, $per_archive per archive"
 python3 -m data_gen --config "$data_cfg" --out "$work/data" "${scen[@]}" --set episodes_per_scenario="$episodes" \
