@@ -198,25 +198,15 @@ def part_sim(batch: int, frames: int) -> list:
             for k, v in real.items():
                 setattr(episode, k, v)
             episode.compiled_functions.cache_clear()
-    # Bare mjx.step from the rest state (as bench_sim) and from the recorded states: the solver's
-    # while loop stops early when converged (a vmapped loop at the slowest env), so states matter.
-    m = scene.mjx_model
+    # Bare mjx.step from the rest state and from the recorded states (bench_sim's baselines): the
+    # solver's while loop stops early when converged (a vmapped loop at the slowest env), so states matter.
+    from bench.bench_sim import bench_bare
+
     n_steps = frames * cfg.substeps_per_frame
-    step_n = jax.jit(jax.vmap(lambda d: jax.lax.scan(lambda c, _: (mjx.step(m, c), None), d, None,
-                                                     length=n_steps)))
-    from chronodreamer_jax.sim import scenes
-    qpos = np.array(scene.mj_model.qpos0, np.float32)
-    qpos[:4] = scenes.Q_REST
-    d_rest = mjx.make_data(m).replace(qpos=jnp.asarray(qpos), ctrl=jnp.asarray(scenes.Q_REST, jnp.float32))
-    d_rest = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), d_rest)
-    for label, d in (("bare, rest state", d_rest), ("bare, recorded states", carry_out.d)):
-        jax.block_until_ready(step_n(d))
-        t0 = time.perf_counter()
-        for _ in range(2):
-            jax.block_until_ready(step_n(d))
-        ms = (time.perf_counter() - t0) * 1e3 / 2
-        row = {"label": label, "ms_per_segment": round(ms, 2),
-               "env_steps_per_s": round(batch * n_steps / (ms * 1e-3))}
+    for label, states in (("bare, rest state", None), ("bare, recorded states", carry_out.d)):
+        eps = bench_bare(scene, cfg, batch, n_steps, states=states)["env_steps_per_s"]
+        ms = batch * n_steps / eps * 1e3
+        row = {"label": label, "ms_per_segment": round(ms, 2), "env_steps_per_s": round(eps)}
         print(f"{label:28s} {ms:9.2f} ms/segment  {row['env_steps_per_s']:>10,d} env-steps/s", flush=True)
         results.append(row)
     return results
