@@ -273,11 +273,15 @@ def _lean_ln_bwd(res, g):
 lean_layer_norm.defvjp(_lean_ln_fwd, _lean_ln_bwd)
 
 
+def _normal_cdf(xf):
+    return 0.5 * (1.0 + jax.lax.erf(xf * np.float32(1 / np.sqrt(2))))
+
+
 @jax.custom_vjp
 def lean_gelu(x):
     """Exact (erf) GELU, computed in float32, output in x.dtype; its backward keeps only x."""
     xf = x.astype(f32)
-    return (0.5 * xf * (1.0 + jax.lax.erf(xf * np.float32(1 / np.sqrt(2))))).astype(x.dtype)
+    return (xf * _normal_cdf(xf)).astype(x.dtype)
 
 
 def _lean_gelu_fwd(x):
@@ -286,9 +290,8 @@ def _lean_gelu_fwd(x):
 
 def _lean_gelu_bwd(x, g):
     xf = x.astype(f32)
-    cdf = 0.5 * (1.0 + jax.lax.erf(xf * np.float32(1 / np.sqrt(2))))
     pdf = jnp.exp(-0.5 * xf * xf) * np.float32(1 / np.sqrt(2 * np.pi))
-    return ((g.astype(f32) * (cdf + xf * pdf)).astype(x.dtype),)
+    return ((g.astype(f32) * (_normal_cdf(xf) + xf * pdf)).astype(x.dtype),)
 
 
 lean_gelu.defvjp(_lean_gelu_fwd, _lean_gelu_bwd)
@@ -430,26 +433,26 @@ class Heads(nn.Module):
 
     cfg: WorldModelConfig
 
+    def _gated_bias(self, gate_BTSCK, sources_BTSC):
+        """Sum over candidates c of gate (B,T,S,C,K) on the logit of each factor of candidate c's
+        token (B,T,S,C; -1: none) -> (B,T,S,K,V)."""
+        cfg = self.cfg
+        factors_BTSCK = factorize(jnp.maximum(sources_BTSC, 0), cfg)
+        hit = ((jnp.arange(cfg.factored_vocab_size, dtype=jnp.int32) == factors_BTSCK[..., None])
+               & (sources_BTSC >= 0)[..., None, None])  # (B,T,S,C,K,V)
+        return jnp.sum(jnp.where(hit, gate_BTSCK[..., None], 0.0), axis=-3)
+
     def _copy_bias(self, name, h_BTSD, source_BTS):
         """``copy_prior``: gate g_k(h) (B,T,S,K) on the logit of each factor of ``source`` (-1: none)."""
-        cfg = self.cfg
-        K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
-        gate_BTSK = nn.Dense(K, dtype=f32, name=name)(h_BTSD.astype(f32))
-        factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
-        hit_BTSKV = (jnp.arange(Vf, dtype=jnp.int32) == factors_BTSK[..., None]) & (source_BTS >= 0)[..., None, None]
-        return jnp.where(hit_BTSKV, gate_BTSK[..., None], 0.0)
+        gate_BTSK = nn.Dense(self.cfg.num_factored_vocabs, dtype=f32, name=name)(h_BTSD.astype(f32))
+        return self._gated_bias(gate_BTSK[..., None, :], source_BTS[..., None])
 
     def _neighbour_bias(self, h_BTSD, sources_BTSC):
         """``copy_neighbours``: one gate per grid neighbour c and factor, g_ck(h) (B,T,S,C,K), on the
         logit of each factor of that neighbour's token (-1: none, e.g. off the grid)."""
-        cfg = self.cfg
-        K, Vf = cfg.num_factored_vocabs, cfg.factored_vocab_size
-        C = sources_BTSC.shape[-1]
+        K, C = self.cfg.num_factored_vocabs, sources_BTSC.shape[-1]
         gate = nn.Dense(C * K, dtype=f32, name="video_neighbour_gate")(h_BTSD.astype(f32))
-        gate_BTSCK = gate.reshape(*sources_BTSC.shape, K) * (sources_BTSC >= 0)[..., None]
-        factors_BTSCK = factorize(jnp.maximum(sources_BTSC, 0), cfg)
-        onehot = factors_BTSCK[..., None] == jnp.arange(Vf, dtype=jnp.int32)  # (B,T,S,C,K,V)
-        return jnp.sum(jnp.where(onehot, gate_BTSCK[..., None], 0.0), axis=-3)
+        return self._gated_bias(gate.reshape(*sources_BTSC.shape, K), sources_BTSC)
 
     @nn.compact
     def __call__(self, x_BTPD, factor_table_KVD=None, copy_BTS=None):
