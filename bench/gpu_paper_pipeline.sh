@@ -15,8 +15,9 @@
 # Results are copied into $OUT after every stage, so a call killed at its limit still returns them.
 #
 # Environment (defaults in brackets): BUDGET_S, this call's seconds [540]; TOK_S / WM_S training
-# seconds [what the data stage leaves of the budget, less 100 s for the evaluations and token
-# files, split 55/45 between the two when both run, all of it to the one that runs];
+# seconds [what the data stage leaves of the budget, less RESERVE_S (100) for the evaluations
+# and token files, split 55/45 between the two when both run, all of it to the one that runs];
+# TOK_RESUME_S: the tokenizer's seconds when WORK already has one (0: do not train it further);
 # EPISODES per scenario [8], PER_ARCHIVE [2], DATA_CONFIG [paper], TOK_CONFIG [paper],
 # WM_CONFIG [paper], SCENARIOS [all four], WORK [/tmp/pipeline], TOK_SET / WM_SET (extra
 # space-separated key=value overrides of the two trainers).
@@ -93,13 +94,19 @@ if ! ls "$work"/data/*.zip >/dev/null 2>&1; then
   stage "no data in $work (the data stage failed or was not asked for): stopping"; collect; exit 0
 fi
 
-left=$(( budget - ($(date +%s) - t0) - 100 ))
-if want tok && want wm; then tok_def=$(( left * 55 / 100 )); wm_def=$(( left * 45 / 100 ))
+train_tok=0
+if want tok; then
+  train_tok=1
+  [ -d "$work/tok/checkpoints" ] && [ "${TOK_RESUME_S:-}" = 0 ] && train_tok=0
+fi
+left=$(( budget - ($(date +%s) - t0) - ${RESERVE_S:-100} ))
+if [ "$train_tok" = 1 ] && want wm; then tok_def=$(( left * 55 / 100 )); wm_def=$(( left * 45 / 100 ))
 else tok_def=$left; wm_def=$left; fi
 tok_s=${TOK_S:-$tok_def}; wm_s=${WM_S:-$wm_def}
+[ -d "$work/tok/checkpoints" ] && [ -n "${TOK_RESUME_S:-}" ] && tok_s=$TOK_RESUME_S
 [ "$tok_s" -lt 30 ] && tok_s=30; [ "$wm_s" -lt 30 ] && wm_s=30
 
-if want tok; then
+if [ "$train_tok" = 1 ]; then
   t1=$(date +%s)
   resume=(); [ -d "$work/tok/checkpoints" ] && resume=(--resume)
   stage "tokenizer: $tok_cfg for ${tok_s}s ${resume[*]}"
