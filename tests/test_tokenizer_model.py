@@ -35,7 +35,7 @@ def test_configs_and_downsampling():
     paper, small = TokenizerConfig.paper(), TokenizerConfig.small()
     assert paper.num_downsamples == 1 and paper.token_grid == (32, 32) and paper.codebook_size == 64_000
     assert small.token_grid == (8, 8) and small.image_size == 64
-    assert paper.channel_multipliers == (1, 1, 2, 2, 4) and paper.base_channels == 128
+    assert paper.channel_multipliers == (1, 1, 2, 2, 4) and paper.base_channels == 128 and paper.dtype == "bfloat16"
     assert TokenizerConfig.from_dict(json.loads(json.dumps(paper.to_dict()))) == paper
     with pytest.raises(ValueError, match="norm_groups"):
         TokenizerConfig(base_channels=24, norm_groups=32)

@@ -94,8 +94,10 @@ class TokenizerConfig:
 
     @classmethod
     def paper(cls) -> "TokenizerConfig":
-        """The paper's configuration: 256x256 frames -> 32x32 tokens, C_base = 128."""
-        return cls()
+        """The paper's configuration: 256x256 frames -> 32x32 tokens, C_base = 128, computed in
+        bfloat16 with float32 parameters (as the world model; it is a GPU config, and float32
+        convolutions there run as TF32 at about half the speed)."""
+        return cls(dtype="bfloat16")
 
     @classmethod
     def small(cls) -> "TokenizerConfig":
