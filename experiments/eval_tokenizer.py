@@ -13,7 +13,8 @@ decode throughput (frames/s, after a warm-up batch). Writes ``eval.json`` and
 ``--out`` (default ``<run>/eval``) and returns the result dict.
 
 ``--dataset ROOT`` instead evaluates on the held-out archives of a DreamerBench dataset (every
-``--holdout-every``-th archive of a scenario, the trainers' split) and adds the contact numbers
+``--holdout-every``-th archive of a scenario, the trainers' split): the numbers above for each
+scenario and kind under ``result["scenarios"]`` (printed as a table), and the contact numbers
 under ``result["contact"]`` (see ``dataset_contact_eval``): PSNR on non-empty splat frames next
 to an all-black frame, and the per-frame contact-event F1 (mean red channel of a splat above a
 threshold vs the simulator's ``collision`` flag) of decoded held-out splats, with the threshold
@@ -96,8 +97,9 @@ def reconstruct_frames(params, cfg, frames: np.ndarray, batch_size: int = 64) ->
 
 
 def dataset_frames(root: str, holdout_every: int) -> dict:
-    """``{"train"|"held": {"rgb", "splat", "collision"}}`` of a DreamerBench dataset (uint8 frames,
-    bool ``collision`` per frame), split with ``split_archives`` as the trainers do."""
+    """``{"train"|"held": {"rgb", "splat", "collision", "scenario"}}`` of a DreamerBench dataset
+    (uint8 frames, bool ``collision`` and the scenario name per frame), split with
+    ``split_archives`` as the trainers do."""
     from chronodreamer_jax.data import open_dataset
     from chronodreamer_jax.data.windows import split_archives
 
@@ -108,7 +110,9 @@ def dataset_frames(root: str, holdout_every: int) -> dict:
             raise ValueError(f"{root}: no {split} archives (holdout_every={holdout_every})")
         out[split] = {"rgb": np.concatenate([a.frames("rgb_ego") for a in archives]),
                       "splat": np.concatenate([a.frames("contact_splat") for a in archives]),
-                      "collision": np.concatenate([a.frames("collision") for a in archives]).astype(bool).ravel()}
+                      "collision": np.concatenate([a.frames("collision") for a in archives]).astype(bool).ravel(),
+                      "scenario": np.concatenate([np.repeat(a.scenario, len(a.frames("collision")))
+                                                  for a in archives])}
     dataset.close()
     return out
 
@@ -127,13 +131,38 @@ def contact_scores(decoded_splats, true_splats, collision_train, decoded_held, t
     return out
 
 
-def dataset_contact_eval(params, cfg, data: dict, splat_params=None, splat_cfg=None) -> dict:
+def per_scenario_metrics(params, cfg, held: dict, batch_size: int = 32, splat_params=None, splat_cfg=None):
+    """``evaluate_kind``'s numbers (PSNR, SSIM, codebook usage, throughput) of the held-out RGB and
+    splat frames of each scenario, plus the splat PSNR over non-empty frames only; and the
+    reconstructions ``{"rgb", "splat"}`` in the order of ``held``. ``held`` is
+    ``dataset_frames(...)["held"]``."""
+    sp, sc = (params, cfg) if splat_params is None else (splat_params, splat_cfg)
+    out, recons = {}, {k: np.zeros(held[k].shape, np.float32) for k in ("rgb", "splat")}
+    for scenario in dict.fromkeys(held["scenario"]):  # first-seen order
+        mask = held["scenario"] == scenario
+        out[scenario] = {}
+        for kind, (p, c) in (("rgb", (params, cfg)), ("splat", (sp, sc))):
+            metrics, _, rec = evaluate_kind(p, c, held[kind][mask], batch_size)
+            recons[kind][mask] = rec
+            out[scenario][kind] = metrics
+        nonempty = held["splat"][mask].reshape(int(mask.sum()), -1).max(axis=1) > 0
+        p_splat = np.minimum(np.asarray(psnr(recons["splat"][mask], to_float01(held["splat"][mask]))), 100.0)
+        out[scenario]["splat"]["nonempty_frames"] = int(nonempty.sum())
+        out[scenario]["splat"]["nonempty_psnr_db"] = float(np.mean(p_splat[nonempty])) if nonempty.any() else None
+    return out, recons
+
+
+def dataset_contact_eval(params, cfg, data: dict, splat_params=None, splat_cfg=None, held_recons=None) -> dict:
     """The held-out RGB / splat reconstruction and contact numbers of one (or, with
-    ``splat_params``, a second splat) tokenizer; ``data`` is ``dataset_frames(...)``."""
+    ``splat_params``, a second splat) tokenizer; ``data`` is ``dataset_frames(...)``;
+    ``held_recons`` (``{"rgb", "splat"}``, e.g. from ``per_scenario_metrics``) saves decoding the
+    held-out frames again."""
     sp, sc = (params, cfg) if splat_params is None else (splat_params, splat_cfg)
     held, train = data["held"], data["train"]
-    rgb = reconstruct_frames(params, cfg, held["rgb"])
-    splat = reconstruct_frames(sp, sc, held["splat"])
+    if held_recons is None:
+        held_recons = {"rgb": reconstruct_frames(params, cfg, held["rgb"]),
+                       "splat": reconstruct_frames(sp, sc, held["splat"])}
+    rgb, splat = held_recons["rgb"], held_recons["splat"]
     splat_train = reconstruct_frames(sp, sc, train["splat"])
     rgb_t, splat_t = to_float01(held["rgb"]), to_float01(held["splat"])
     nonempty = held["splat"].reshape(len(held["splat"]), -1).max(axis=1) > 0
@@ -152,6 +181,18 @@ def dataset_contact_eval(params, cfg, data: dict, splat_params=None, splat_cfg=N
                                      held["collision"]),
     }
     return result, {"rgb": rgb, "splat": splat}
+
+
+def scenario_table(scenarios: dict) -> str:
+    """A Markdown table of ``per_scenario_metrics``'s result."""
+    lines = ["| scenario | frames | RGB PSNR dB | RGB SSIM | splat PSNR dB (non-empty frames) | splat SSIM | "
+             "codes used (RGB) | perplexity (RGB) |", "|---|---|---|---|---|---|---|---|"]
+    for name, m in scenarios.items():
+        r, sp = m["rgb"], m["splat"]
+        nonempty = "n/a" if sp["nonempty_psnr_db"] is None else f"{sp['nonempty_psnr_db']:.2f} ({sp['nonempty_frames']})"
+        lines.append(f"| {name} | {r['num_frames']} | {r['psnr_db']:.2f} | {r['ssim']:.3f} | {nonempty} | "
+                     f"{sp['ssim']:.3f} | {r['codebook']['codes_used']} | {r['codebook']['perplexity']:.0f} |")
+    return "\n".join(lines)
 
 
 def save_png(path: str, originals: dict, recons: dict, count: int) -> None:
@@ -173,9 +214,12 @@ def main_dataset(args) -> dict:
     out = args.out or os.path.join(args.run, "eval")
     os.makedirs(out, exist_ok=True)
     data = dataset_frames(args.dataset, args.holdout_every)
-    contact, recons = dataset_contact_eval(params, cfg, data, splat_params, splat_cfg)
+    scenarios, held_recons = per_scenario_metrics(params, cfg, data["held"], args.batch_size, splat_params, splat_cfg)
+    contact, recons = dataset_contact_eval(params, cfg, data, splat_params, splat_cfg, held_recons)
     result = {"run": args.run, "step": step, "splat_run": args.splat_run, "splat_step": splat_step,
-              "dataset": args.dataset, "holdout_every": args.holdout_every, "contact": contact}
+              "dataset": args.dataset, "holdout_every": args.holdout_every, "device": jax.devices()[0].device_kind,
+              "scenarios": scenarios, "contact": contact}
+    print(scenario_table(scenarios), flush=True)
     f1 = contact["contact_f1"]
     print(f"held-out: RGB PSNR {contact['rgb_psnr_db']:.2f} dB; non-empty splat PSNR "
           f"{contact['nonempty_splat_psnr_db']:.2f} dB (all-black {contact['nonempty_black_psnr_db']:.2f} dB, "

@@ -110,3 +110,37 @@ def test_tokenizer_trains_on_dataset_frames_with_the_same_holdout(pipeline):
     ds = open_dataset(data)
     np.testing.assert_array_equal(train["rgb"], ds.archives[0].frames("rgb_ego"))  # archive 01 is held out
     ds.close()
+
+
+def test_eval_tokenizer_on_a_dataset_reports_each_scenario(tmp_path, pipeline):
+    """``eval_tokenizer --dataset``: per scenario and kind, PSNR / SSIM / codebook / throughput of
+    that scenario's held-out frames only (checked against NumPy on the frames themselves)."""
+    from experiments import eval_tokenizer as ev
+    from chronodreamer_jax.tokenizer.metrics import psnr
+
+    _, _, tok_run, params = pipeline
+    data = tmp_path / "data"
+    argv = ["--out", str(data), "--scenarios", "flashlight-box,waterbottle-coca", "--no-progress",
+            "--set", "episodes_per_scenario=2", "--set", "episodes_per_archive=1", "--set", "batch_size=2",
+            "--set", "sim.frames_per_episode=6", "--set", "sim.image_size=16"]
+    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    result = ev.main(ev.parse_args(["--run", str(tok_run), "--dataset", str(data), "--holdout-every", "2",
+                                    "--batch-size", "4", "--out", str(tmp_path / "eval")]))
+    assert list(result["scenarios"]) == ["flashlight-box", "waterbottle-coca"]
+    ds = open_dataset(data)
+    for scenario, m in result["scenarios"].items():
+        held = [a for a in ds.archives if a.scenario == scenario][1]  # holdout_every=2: the second archive
+        for kind, field in (("rgb", "rgb_ego"), ("splat", "contact_splat")):
+            frames = held.frames(field)
+            recon = tok.decode(params, TOK_CFG, tok.encode(params, TOK_CFG, frames))
+            expected = np.mean(np.minimum(np.asarray(psnr(recon, frames / 255.0)), 100.0))
+            assert m[kind]["num_frames"] == 6
+            np.testing.assert_allclose(m[kind]["psnr_db"], expected, rtol=1e-4)
+            assert -1.0 <= m[kind]["ssim"] <= 1.0 and m[kind]["encode_frames_per_s"] > 0
+            assert 1 <= m[kind]["codebook"]["codes_used"] <= 24
+    ds.close()
+    # The pooled contact numbers cover the held-out frames of both scenarios.
+    assert result["contact"]["frames"]["held"] == 12
+    saved = json.loads((tmp_path / "eval" / "eval_dataset.json").read_text())
+    assert set(saved["scenarios"]) == {"flashlight-box", "waterbottle-coca"}
+    assert "| waterbottle-coca | 6 |" in ev.scenario_table(result["scenarios"])
