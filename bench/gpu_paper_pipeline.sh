@@ -19,7 +19,7 @@
 # and token files, split 55/45 between the two when both run, all of it to the one that runs];
 # TOK_RESUME_S: the tokenizer's seconds when WORK already has one (0: do not train it further);
 # EPISODES per scenario [8], PER_ARCHIVE [2], DATA_CONFIG [paper], TOK_CONFIG [paper],
-# WM_CONFIG [paper], SCENARIOS [all four], WORK [/tmp/pipeline], TOK_SET / WM_SET (extra
+# WM_CONFIG [paper], SCENARIOS [all four], DATA_COMPRESSION [stored], WORK [/tmp/pipeline], TOK_SET / WM_SET (extra
 # space-separated key=value overrides of the two trainers).
 # A CPU dry run of the same steps at demo sizes (387 s on the 2-core CPU; with BUDGET_S=420 and
 # two scenarios, 376 s):
@@ -34,6 +34,9 @@ work=${WORK:-/tmp/pipeline}
 episodes=${EPISODES:-8}; per_archive=${PER_ARCHIVE:-2}
 budget=${BUDGET_S:-540}
 data_cfg=${DATA_CONFIG:-paper}; tok_cfg=${TOK_CONFIG:-paper}; wm_cfg=${WM_CONFIG:-paper}
+# Stored, not deflated: WORK is scratch on a 64 GB disk (48 paper episodes ~11 GB), and every later
+# stage reads the frames back (the reader maps stored members instead of inflating them).
+compression=${DATA_COMPRESSION:-stored}
 stages=",${STAGES:-data,tok,tok_eval,tokens,wm,wm_eval},"
 for s in ${stages//,/ }; do
   case "$s" in data|tok|tok_eval|tokens|wm|wm_eval) ;; *) echo "unknown stage $s in STAGES" >&2; exit 2;; esac
@@ -86,7 +89,8 @@ elif want data; then
   scen=(); [ -n "${SCENARIOS:-}" ] && scen=(--scenarios "$SCENARIOS")
   stage "data: $data_cfg, $episodes episodes per scenario, $per_archive per archive"
   python3 -m data_gen --config "$data_cfg" --out "$work/data" "${scen[@]}" --set episodes_per_scenario="$episodes" \
-    --set episodes_per_archive="$per_archive" --set batch_size="$episodes" 2>&1 | grep -v -i warp | tail -12 | tee -a "$log"
+    --set episodes_per_archive="$per_archive" --set batch_size="$episodes" --set compression="$compression" 2>&1 \
+    | grep -v -i warp | tail -12 | tee -a "$log"
   echo "data seconds: $(( $(date +%s) - t0 ))" | tee -a "$log"
   collect
 fi
