@@ -1,0 +1,114 @@
+"""Is there a decision rule under which the world model beats copy-last on video tokens?
+
+    python -m experiments.copy_margin --checkpoint RUN [--margins 0 0.5 1 2 4]
+
+Teacher-forced next-frame predictions (as ``evaluation.next_frame_metrics``: frame t predicted
+from the clean frames < t), on the run's training and held-out archives. At margin ``b`` the
+model's token is taken only where its log-probability exceeds that of frame t-1's token (the
+copy) by more than ``b``, else the copy: ``b = 0`` is the model's plain argmax, a large ``b`` is
+copy-last. Prints, per split, the accuracy at each margin, how often the model leaves the copy
+and how often it is then right; ``--out`` writes the numbers as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from chronodreamer_jax import model as wm
+from chronodreamer_jax.model.maskgit import factorize
+
+
+def margin_stats(params, cfg: wm.WorldModelConfig, batch: dict, t, history_frames: int | None = None):
+    """For frame ``t`` of ``batch`` (video_tokens, contact_tokens, actions, joints; ``(B, T, ...)``):
+    ``(margin (B, S), model_correct (B, S), copy_correct (B, S))``, where margin is log p(model's
+    argmax token) - log p(frame t-1's token) >= 0 (factors summed), with frames >= t masked."""
+    t_h = cfg.num_history_frames if history_frames is None else history_frames
+    video = batch["video_tokens"]
+    inputs = jnp.where((jnp.arange(video.shape[1]) >= t)[None, :, None], cfg.mask_id, video)
+    out = wm.apply(params, cfg, inputs, batch["actions"], batch["joints"], train=False, history_frames=t_h,
+                   contact_tokens=batch["contact_tokens"])
+    at = lambda a, i: jax.lax.dynamic_index_in_dim(a, i, axis=1, keepdims=False)  # noqa: E731
+    logp_BSKV = jax.nn.log_softmax(at(out["video_logits"], t).astype(jnp.float32), axis=-1)
+    target_BSK, copy_BSK = factorize(at(video, t), cfg), factorize(at(video, t - 1), cfg)
+    pred_BSK = jnp.argmax(logp_BSKV, axis=-1)
+    pick = lambda idx: jnp.take_along_axis(logp_BSKV, idx[..., None], axis=-1)[..., 0].sum(-1)  # noqa: E731
+    return (pick(pred_BSK) - pick(copy_BSK), jnp.all(pred_BSK == target_BSK, -1),
+            jnp.all(copy_BSK == target_BSK, -1))
+
+
+def accuracy_at_margins(margin, model_correct, copy_correct, margins) -> list[dict]:
+    """Per margin b: accuracy of "model where margin > b, else copy", the fraction of tokens where
+    the model is used, and its accuracy there."""
+    margin, model_correct, copy_correct = (np.asarray(a).ravel() for a in (margin, model_correct, copy_correct))
+    rows = []
+    for b in margins:
+        use = margin > b
+        rows.append({"margin": float(b), "accuracy": float(np.where(use, model_correct, copy_correct).mean()),
+                     "model_used": float(use.mean()),
+                     "model_right_where_used": float(model_correct[use].mean()) if use.any() else None})
+    return rows
+
+
+def split_stats(params, cfg, streams, batch_size: int = 8):
+    """``margin_stats`` over every non-overlapping window of ``streams`` and every future frame."""
+    from chronodreamer_jax.data.windows import window_starts
+
+    rows = []
+    for s, stream in enumerate(streams):
+        last = -cfg.T
+        for t in window_starts(stream.segment_ids, cfg.T):
+            if t >= last + cfg.T:
+                rows.append((s, int(t)))
+                last = t
+    stats = jax.jit(lambda b, t: margin_stats(params, cfg, b, t))
+    parts = ([], [], [])
+    for i in range(0, len(rows), batch_size):
+        real = rows[i:i + batch_size]
+        padded = real + [real[-1]] * (batch_size - len(real))  # one compiled shape
+
+        def take(name, dtype):
+            return np.stack([np.asarray(getattr(streams[s], name)[t:t + cfg.T], dtype) for s, t in padded])
+
+        batch = {"video_tokens": take("video", np.int32), "contact_tokens": take("contact", np.int32),
+                 "actions": take("actions", np.float32), "joints": take("joints", np.float32)}
+        for t in range(cfg.num_history_frames, cfg.T):
+            for part, value in zip(parts, jax.device_get(stats(batch, t))):
+                part.append(np.asarray(value)[: len(real)].ravel())
+    return tuple(np.concatenate(p) if p else np.zeros(0) for p in parts)
+
+
+def main(argv=None) -> dict:
+    from chronodreamer_jax.data import open_dataset
+    from chronodreamer_jax.data.windows import streams_from_dataset
+    from experiments.eval import load_world_model, split_archives
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, help="world-model training run folder")
+    parser.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0, 4.0])
+    parser.add_argument("--out", default=None, help="write the result as JSON here")
+    args = parser.parse_args(argv)
+    params, cfg, config, step = load_world_model(args.checkpoint)
+    dataset = open_dataset(config["data"]["root"])
+    result = {"checkpoint": args.checkpoint, "step": step, "splits": {}}
+    for name, archives in zip(("train", "held_out"), split_archives(dataset, config)):
+        margin, model_ok, copy_ok = split_stats(params, cfg, streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives))
+        rows = accuracy_at_margins(margin, model_ok, copy_ok, args.margins)
+        result["splits"][name] = {"tokens": int(margin.size), "copy_last": float(np.mean(copy_ok)), "margins": rows}
+        print(f"{name}: {margin.size} tokens, copy-last {np.mean(copy_ok):.4f}")
+        for r in rows:
+            right = "-" if r["model_right_where_used"] is None else f"{r['model_right_where_used']:.3f}"
+            print(f"  b={r['margin']:<4g} accuracy {r['accuracy']:.4f}  model used on {r['model_used']:.3%}, right there {right}")
+    dataset.close()
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    main()
