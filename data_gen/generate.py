@@ -251,6 +251,21 @@ def _jsonable_info(info: dict) -> dict:
     return out
 
 
+def _start_compiles(backend, scenarios: Sequence[str], sim_cfg) -> dict:
+    """Starts compiling the recording step of every scenario after the first in ``scenarios`` (in
+    call order) in background threads, when the backend has ``precompile``; returns scenario ->
+    future. The first scenario compiles on its first call as before, while the others compile
+    beside it and beside the simulation; each one's future is awaited before its first call."""
+    order = list(dict.fromkeys(scenarios))[1:]
+    precompile = getattr(backend, "precompile", None)
+    if precompile is None or not order:
+        return {}
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(order), thread_name_prefix="compile")
+    futures = {s: pool.submit(precompile, s, sim_cfg) for s in order}
+    pool.shutdown(wait=False)
+    return futures
+
+
 def existing_archive_status(path: Path, print_: str) -> bool:
     """True if ``path`` is a complete archive made by this plan; False if absent.
 
@@ -302,6 +317,7 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
     start = time.perf_counter()
     pipe = _WritePipeline()
     states: dict[str, _ArchiveState] = {}  # archives with a writer open, not yet committed
+    compiles = _start_compiles(backend, [c[0][0].scenario for c in pack_calls(todo, batch_size)], sim_cfg)
     try:
         for call in pack_calls(todo, batch_size):
             # Open (create the temporary file of) each archive before its first episode is simulated.
@@ -310,6 +326,11 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
                     writer = pipe.open(ArchiveWriter(out / plan.name, config["compression"], config["compress_level"]))
                     states[plan.name] = _ArchiveState(plan, writer)
             scenario = call[0][0].scenario
+            if scenario in compiles:
+                try:  # wait for its compile rather than start a second one
+                    compiles.pop(scenario).result()
+                except Exception as err:
+                    raise RuntimeError(f"compiling the recording step of {scenario} failed: {err}") from err
             seeds = [plan.seeds[pos] for plan, pos in call]
             report = bar.call(len(seeds) * frames)
             episodes, info = backend.record_episodes(scenario, sim_cfg, seeds, progress=report)

@@ -114,3 +114,4 @@ class SlowBackend(FakeBackend):
             pathlib.Path(self.marker).touch()
             time.sleep(60)
         return super().record_episodes(scenario, cfg, seeds, progress)
+

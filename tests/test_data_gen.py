@@ -494,3 +494,41 @@ def test_crash_after_a_call_spanning_archives_keeps_the_completed_one(tmp_path):
     _run(tmp_path / "fresh", *sets, scenarios=["flashlight-box"])
     for path in out.iterdir():
         assert path.read_bytes() == (tmp_path / "fresh" / path.name).read_bytes()
+
+
+class PrecompilingBackend(FakeBackend):
+    """A FakeBackend with ``precompile``; logs when each scenario's compile ended and when it was
+    first recorded."""
+
+    def __init__(self, fail_scenario=None):
+        super().__init__()
+        import threading
+
+        self.events, self.fail_scenario, self.lock = [], fail_scenario, threading.Lock()
+
+    def precompile(self, scenario, cfg):
+        time.sleep(0.05)
+        with self.lock:
+            self.events.append(("compiled", scenario))
+        if scenario == self.fail_scenario:
+            raise ValueError("no executable")
+
+    def record_episodes(self, scenario, cfg, seeds, progress=None):
+        with self.lock:
+            self.events.append(("recorded", scenario))
+        return super().record_episodes(scenario, cfg, seeds, progress)
+
+
+def test_generator_compiles_later_scenarios_in_the_background(tmp_path):
+    """Each scenario after the first is precompiled once, finished before its first recording
+    call; a failed compile stops the run naming the scenario, and archives already written stay."""
+    scenarios = ["flashlight-box", "flashlight-coca", "waterbottle-coca"]
+    sizes = ("episodes_per_scenario=2", "episodes_per_archive=2", "batch_size=2")
+    _, backend = _run(tmp_path / "a", *sizes, backend=PrecompilingBackend(), scenarios=scenarios)
+    assert sorted(s for e, s in backend.events if e == "compiled") == sorted(scenarios[1:])
+    for s in scenarios[1:]:
+        assert backend.events.index(("compiled", s)) < backend.events.index(("recorded", s))
+    with pytest.raises(RuntimeError, match="compiling the recording step of waterbottle-coca failed: no executable"):
+        _run(tmp_path / "b", *sizes, backend=PrecompilingBackend("waterbottle-coca"), scenarios=scenarios)
+    assert sorted(p.name for p in (tmp_path / "b").glob("*.zip")) == [archive_name("flashlight-box", 0),
+                                                                      archive_name("flashlight-coca", 0)]

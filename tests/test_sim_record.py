@@ -164,3 +164,22 @@ def test_scenarios_and_presets():
     assert (paper.splat.height, paper.splat.width) == (256, 256)
     demo = SimConfig.demo()
     assert demo.image_size == 64 and demo.splat.height == 64
+
+
+def test_precompile_builds_the_executables_simulate_batch_runs():
+    """``precompile``: the executables it returns take the inputs ``simulate_batch`` passes (batch
+    ``cfg.batch_size``, ``segment_length(cfg)`` frame ids) and give the jitted functions' outputs."""
+    init_c, segment_c = episode.precompile(SCENARIO, CFG)
+    _, init, segment = episode.compiled_functions(SCENARIO, CFG)
+    raw = jnp.asarray(np.stack([episode.seed_key(s) for s in SEEDS]))
+    params, carry, run_keys = init(raw)
+    def plain(x):  # typed PRNG keys as their raw uint32 data
+        return np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+
+    for a, b in zip(jax.tree.leaves(init_c(raw)), jax.tree.leaves((params, carry, run_keys))):
+        np.testing.assert_array_equal(plain(a), plain(b))
+    frame_ids = jnp.arange(episode.segment_length(CFG), dtype=jnp.int32)
+    assert episode.segment_length(CFG) == 5  # 4 settle + 6 recorded frames in 2 segments of <= 5
+    got, want = segment_c(params, carry, run_keys, frame_ids), segment(params, carry, run_keys, frame_ids)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(plain(a), plain(b))

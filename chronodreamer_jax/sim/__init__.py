@@ -1,6 +1,6 @@
 """MJX tabletop simulation of the four DreamerBench scenarios (see docs/sim.md).
 
-Public API: :class:`SimConfig`, :data:`SCENARIOS`, :func:`record_episodes`; building blocks in
+Public API: :class:`SimConfig`, :data:`SCENARIOS`, :func:`record_episodes`, :func:`precompile`; building blocks in
 ``scenes`` (MJCF), ``joystick`` (OU excitation), ``ik`` (DLS IK), ``contacts`` (contact
 extraction), ``episode`` (the recording step and batched scan), ``render`` (RGB).
 """
@@ -17,7 +17,8 @@ if "mujoco" not in _sys.modules and "MUJOCO_GL" not in _os.environ:
         _os.environ["MUJOCO_GL"] = "osmesa"
 
 from chronodreamer_jax.sim.config import SimConfig  # noqa: E402
+from chronodreamer_jax.sim.episode import precompile  # noqa: E402
 from chronodreamer_jax.sim.record import record_episodes  # noqa: E402
 from chronodreamer_jax.sim.scenes import SCENARIOS  # noqa: E402
 
-__all__ = ["SimConfig", "SCENARIOS", "record_episodes"]
+__all__ = ["SimConfig", "SCENARIOS", "precompile", "record_episodes"]

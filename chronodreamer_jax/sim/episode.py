@@ -319,6 +319,29 @@ def compiled_functions(scenario: str, cfg: SimConfig):
     return scene, init, segment
 
 
+def segment_length(cfg: SimConfig) -> int:
+    """Frames per ``segment`` call: the settle and recorded frames split into balanced segments of
+    at most ``cfg.segment_frames`` (at most n_segments - 1 padding frames are simulated and dropped)."""
+    total = cfg.settle_frames + cfg.frames_per_episode
+    n_seg = -(-total // cfg.segment_frames)
+    return -(-total // n_seg)
+
+
+def precompile(scenario: str, cfg: SimConfig):
+    """Compiles ``compiled_functions(scenario, cfg)``'s ``init`` and ``segment`` for a batch of
+    ``cfg.batch_size`` without running them, and returns the two compiled executables.
+
+    JAX keeps the executables in its compilation cache, so the first ``simulate_batch`` of the
+    scenario then only traces. The data generator calls this for the scenarios still to come in
+    background threads (XLA compiles with the GIL released): a recording step's compile (~40 s
+    on a GPU at the paper config) then overlaps the simulation of the scenario before it."""
+    _, init, segment = compiled_functions(scenario, cfg)
+    raw = jax.ShapeDtypeStruct((cfg.batch_size, 2), jnp.uint32)
+    params, carry, run_keys = jax.eval_shape(init, raw)
+    frame_ids = jax.ShapeDtypeStruct((segment_length(cfg),), jnp.int32)
+    return init.lower(raw).compile(), segment.lower(params, carry, run_keys, frame_ids).compile()
+
+
 def derived_seed(seed: int, attempt: int) -> int:
     """The seed that replaces ``seed`` after ``attempt`` (>= 1) diverged draws."""
     return int(np.random.SeedSequence([int(seed), int(attempt), 0x5EED]).generate_state(2, np.uint32)
@@ -340,8 +363,7 @@ def simulate_batch(scenario: str, cfg: SimConfig, seeds: Sequence[int], progress
     params, carry, run_keys = init(raw)
     T, S = cfg.frames_per_episode, cfg.settle_frames
     total = S + T
-    n_seg = -(-total // cfg.segment_frames)
-    seg = -(-total // n_seg)  # balanced: at most n_seg - 1 padding frames are simulated and dropped
+    seg = segment_length(cfg)
     chunks = []
     for start in range(0, total, seg):
         carry, rec = segment(params, carry, run_keys, jnp.arange(start, start + seg, dtype=jnp.int32))
