@@ -44,6 +44,10 @@ done
 want() { [[ "$stages" == *",$1,"* ]]; }
 holdout=$(( (episodes + per_archive - 1) / per_archive ))  # hold out the last archive of each scenario
 export PYTHONPATH=${PYTHONPATH:-.} PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+# JAX's persistent compilation cache beside WORK (it survives the data stage's fresh WORK): a stage
+# resumed by a later call on the same machine, e.g. the tokenizer's train step, loads its
+# executables instead of compiling them again.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-${work%/}.jax_cache}
 log="$out/pipeline.log"; : > "$log"
 stage() { echo "### $(date +%T) $1" | tee -a "$log"; }
 tok_set=(); for kv in ${TOK_SET:-}; do tok_set+=(--set "$kv"); done
