@@ -56,15 +56,9 @@ def accuracy_at_margins(margin, model_correct, copy_correct, margins) -> list[di
 
 def split_stats(params, cfg, streams, batch_size: int = 8):
     """``margin_stats`` over every non-overlapping window of ``streams`` and every future frame."""
-    from chronodreamer_jax.data.windows import window_starts
+    from chronodreamer_jax.data.windows import non_overlapping_windows
 
-    rows = []
-    for s, stream in enumerate(streams):
-        last = -cfg.T
-        for t in window_starts(stream.segment_ids, cfg.T):
-            if t >= last + cfg.T:
-                rows.append((s, int(t)))
-                last = t
+    rows = non_overlapping_windows(streams, cfg.T)
     stats = jax.jit(lambda b, t: margin_stats(params, cfg, b, t))
     parts = ([], [], [])
     for i in range(0, len(rows), batch_size):

@@ -36,7 +36,7 @@ from chronodreamer_jax import tokenizer as tok
 from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data import windows
-from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
+from chronodreamer_jax.data.windows import non_overlapping_windows, streams_from_dataset
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.metrics import psnr, ssim
 
@@ -113,13 +113,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     for scenario, archives in sorted(by_scenario.items()):
         streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
         tf_sums: dict = {}
-        windows = []  # (stream index, start) of non-overlapping windows, in order
-        for s, stream in enumerate(streams):
-            last = -cfg.T
-            for t in window_starts(stream.segment_ids, cfg.T):
-                if t >= last + cfg.T:
-                    windows.append((s, int(t)))
-                    last = t
+        windows = non_overlapping_windows(streams, cfg.T)  # (stream index, start), in order
         if not windows:
             continue
 

@@ -9,11 +9,23 @@ import numpy as np
 import pytest
 
 from chronodreamer_jax.data.windows import (
-    LoaderConfig, TokenDataError, TokenStream, WindowLoader, synthetic_streams, window_starts,
+    LoaderConfig, TokenDataError, TokenStream, WindowLoader, non_overlapping_windows, synthetic_streams,
+    window_starts,
 )
 from experiments import train as train_mod
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_non_overlapping_windows_are_disjoint_and_inside_segments():
+    class Stream:
+        def __init__(self, seg):
+            self.segment_ids = np.array(seg)
+
+    streams = [Stream([0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2]), Stream([5, 5]), Stream([3, 3, 3])]
+    # Stream 0: 0-2 in segment 0, then 4-6 in segment 1, then 7-9 and 10-12 in segment 2.
+    assert non_overlapping_windows(streams, 3) == [(0, 0), (0, 4), (0, 7), (0, 10), (2, 0)]
+    assert non_overlapping_windows(streams, 8) == []
 
 
 def test_window_starts_never_cross_an_episode_boundary():

@@ -86,6 +86,20 @@ def window_starts(segment_ids: np.ndarray, num_frames: int) -> np.ndarray:
     return starts[change[starts] == change[starts + num_frames - 1]]
 
 
+def non_overlapping_windows(streams: Sequence, num_frames: int) -> list[tuple[int, int]]:
+    """``(stream index, start frame)`` of disjoint windows of ``num_frames``: in each stream, the
+    earliest window inside one segment, then the earliest that starts after it ends, and so on
+    (the evaluation's windows: every frame is scored at most once)."""
+    rows = []
+    for s, stream in enumerate(streams):
+        last = -num_frames
+        for t in window_starts(stream.segment_ids, num_frames):
+            if t >= last + num_frames:
+                rows.append((s, int(t)))
+                last = int(t)
+    return rows
+
+
 @dataclasses.dataclass(frozen=True)
 class LoaderConfig:
     """Window loader settings.
