@@ -12,7 +12,8 @@
 # this one stopped: one stage can have more than one call's 600 s. The data stage is skipped when
 # WORK already has archives (else it starts WORK afresh); "tok" resumes a tokenizer it finds
 # there and trains TOK_S more seconds; "wm" likewise resumes the world model.
-# Results are copied into $OUT after every stage, so a call killed at its limit still returns them.
+# Results are copied into $OUT after every stage, so a call killed at its limit still returns them:
+# results.json, pipeline.log and the PNGs, seven files at most (a call returns eight).
 #
 # Environment (defaults in brackets): BUDGET_S, this call's seconds [540]; TOK_S / WM_S training
 # seconds [what the data stage leaves of the budget, less RESERVE_S (100) for the evaluations
@@ -53,25 +54,31 @@ stage() { echo "### $(date +%T) $1" | tee -a "$log"; }
 tok_set=(); for kv in ${TOK_SET:-}; do tok_set+=(--set "$kv"); done
 wm_set=(); for kv in ${WM_SET:-}; do wm_set+=(--set "$kv"); done
 
-collect() {  # everything small that exists so far, into $out
-  cp "$work"/tok/metrics.jsonl "$out/tok_metrics.jsonl" 2>/dev/null
-  cp "$work"/tok_eval/*.json "$work"/tok_eval/*.png "$out/" 2>/dev/null
-  cp "$work"/wm/summary.json "$out/wm_summary.json" 2>/dev/null
-  cp "$work"/wm/metrics.jsonl "$out/wm_metrics.jsonl" 2>/dev/null
-  cp "$work"/wm_eval/eval.json "$out/wm_eval.json" 2>/dev/null
-  if [ -d "$work/wm_eval" ]; then
-    mkdir -p "$out/wm_figures"; find "$work/wm_eval" -name '*.png' -size -4M -exec cp {} "$out/wm_figures/" \; 2>/dev/null
-  fi
-  [ -d "$work/data" ] && python3 - "$work/data" "$out/data_summary.json" <<'EOF' 2>/dev/null
+collect() {  # what exists so far into $out, in few files (at most 8 come back from a call): results.json
+  # (data summary, both trainers' metrics and summaries, both evaluations), the tokenizer's
+  # reconstruction PNG and one rollout PNG per scenario; pipeline.log is the eighth.
+  python3 - "$work" "$out/results.json" <<'EOF' 2>/dev/null
 import json, pathlib, sys, zipfile
-root = pathlib.Path(sys.argv[1])
-meta = {}
-for z in sorted(root.glob("*.zip")):
+work, result = pathlib.Path(sys.argv[1]), {}
+def read_json(path):
+    return json.loads(path.read_text()) if path.exists() else None
+def read_jsonl(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else None
+data = {}
+for z in sorted((work / "data").glob("*.zip")):
     with zipfile.ZipFile(z) as f:
         names = [n for n in f.namelist() if n.endswith("metadata.json")]
-        meta[z.name] = {"bytes": z.stat().st_size, **({"metadata": json.loads(f.read(names[0]))} if names else {})}
-json.dump(meta, open(sys.argv[2], "w"), indent=1)
+        data[z.name] = {"bytes": z.stat().st_size, **({"metadata": json.loads(f.read(names[0]))} if names else {})}
+result["data"] = data or None
+result["tokenizer_metrics"] = read_jsonl(work / "tok" / "metrics.jsonl")
+result["tokenizer_eval"] = read_json(work / "tok_eval" / "eval_dataset.json")
+result["world_model_summary"] = read_json(work / "wm" / "summary.json")
+result["world_model_metrics"] = read_jsonl(work / "wm" / "metrics.jsonl")
+result["world_model_eval"] = read_json(work / "wm_eval" / "eval.json")
+json.dump(result, open(sys.argv[2], "w"), indent=1)
 EOF
+  cp "$work"/tok_eval/*.png "$out/" 2>/dev/null
+  [ -d "$work/wm_eval" ] && find "$work/wm_eval" -maxdepth 1 -name '*_rollout.png' -size -12M -exec cp {} "$out/" \; 2>/dev/null
 }
 
 if ls .gl/*.deb >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v nvidia-smi >/dev/null; then
