@@ -56,7 +56,7 @@ def accuracy_at_margins(margin, model_correct, copy_correct, margins) -> list[di
 
 def split_stats(params, cfg, streams, batch_size: int = 8):
     """``margin_stats`` over every non-overlapping window of ``streams`` and every future frame."""
-    from chronodreamer_jax.data.windows import non_overlapping_windows
+    from chronodreamer_jax.data.windows import non_overlapping_windows, window_batch
 
     rows = non_overlapping_windows(streams, cfg.T)
     stats = jax.jit(lambda b, t: margin_stats(params, cfg, b, t))
@@ -64,12 +64,7 @@ def split_stats(params, cfg, streams, batch_size: int = 8):
     for i in range(0, len(rows), batch_size):
         real = rows[i:i + batch_size]
         padded = real + [real[-1]] * (batch_size - len(real))  # one compiled shape
-
-        def take(name, dtype):
-            return np.stack([np.asarray(getattr(streams[s], name)[t:t + cfg.T], dtype) for s, t in padded])
-
-        batch = {"video_tokens": take("video", np.int32), "contact_tokens": take("contact", np.int32),
-                 "actions": take("actions", np.float32), "joints": take("joints", np.float32)}
+        batch = window_batch(streams, padded, cfg.T)
         for t in range(cfg.num_history_frames, cfg.T):
             for part, value in zip(parts, jax.device_get(stats(batch, t))):
                 part.append(np.asarray(value)[: len(real)].ravel())

@@ -36,7 +36,7 @@ from chronodreamer_jax import tokenizer as tok
 from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data import windows
-from chronodreamer_jax.data.windows import non_overlapping_windows, streams_from_dataset
+from chronodreamer_jax.data.windows import non_overlapping_windows, streams_from_dataset, window_batch
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.metrics import psnr, ssim
 
@@ -117,19 +117,12 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         if not windows:
             continue
 
-        def batch_of(rows):
-            def take(name, dtype):
-                return np.stack([np.asarray(getattr(streams[s], name)[t : t + cfg.T], dtype) for s, t in rows])
-
-            return {"video_tokens": take("video", np.int32), "contact_tokens": take("contact", np.int32),
-                    "actions": take("actions", np.float32), "joints": take("joints", np.float32)}
-
         nf_sums: dict = {}
         for i in range(0, len(windows), batch_size):
             rows = windows[i : i + batch_size]
             real = len(rows)
             rows = rows + [rows[-1]] * (batch_size - len(rows))  # one compiled shape
-            batch = batch_of(rows)
+            batch = window_batch(streams, rows, cfg.T)
             key, sub = jax.random.split(key)
             sums = jax.device_get(ev.teacher_forced_metrics(params, cfg, batch, sub))
             for k, v in sums.items():
@@ -161,7 +154,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         # Rollouts.
         rows = windows[:max_rollouts]
         rows_padded = rows + [rows[-1]] * (batch_size - len(rows)) if len(rows) < batch_size else rows
-        b = batch_of(rows_padded)
+        b = window_batch(streams, rows_padded, cfg.T)
         key, sub = jax.random.split(key)
         gen = jax.device_get(wm.generate(params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h],
                                          b["actions"], sub, num_frames=t_f, maskgit_steps=maskgit_steps,

@@ -10,7 +10,7 @@ import pytest
 
 from chronodreamer_jax.data.windows import (
     LoaderConfig, TokenDataError, TokenStream, WindowLoader, non_overlapping_windows, synthetic_streams,
-    window_starts,
+    window_batch, window_starts,
 )
 from experiments import train as train_mod
 
@@ -26,6 +26,18 @@ def test_non_overlapping_windows_are_disjoint_and_inside_segments():
     # Stream 0: 0-2 in segment 0, then 4-6 in segment 1, then 7-9 and 10-12 in segment 2.
     assert non_overlapping_windows(streams, 3) == [(0, 0), (0, 4), (0, 7), (0, 10), (2, 0)]
     assert non_overlapping_windows(streams, 8) == []
+
+
+def test_window_batch_stacks_the_windows_and_the_loader_uses_it():
+    streams = synthetic_streams(2, episodes=2, frames=6, tokens_per_frame=4, vocab_size=50)
+    batch = window_batch(streams, [(1, 3), (0, 0)], 3)
+    assert batch["video_tokens"].dtype == np.int32 and batch["actions"].dtype == np.float32
+    np.testing.assert_array_equal(batch["video_tokens"][0], streams[1].video[3:6])
+    np.testing.assert_array_equal(batch["joints"][1], streams[0].joints[0:3].astype(np.float32))
+    loader = WindowLoader(streams, LoaderConfig(batch_size=2, num_frames=3, history_frames=1, prefetch=0))
+    got, want = loader.make_batch(1), window_batch(streams, loader.batch_windows(1), 3)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key])
 
 
 def test_window_starts_never_cross_an_episode_boundary():

@@ -100,6 +100,19 @@ def non_overlapping_windows(streams: Sequence, num_frames: int) -> list[tuple[in
     return rows
 
 
+def window_batch(streams: Sequence, rows, num_frames: int) -> dict:
+    """The batch dict (module docstring) of the windows ``rows`` ((stream index, start) pairs) of
+    ``num_frames`` frames: int32 tokens, float32 actions and joints, stacked in ``rows`` order."""
+    out = {"video_tokens": [], "contact_tokens": [], "actions": [], "joints": []}
+    for s, start in rows:
+        st = streams[s]
+        out["video_tokens"].append(np.asarray(st.video[start : start + num_frames], np.int32))
+        out["contact_tokens"].append(np.asarray(st.contact[start : start + num_frames], np.int32))
+        out["actions"].append(np.asarray(st.actions[start : start + num_frames], np.float32))
+        out["joints"].append(np.asarray(st.joints[start : start + num_frames], np.float32))
+    return {key: np.stack(v) for key, v in out.items()}
+
+
 @dataclasses.dataclass(frozen=True)
 class LoaderConfig:
     """Window loader settings.
@@ -193,16 +206,7 @@ class WindowLoader:
         return self.index[picks]
 
     def make_batch(self, k: int) -> dict:
-        t = self.cfg.num_frames
-        rows = self.batch_windows(k)
-        out = {"video_tokens": [], "contact_tokens": [], "actions": [], "joints": []}
-        for s, start in rows:
-            st = self.streams[s]
-            out["video_tokens"].append(np.asarray(st.video[start : start + t], np.int32))
-            out["contact_tokens"].append(np.asarray(st.contact[start : start + t], np.int32))
-            out["actions"].append(np.asarray(st.actions[start : start + t], np.float32))
-            out["joints"].append(np.asarray(st.joints[start : start + t], np.float32))
-        return {key: np.stack(v) for key, v in out.items()}
+        return window_batch(self.streams, self.batch_windows(k), self.cfg.num_frames)
 
     # ---- state and iteration --------------------------------------------------------------
 
