@@ -317,9 +317,10 @@ def generate(config: dict, out, scenarios: Sequence[str] | None = None, backend=
     start = time.perf_counter()
     pipe = _WritePipeline()
     states: dict[str, _ArchiveState] = {}  # archives with a writer open, not yet committed
-    compiles = _start_compiles(backend, [c[0][0].scenario for c in pack_calls(todo, batch_size)], sim_cfg)
+    calls = pack_calls(todo, batch_size)
+    compiles = _start_compiles(backend, [c[0][0].scenario for c in calls], sim_cfg)
     try:
-        for call in pack_calls(todo, batch_size):
+        for call in calls:
             # Open (create the temporary file of) each archive before its first episode is simulated.
             for plan, _ in call:
                 if plan.name not in states:

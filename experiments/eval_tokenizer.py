@@ -108,11 +108,11 @@ def dataset_frames(root: str, holdout_every: int) -> dict:
     for split, archives in zip(("train", "held"), split_archives(dataset, holdout_every)):
         if not archives:
             raise ValueError(f"{root}: no {split} archives (holdout_every={holdout_every})")
+        collision = [np.asarray(a.frames("collision")).astype(bool).ravel() for a in archives]
         out[split] = {"rgb": np.concatenate([a.frames("rgb_ego") for a in archives]),
                       "splat": np.concatenate([a.frames("contact_splat") for a in archives]),
-                      "collision": np.concatenate([a.frames("collision") for a in archives]).astype(bool).ravel(),
-                      "scenario": np.concatenate([np.repeat(a.scenario, len(a.frames("collision")))
-                                                  for a in archives])}
+                      "collision": np.concatenate(collision),
+                      "scenario": np.concatenate([np.repeat(a.scenario, len(c)) for a, c in zip(archives, collision)])}
     dataset.close()
     return out
 

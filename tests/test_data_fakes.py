@@ -114,4 +114,3 @@ class SlowBackend(FakeBackend):
             pathlib.Path(self.marker).touch()
             time.sleep(60)
         return super().record_episodes(scenario, cfg, seeds, progress)
-
