@@ -102,7 +102,7 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=256, help="image height = width")
     parser.add_argument("--ref-frames", type=int, default=2, help="frames the NumPy reference renders per N")
     parser.add_argument("--copy-mib", type=int, default=1024, help="buffer size of the bandwidth probe")
-    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter")
+    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter, tiles")
     parser.add_argument("--rounds", type=int, default=1, help="alternating timing rounds per configuration")
     args = parser.parse_args(argv)
 

@@ -23,7 +23,7 @@ log="$out/suite.log"
 run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep -v "^[a-z_]*[0-9]* *[0-9.]* *[0-9.]* *[0-9.]*%$" | tail -"${TAIL:-10}"; }
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
 # 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2).
-want splat && TAIL=8 run timeout 80 python3 -m bench.bench_splat --out "$out/splat.json"
+want splat && TAIL=14 run timeout 120 python3 -m bench.bench_splat --methods auto,tiles --out "$out/splat.json"
 # 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
 #    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
 #    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal

@@ -417,7 +417,90 @@ def _render_loops(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
     return _crop(image, cfg)
 
 
-_METHODS = {"scatter": _render_scatter, "loops": _render_loops}
+# Side of the square pixel tiles of the tiles method, and how many contacts one tile takes before
+# that method falls back to the scatter method. A disc reaches floor(r_max) pixels (8 at the
+# default 256x256 settings), so a contact touches at most 2 x 2 tiles of 16. N contacts spread
+# over a 256x256 image put ~N / 64 into a tile's reach: bench_splat's random scenes at N = 256,
+# batch 1024, average 2.8 per tile and at most 14 in any of the 262,144 tiles. Contacts clustered
+# on one object can exceed the capacity: those calls take the exact scatter path instead.
+_TILE = 16
+_TILE_CAPACITY = 16
+
+
+def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig, capacity: int | None = None):
+    """Renders ``B`` frames by a gather per pixel tile: ``(B, H, W, 3)``, without atomics.
+
+    The scatter method's cost on a GPU is its ``(B, H, W, 4)`` accumulator: a zero-fill, ``B*N*K^2*4``
+    atomic adds, and a normalisation pass that reads it back. Here every ``16 x 16`` tile of a
+    frame gathers the contacts whose disc can reach it (at most ``capacity``, in contact order),
+    and each output pixel is the paper's ``sum w c / sum w`` over those, computed in one fused
+    reduction with no accumulator in memory:
+
+    1. per tile, the contacts whose ``floor(r)``-reach square overlaps it (a ``(B, T, N)`` mask,
+       ``T`` tiles) and, by a cumulative count and a binary search, the indices of the first
+       ``capacity`` of them;
+    2. per pixel, ``w_i = exp(-4.5 du^2 / r^2) exp(-4.5 dv^2 / r^2) * depth weight`` inside the
+       disc (as in :func:`_windows`), summed with and without the colour over the tile's slots.
+
+    Exact (the same terms as the other methods, summed in another order). If any tile of the
+    batch has more than ``capacity`` contacts in reach, the whole call takes the scatter method
+    (``lax.cond``), so the result is exact for any input; ``capacity`` defaults to
+    ``min(N, 16)`` (no overflow is possible for ``N <= 16``).
+    """
+    batch, n = points_BN3.shape[:2]
+    capacity = min(n, _TILE_CAPACITY) if capacity is None else min(n, capacity)
+    tiles_y, tiles_x = -(-cfg.height // _TILE), -(-cfg.width // _TILE)
+    u, v, radius, colour, depth_weight = _contact_attributes(points_BN3, forces_BN3, valid_BN, camera, cfg)
+    # The integer offsets inside a disc of radius r are within floor(r) of its centre on each axis.
+    reach = jnp.floor(radius).astype(jnp.int32)
+    ty = jnp.arange(tiles_y, dtype=jnp.int32)
+    tx = jnp.arange(tiles_x, dtype=jnp.int32)
+    near_y = ((v - reach)[..., None] < (ty + 1) * _TILE) & ((v + reach)[..., None] >= ty * _TILE)  # (B, N, TY)
+    near_x = ((u - reach)[..., None] < (tx + 1) * _TILE) & ((u + reach)[..., None] >= tx * _TILE)  # (B, N, TX)
+    near = near_y[:, :, :, None] & near_x[:, :, None, :] & (depth_weight > 0)[:, :, None, None]
+    near = near.reshape(batch, n, tiles_y * tiles_x).transpose(0, 2, 1)  # (B, T, N)
+    rank = jnp.cumsum(near.astype(jnp.int32), axis=-1)  # (B, T, N): contacts in reach up to each one
+    count = rank[..., -1]
+
+    def render(_):
+        # Slot j holds the first contact whose running count reaches j + 1.
+        targets = jnp.arange(1, capacity + 1, dtype=jnp.int32)
+        # Unrolled: a fixed log2(N) steps of gathers, no device loop (the default "scan" is a while loop).
+        slot = jax.vmap(lambda r: jnp.searchsorted(r, targets, side="left", method="scan_unrolled"))(rank.reshape(-1, n))
+        slot = jnp.minimum(slot, n - 1).reshape(batch, tiles_y * tiles_x * capacity)
+        used = (targets <= count[..., None]).reshape(batch, -1)
+
+        def take(x):  # (B, N) -> (B, TY, TX, C) attribute of each slot
+            return jnp.take_along_axis(x, slot, axis=1).reshape(batch, tiles_y, tiles_x, capacity)
+
+        cu = take(u).astype(jnp.float32)
+        cv = take(v).astype(jnp.float32)
+        r2 = take(radius) ** 2
+        w = jnp.where(used.reshape(cu.shape), take(depth_weight), 0.0)
+        offsets = jnp.arange(_TILE, dtype=jnp.float32)
+        rows = (ty * _TILE).astype(jnp.float32)[None, :, None, None, None] + offsets[:, None]  # (1, TY, 1, 16, 1)
+        cols = (tx * _TILE).astype(jnp.float32)[None, None, :, None, None] + offsets[:, None]  # (1, 1, TX, 16, 1)
+        dv2 = (rows - cv[..., None, :]) ** 2  # (B, TY, TX, 16, C)
+        du2 = (cols - cu[..., None, :]) ** 2
+        g_row = jnp.exp(-4.5 * dv2 / r2[..., None, :]) * w[..., None, :]
+        g_col = jnp.exp(-4.5 * du2 / r2[..., None, :])
+        inside = dv2[..., :, None, :] + du2[..., None, :, :] <= r2[..., None, None, :]
+        weight = jnp.where(inside, g_row[..., :, None, :] * g_col[..., None, :, :], 0.0)  # (B, TY, TX, 16, 16, C)
+        # One reduction over the slots of (w R, w G, w B, w): a single consumer of the weights, so
+        # that they fuse into it instead of being written out ((B, H, W, C) floats).
+        paint = jnp.stack([take(colour[..., k]) for k in range(3)] + [jnp.ones_like(w)], axis=-2)  # (B, TY, TX, 4, C)
+        sums = jnp.sum(weight[..., None, :] * paint[..., None, None, :, :], axis=-1)  # (B, TY, TX, 16, 16, 4)
+        image = sums[..., :3] / jnp.maximum(sums[..., 3:], jnp.finfo(jnp.float32).tiny)
+        image = image.transpose(0, 1, 3, 2, 4, 5).reshape(batch, tiles_y * _TILE, tiles_x * _TILE, 3)
+        return image[:, : cfg.height, : cfg.width]
+
+    def fall_back(_):
+        return _render_scatter(points_BN3, forces_BN3, valid_BN, camera, cfg)
+
+    return jax.lax.cond(jnp.any(count > capacity), fall_back, render, None)
+
+
+_METHODS = {"scatter": _render_scatter, "loops": _render_loops, "tiles": _render_tiles}
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "frames_per_scatter", "method"))

@@ -92,7 +92,7 @@ def _stack_cameras(cams):
 
 
 @pytest.mark.parametrize("method, frames_per_scatter", [("scatter", None), ("scatter", 2), ("loops", None),
-                                                        ("loops", 2)])
+                                                        ("loops", 2), ("tiles", None)])
 def test_both_methods_match_numpy_reference_on_a_batch(method, frames_per_scatter):
     """The CPU (loops) and GPU (scatter) methods, whichever backend runs the tests, chunked or not."""
     rng = np.random.default_rng(11)
@@ -106,7 +106,7 @@ def test_both_methods_match_numpy_reference_on_a_batch(method, frames_per_scatte
         np.testing.assert_allclose(got[i], expected, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("method", ["scatter", "loops"])
+@pytest.mark.parametrize("method", ["scatter", "loops", "tiles"])
 @pytest.mark.parametrize("height, width", [(7, 9), (6, 30), (30, 4)])
 def test_images_smaller_than_a_window_match_reference(method, height, width):
     """K = 2 floor(r_max) + 1 = 11 here: windows larger than the image on one or both axes."""
@@ -124,6 +124,30 @@ def test_images_smaller_than_a_window_match_reference(method, height, width):
     assert got.shape == (height, width, 3)
     assert (expected > 0).any()
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("capacity", [40, 3])
+def test_tiles_method_gathers_or_falls_back_exactly(capacity):
+    """The tiles method with room for every contact in reach (its gather path, no fallback possible
+    at capacity >= N) and with too little room (3: some tile of these scenes has more in reach, so
+    the call takes the scatter path); both equal the reference."""
+    rng = np.random.default_rng(5)
+    cams = [_camera(rng) for _ in range(2)]
+    scenes = [_random_scene(rng, 40, c) for c in cams]
+    points, forces, valid = (np.stack([s[i] for s in scenes]) for i in range(3))
+    cam = Camera(*(jnp.asarray(np.asarray(leaf), jnp.float32) for leaf in _stack_cameras(cams)))
+    args = (jnp.asarray(points, jnp.float32), jnp.asarray(forces, jnp.float32), jnp.asarray(valid), cam)
+    # The most contacts within reach of one 16x16 tile, counted in NumPy from the same attributes.
+    u, v, radius, _, weight = (np.asarray(a) for a in splat_module._contact_attributes(*args, CFG))
+    reach = np.floor(radius).astype(int)
+    most = max(
+        int(((v - reach < (ty + 1) * 16) & (v + reach >= ty * 16) & (u - reach < (tx + 1) * 16)
+             & (u + reach >= tx * 16) & (weight > 0)).sum(axis=1).max())
+        for ty in range(-(-CFG.height // 16)) for tx in range(-(-CFG.width // 16)))
+    assert (most > capacity) == (capacity == 3), f"scene has at most {most} contacts in reach of a tile"
+    got = np.asarray(jax.jit(lambda *a: splat_module._render_tiles(*a, CFG, capacity=capacity))(*args))
+    for i in range(2):
+        np.testing.assert_allclose(got[i], _reference(points[i], forces[i], valid[i], cams[i]), atol=1e-5, rtol=0)
 
 
 def test_dense_overlaps_and_image_borders_match_reference():
