@@ -436,9 +436,8 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
     and each output pixel is the paper's ``sum w c / sum w`` over those, computed in one fused
     reduction with no accumulator in memory:
 
-    1. per tile, the contacts whose ``floor(r)``-reach square overlaps it (a ``(B, T, N)`` mask,
-       ``T`` tiles) and, by a cumulative count and a binary search, the indices of the first
-       ``capacity`` of them;
+    1. per tile (``T`` of them), the set of contacts whose ``floor(r)``-reach square overlaps it,
+       packed into bits, and the indices of the first ``capacity`` of them;
     2. per pixel, ``w_i = exp(-4.5 du^2 / r^2) exp(-4.5 dv^2 / r^2) * depth weight`` inside the
        disc (as in :func:`_windows`), summed with and without the colour over the tile's slots.
 
@@ -457,18 +456,37 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
     tx = jnp.arange(tiles_x, dtype=jnp.int32)
     near_y = ((v - reach)[..., None] < (ty + 1) * _TILE) & ((v + reach)[..., None] >= ty * _TILE)  # (B, N, TY)
     near_x = ((u - reach)[..., None] < (tx + 1) * _TILE) & ((u + reach)[..., None] >= tx * _TILE)  # (B, N, TX)
-    near = near_y[:, :, :, None] & near_x[:, :, None, :] & (depth_weight > 0)[:, :, None, None]
-    near = near.reshape(batch, n, tiles_y * tiles_x).transpose(0, 2, 1)  # (B, T, N)
-    rank = jnp.cumsum(near.astype(jnp.int32), axis=-1)  # (B, T, N): contacts in reach up to each one
-    count = rank[..., -1]
+    # Which contacts reach each tile, as bit sets: (B, T, words) uint32, bit i of word k for
+    # contact 32 k + i. Packing is one reduction whose (B, T, N) mask is never written out, and
+    # picking the first C contacts from bits is C rounds of elementwise work on (B, T, words)
+    # (a cumulative count over N would be log2(N) passes over a (B, T, N) array).
+    words = -(-n // 32)
+    pad = words * 32 - n
+    active = depth_weight > 0
+    if pad:
+        near_y, near_x = (jnp.pad(x, ((0, 0), (0, pad), (0, 0))) for x in (near_y, near_x))
+        active = jnp.pad(active, ((0, 0), (0, pad)))
+    near = (near_y.transpose(0, 2, 1)[:, :, None, :] & near_x.transpose(0, 2, 1)[:, None, :, :]
+            & active[:, None, None, :])  # (B, TY, TX, 32 * words)
+    bit = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    bits = jnp.sum(jnp.where(near.reshape(batch, tiles_y * tiles_x, words, 32), bit, jnp.uint32(0)), axis=-1,
+                   dtype=jnp.uint32)  # distinct powers of two: the sum is the bitwise or
+    count = jnp.sum(jax.lax.population_count(bits), axis=-1).astype(jnp.int32)  # (B, T)
 
     def render(_):
-        # Slot j holds the first contact whose running count reaches j + 1.
-        targets = jnp.arange(1, capacity + 1, dtype=jnp.int32)
-        # Unrolled: a fixed log2(N) steps of gathers, no device loop (the default "scan" is a while loop).
-        slot = jax.vmap(lambda r: jnp.searchsorted(r, targets, side="left", method="scan_unrolled"))(rank.reshape(-1, n))
-        slot = jnp.minimum(slot, n - 1).reshape(batch, tiles_y * tiles_x * capacity)
-        used = (targets <= count[..., None]).reshape(batch, -1)
+        # Slot j: the lowest set bit left after clearing the j lower ones (the j-th contact in reach).
+        remaining, slots, used = bits, [], []
+        word_ids = jnp.arange(words, dtype=jnp.int32)
+        for _ in range(capacity):
+            nonzero = remaining != 0
+            first = jnp.argmax(nonzero, axis=-1).astype(jnp.int32)  # (B, T): lowest word with a bit
+            word = jnp.take_along_axis(remaining, first[..., None], axis=-1)[..., 0]
+            lowest = word & (~word + jnp.uint32(1))  # the lowest set bit alone (0 if none)
+            slots.append(32 * first + jax.lax.population_count(lowest - jnp.uint32(1)).astype(jnp.int32))
+            used.append(jnp.any(nonzero, axis=-1))
+            remaining = jnp.where(word_ids == first[..., None], remaining ^ lowest[..., None], remaining)
+        slot = jnp.minimum(jnp.stack(slots, -1), n - 1).reshape(batch, tiles_y * tiles_x * capacity)
+        used = jnp.stack(used, -1)
 
         def take(x):  # (B, N) -> (B, TY, TX, C) attribute of each slot
             return jnp.take_along_axis(x, slot, axis=1).reshape(batch, tiles_y, tiles_x, capacity)
