@@ -438,13 +438,15 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
 
     1. per tile (``T`` of them), the set of contacts whose ``floor(r)``-reach square overlaps it,
        packed into bits, and the indices of the first ``capacity`` of them;
-    2. per pixel, ``w_i = exp(-4.5 du^2 / r^2) exp(-4.5 dv^2 / r^2) * depth weight`` inside the
-       disc (as in :func:`_windows`), summed with and without the colour over the tile's slots.
+    2. per pixel, ``w_i = exp(-4.5 dv^2 / r^2) * depth weight * exp(-4.5 du^2 / r^2)`` inside the
+       disc (as in :func:`_windows`), summed with and without the colour over the tile's slots in
+       one elementwise pass laid out in the image's own order (each pixel written once).
 
-    Exact (the same terms as the other methods, summed in another order). If any tile of the
-    batch has more than ``capacity`` contacts in reach, the whole call takes the scatter method
-    (``lax.cond``), so the result is exact for any input; ``capacity`` defaults to
-    ``min(N, 16)`` (no overflow is possible for ``N <= 16``).
+    Exact (the same terms as the other methods, summed in another order). The slots per tile are
+    the smallest of 2, 4, 8 and ``capacity`` that hold the call's fullest tile (``lax.switch``; the
+    work is linear in them). If any tile of the batch has more than ``capacity`` contacts in reach,
+    the whole call takes the scatter method, so the result is exact for any input; ``capacity``
+    defaults to ``min(N, 16)`` (no overflow is possible for ``N <= 16``).
     """
     batch, n = points_BN3.shape[:2]
     capacity = min(n, _TILE_CAPACITY) if capacity is None else min(n, capacity)
@@ -473,7 +475,7 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
                    dtype=jnp.uint32)  # distinct powers of two: the sum is the bitwise or
     count = jnp.sum(jax.lax.population_count(bits), axis=-1).astype(jnp.int32)  # (B, T)
 
-    def render(_):
+    def render(capacity, _):
         # Slot j: the lowest set bit left after clearing the j lower ones (the j-th contact in reach).
         remaining, slots, used = bits, [], []
         word_ids = jnp.arange(words, dtype=jnp.int32)
@@ -491,31 +493,41 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
         def take(x):  # (B, N) -> (B, TY, TX, C) attribute of each slot
             return jnp.take_along_axis(x, slot, axis=1).reshape(batch, tiles_y, tiles_x, capacity)
 
-        cu = take(u).astype(jnp.float32)
-        cv = take(v).astype(jnp.float32)
-        r2 = take(radius) ** 2
-        w = jnp.where(used.reshape(cu.shape), take(depth_weight), 0.0)
+        # Everything below is laid out (B, TY, 16 rows, TX, 16 columns): the image's own row-major
+        # order, so the result is a reshape of it, not a transpose. Slot attributes: (B, TY, 1, TX, 1).
+        def slot_attr(x, j):
+            return take(x)[..., j][:, :, None, :, None]
+
+        used_j = used.reshape(batch, tiles_y, tiles_x, capacity)
         offsets = jnp.arange(_TILE, dtype=jnp.float32)
-        rows = (ty * _TILE).astype(jnp.float32)[None, :, None, None, None] + offsets[:, None]  # (1, TY, 1, 16, 1)
-        cols = (tx * _TILE).astype(jnp.float32)[None, None, :, None, None] + offsets[:, None]  # (1, 1, TX, 16, 1)
-        dv2 = (rows - cv[..., None, :]) ** 2  # (B, TY, TX, 16, C)
-        du2 = (cols - cu[..., None, :]) ** 2
-        g_row = jnp.exp(-4.5 * dv2 / r2[..., None, :]) * w[..., None, :]
-        g_col = jnp.exp(-4.5 * du2 / r2[..., None, :])
-        inside = dv2[..., :, None, :] + du2[..., None, :, :] <= r2[..., None, None, :]
-        weight = jnp.where(inside, g_row[..., :, None, :] * g_col[..., None, :, :], 0.0)  # (B, TY, TX, 16, 16, C)
-        # One reduction over the slots of (w R, w G, w B, w): a single consumer of the weights, so
-        # that they fuse into it instead of being written out ((B, H, W, C) floats).
-        paint = jnp.stack([take(colour[..., k]) for k in range(3)] + [jnp.ones_like(w)], axis=-2)  # (B, TY, TX, 4, C)
-        sums = jnp.sum(weight[..., None, :] * paint[..., None, None, :, :], axis=-1)  # (B, TY, TX, 16, 16, 4)
-        image = sums[..., :3] / jnp.maximum(sums[..., 3:], jnp.finfo(jnp.float32).tiny)
-        image = image.transpose(0, 1, 3, 2, 4, 5).reshape(batch, tiles_y * _TILE, tiles_x * _TILE, 3)
+        rows = ((ty * _TILE).astype(jnp.float32)[:, None] + offsets)[None, :, :, None, None]  # (1, TY, 16, 1, 1)
+        cols = ((tx * _TILE).astype(jnp.float32)[:, None] + offsets)[None, None, None, :, :]  # (1, 1, 1, TX, 16)
+        sums = [0.0] * 4  # w R, w G, w B, w: (B, TY, 16, TX, 16) each
+        # The slots unrolled: one elementwise chain XLA fuses into a single pass that writes each
+        # pixel once (a reduction over a slot axis would write (B, H, W, 4) partial sums first).
+        for j in range(capacity):
+            dv2 = (rows - slot_attr(v, j).astype(jnp.float32)) ** 2
+            du2 = (cols - slot_attr(u, j).astype(jnp.float32)) ** 2
+            r2 = slot_attr(radius, j) ** 2
+            w = jnp.where(used_j[..., j][:, :, None, :, None], slot_attr(depth_weight, j), 0.0)
+            # exp(-a dv^2) * exp(-a du^2), as in _windows, inside the disc du^2 + dv^2 <= r^2.
+            weight = jnp.where(dv2 + du2 <= r2, jnp.exp(-4.5 * dv2 / r2) * w * jnp.exp(-4.5 * du2 / r2), 0.0)
+            for k in range(3):
+                sums[k] = sums[k] + weight * slot_attr(colour[..., k], j)
+            sums[3] = sums[3] + weight
+        total = jnp.maximum(sums[3], jnp.finfo(jnp.float32).tiny)
+        image = jnp.stack([sums[k] / total for k in range(3)], axis=-1)  # (B, TY, 16, TX, 16, 3)
+        image = image.reshape(batch, tiles_y * _TILE, tiles_x * _TILE, 3)
         return image[:, : cfg.height, : cfg.width]
 
     def fall_back(_):
         return _render_scatter(points_BN3, forces_BN3, valid_BN, camera, cfg)
 
-    return jax.lax.cond(jnp.any(count > capacity), fall_back, render, None)
+    # The work is linear in the slots per tile, so the call takes the smallest of a few static
+    # capacities that holds its fullest tile (e.g. 8 for bench_splat's N = 64 scenes, 16 for N = 256).
+    capacities = sorted({c for c in (2, 4, 8) if c < capacity} | {capacity})
+    branch = sum((jnp.max(count) > c).astype(jnp.int32) for c in capacities)
+    return jax.lax.switch(branch, [functools.partial(render, c) for c in capacities] + [fall_back], None)
 
 
 _METHODS = {"scatter": _render_scatter, "loops": _render_loops, "tiles": _render_tiles}

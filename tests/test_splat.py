@@ -126,15 +126,17 @@ def test_images_smaller_than_a_window_match_reference(method, height, width):
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("capacity", [40, 3])
-def test_tiles_method_gathers_or_falls_back_exactly(capacity):
-    """The tiles method with room for every contact in reach (its gather path, no fallback possible
-    at capacity >= N) and with too little room (3: some tile of these scenes has more in reach, so
-    the call takes the scatter path); both equal the reference."""
+@pytest.mark.parametrize("capacity, keep, slots", [(40, 40, 40), (40, 16, 8), (40, 8, 4), (40, 2, 2), (3, 40, None)])
+def test_tiles_method_gathers_or_falls_back_exactly(capacity, keep, slots):
+    """The tiles method with room for every contact in reach (capacity >= N: no fallback possible),
+    with the first ``keep`` contacts valid (sparser scenes take the 2-, 4- or 8-slot branches), and
+    with too little room (3: some tile of these scenes has more in reach, so the call takes the
+    scatter path, ``slots`` None); all equal the reference."""
     rng = np.random.default_rng(5)
     cams = [_camera(rng) for _ in range(2)]
     scenes = [_random_scene(rng, 40, c) for c in cams]
     points, forces, valid = (np.stack([s[i] for s in scenes]) for i in range(3))
+    valid[:, keep:] = False
     cam = Camera(*(jnp.asarray(np.asarray(leaf), jnp.float32) for leaf in _stack_cameras(cams)))
     args = (jnp.asarray(points, jnp.float32), jnp.asarray(forces, jnp.float32), jnp.asarray(valid), cam)
     # The most contacts within reach of one 16x16 tile, counted in NumPy from the same attributes.
@@ -144,7 +146,9 @@ def test_tiles_method_gathers_or_falls_back_exactly(capacity):
         int(((v - reach < (ty + 1) * 16) & (v + reach >= ty * 16) & (u - reach < (tx + 1) * 16)
              & (u + reach >= tx * 16) & (weight > 0)).sum(axis=1).max())
         for ty in range(-(-CFG.height // 16)) for tx in range(-(-CFG.width // 16)))
-    assert (most > capacity) == (capacity == 3), f"scene has at most {most} contacts in reach of a tile"
+    branches = sorted({c for c in (2, 4, 8) if c < capacity} | {capacity})
+    taken = next((c for c in branches if most <= c), None)
+    assert taken == slots, f"the fullest tile has {most} contacts in reach: the {taken}-slot branch, not {slots}"
     got = np.asarray(jax.jit(lambda *a: splat_module._render_tiles(*a, CFG, capacity=capacity))(*args))
     for i in range(2):
         np.testing.assert_allclose(got[i], _reference(points[i], forces[i], valid[i], cams[i]), atol=1e-5, rtol=0)
