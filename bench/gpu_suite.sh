@@ -5,7 +5,11 @@
 # (see docs/benchmarks.md for how to fetch them):
 #   bash bench/gpu_suite.sh "$OUT" [COMMIT] [PARTS]
 # PARTS is a comma list of splat,wm_train,wm_generate,sim,profile,train_loop (default: all; the
-# whole suite needs about 11 minutes, one call's limit is 10: split it over two calls). Writes one JSON and one log per benchmark into the
+# whole suite needs about 11 minutes, one call's limit is 10: split it over two calls), and data,
+# which is not in the default: the DATA_CONFIG [paper] data config at DATA_EPISODES per scenario [50] (issue 3's
+# "hundreds of episodes"), carrying .gl as well, for what is left of the call (DATA_UNTIL_S, the
+# seconds of the call by which it stops [560]). It writes into runs/gpu_data and resumes the
+# archives still missing there, so a back-to-back call on the same warm machine continues it. Writes one JSON and one log per benchmark into the
 # output folder and prints each table.
 set -u
 out=${1:?output folder}
@@ -47,5 +51,21 @@ if want train_loop; then
   TAIL=6 run timeout 150 python3 -m experiments.train --config paper --set data.source=synthetic \
     --set train.steps=60 --set train.log_every=10 --set train.ckpt_every=30 --out /tmp/train_loop
   cp /tmp/train_loop/metrics.jsonl "$out/train_loop_metrics.jsonl"; cp /tmp/train_loop/summary.json "$out/train_loop_summary.json"
+fi
+# 7. The paper data config at scale (issue 3), last: it takes the rest of the call.
+if want data; then
+  if ls .gl/*.deb >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+    egl=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+    [ -f "$egl" ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$egl
+  fi
+  n=${DATA_EPISODES:-50}; per=$(( (n + 1) / 2 )); data_cfg=${DATA_CONFIG:-paper}
+  export MUJOCO_GL=egl JAX_COMPILATION_CACHE_DIR=runs/gpu_data.jax_cache
+  echo "### data: $data_cfg config, $n episodes per scenario, $per per archive, from $SECONDS s" | tee -a "$log"
+  timeout $(( ${DATA_UNTIL_S:-560} - SECONDS )) python3 -m data_gen --config "$data_cfg" --out "${DATA_OUT:-runs/gpu_data}" \
+    --set episodes_per_scenario="$n" --set episodes_per_archive="$per" --set batch_size="$per" 2>&1 \
+    | grep -v -i warp | tr '\r' '\n' | grep -v '^ *$' | tail -80 > "$out/data.log"
+  echo "data stopped at $SECONDS s" | tee -a "$log"; ls -la "${DATA_OUT:-runs/gpu_data}" | tee "$out/data_ls.txt"
+  grep -v "frame/s\]$" "$out/data.log" | tail -30; tail -2 "$out/data.log"
 fi
 exit 0
