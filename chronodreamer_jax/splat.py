@@ -579,7 +579,9 @@ def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig
       the scatter method at N = 64, 256x256, batch 1).
     * GPU and others: :func:`_render_scatter`, one windowed scatter-add over the whole batch into
       a 4-channel accumulator and one fused normalisation pass, which parallelises over all
-      frames and contacts.
+      frames and contacts. :func:`_render_tiles` (a gather per 16x16 pixel tile, no accumulator
+      and no atomics) is the candidate to replace it there once measured on a GPU
+      (``bench/bench_splat.py --methods auto,tiles``).
 
     Args:
       points: ``(..., N, 3)`` world contact positions (m).
