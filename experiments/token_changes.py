@@ -12,8 +12,7 @@ consecutive frames of one episode in the dataset's ``video.bin`` files:
 * where a token moved exactly one level in one channel from t-2 to t-1, what it does at t: stays
   (the copy is right), repeats the same step, steps back, or does something else.
 
-Levels are the digits of the token index in the FSQ mixed radix (``index = sum_c d_c * basis_c``),
-not the rounded codes (for an even level count the codes sit on half-integers).
+Levels are the digits of the token index in the FSQ mixed radix (``fsq.indices_to_digits``).
 """
 
 from __future__ import annotations
@@ -24,17 +23,18 @@ from typing import Sequence
 
 import numpy as np
 
+from chronodreamer_jax.tokenizer import fsq
 from chronodreamer_jax.tokenizer.fsq import PAPER_LEVELS
 
 
 def level_digits(indices, levels: Sequence[int] = PAPER_LEVELS) -> np.ndarray:
-    """``(..., C)`` int64 level digits ``d_c in [0, L_c)`` of FSQ token indices ``(...)``."""
-    levels_C = np.asarray(levels, np.int64)
-    basis_C = np.concatenate([[1], np.cumprod(levels_C[:-1])])
+    """``(..., C)`` int64 level digits ``d_c in [0, L_c)`` of FSQ token indices ``(...)``; raises
+    ``ValueError`` for an id outside the codebook (the digits would silently wrap)."""
     indices = np.asarray(indices, np.int64)
-    if indices.size and (indices.min() < 0 or indices.max() >= np.prod(levels_C)):
-        raise ValueError(f"token ids must lie in [0, {int(np.prod(levels_C))}), got {indices.min()}..{indices.max()}")
-    return (indices[..., None] // basis_C) % levels_C
+    size = fsq.codebook_size(levels)
+    if indices.size and (indices.min() < 0 or indices.max() >= size):
+        raise ValueError(f"token ids must lie in [0, {size}), got {indices.min()}..{indices.max()}")
+    return np.asarray(fsq.indices_to_digits(indices, levels)).astype(np.int64)
 
 
 def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) -> dict:

@@ -51,6 +51,11 @@ def test_fsq_round_trip_over_all_codes():
     grids = [set(np.unique(np.asarray(codes[:, i])).tolist()) for i in range(6)]
     assert grids[0] == {-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75}
     assert grids[5] == {-1.0, -0.5, 0.0, 0.5, 1.0}
+    # The digits are the mixed radix of the index, and the codes an affine map of them.
+    digits = np.asarray(fsq.indices_to_digits(idx, LEVELS))
+    assert digits.dtype == np.int32 and (digits >= 0).all() and (digits < np.array(LEVELS)).all()
+    np.testing.assert_array_equal(digits @ np.concatenate([[1], np.cumprod(LEVELS[:-1])]), np.arange(64_000))
+    np.testing.assert_array_equal(np.asarray(codes), (digits - np.array(LEVELS) // 2) / (np.array(LEVELS) // 2))
 
 
 def test_quantize_values_lie_on_the_grid_and_reach_every_level():

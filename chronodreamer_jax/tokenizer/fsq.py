@@ -76,11 +76,18 @@ def codes_to_indices(codes, levels: Sequence[int] = PAPER_LEVELS):
     return jnp.sum(digits * basis_C.astype(np.int32), axis=-1).astype(jnp.int32)
 
 
+def indices_to_digits(indices, levels: Sequence[int] = PAPER_LEVELS):
+    """Int indices ``(...)`` -> int32 level digits ``(..., C)``, ``d_c in [0, L_c)``, the mixed
+    radix of the index: ``index = sum_c d_c * prod(levels[:c])``."""
+    levels_C, _, basis_C = _consts(levels)
+    indices = jnp.asarray(indices).astype(jnp.int32)[..., None]
+    return (indices // basis_C.astype(np.int32)) % levels_C.astype(np.int32)
+
+
 def indices_to_codes(indices, levels: Sequence[int] = PAPER_LEVELS):
     """Int indices ``(...)`` -> float32 codes ``(..., C)``; the exact inverse of ``codes_to_indices``."""
-    levels_C, half_width_C, basis_C = _consts(levels)
-    indices = jnp.asarray(indices).astype(jnp.int32)[..., None]
-    digits = (indices // basis_C.astype(np.int32)) % levels_C.astype(np.int32)
+    _, half_width_C, _ = _consts(levels)
+    digits = indices_to_digits(indices, levels)
     return (digits.astype(jnp.float32) - half_width_C) / half_width_C
 
 
