@@ -490,15 +490,17 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
         slot = jnp.minimum(jnp.stack(slots, -1), n - 1).reshape(batch, tiles_y * tiles_x * capacity)
         used = jnp.stack(used, -1)
 
-        def take(x):  # (B, N) -> (B, TY, TX, C) attribute of each slot
-            return jnp.take_along_axis(x, slot, axis=1).reshape(batch, tiles_y, tiles_x, capacity)
+        # Each slot's attributes, gathered once: (B, TY, 1, TX, 1, C). Everything below is laid out
+        # (B, TY, 16 rows, TX, 16 columns): the image's own row-major order, so the result is a
+        # reshape of it, not a transpose.
+        def take(x):
+            x = jnp.take_along_axis(x, slot, axis=1).reshape(batch, tiles_y, tiles_x, capacity)
+            return x[:, :, None, :, None, :]
 
-        # Everything below is laid out (B, TY, 16 rows, TX, 16 columns): the image's own row-major
-        # order, so the result is a reshape of it, not a transpose. Slot attributes: (B, TY, 1, TX, 1).
-        def slot_attr(x, j):
-            return take(x)[..., j][:, :, None, :, None]
-
-        used_j = used.reshape(batch, tiles_y, tiles_x, capacity)
+        cv, cu = take(v).astype(jnp.float32), take(u).astype(jnp.float32)
+        r2 = take(radius) ** 2
+        w = jnp.where(used.reshape(batch, tiles_y, 1, tiles_x, 1, capacity), take(depth_weight), 0.0)
+        paint = [take(colour[..., k]) for k in range(3)]
         offsets = jnp.arange(_TILE, dtype=jnp.float32)
         rows = ((ty * _TILE).astype(jnp.float32)[:, None] + offsets)[None, :, :, None, None]  # (1, TY, 16, 1, 1)
         cols = ((tx * _TILE).astype(jnp.float32)[:, None] + offsets)[None, None, None, :, :]  # (1, 1, 1, TX, 16)
@@ -506,14 +508,13 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
         # The slots unrolled: one elementwise chain XLA fuses into a single pass that writes each
         # pixel once (a reduction over a slot axis would write (B, H, W, 4) partial sums first).
         for j in range(capacity):
-            dv2 = (rows - slot_attr(v, j).astype(jnp.float32)) ** 2
-            du2 = (cols - slot_attr(u, j).astype(jnp.float32)) ** 2
-            r2 = slot_attr(radius, j) ** 2
-            w = jnp.where(used_j[..., j][:, :, None, :, None], slot_attr(depth_weight, j), 0.0)
+            dv2 = (rows - cv[..., j]) ** 2
+            du2 = (cols - cu[..., j]) ** 2
+            r2_j = r2[..., j]
             # exp(-a dv^2) * exp(-a du^2), as in _windows, inside the disc du^2 + dv^2 <= r^2.
-            weight = jnp.where(dv2 + du2 <= r2, jnp.exp(-4.5 * dv2 / r2) * w * jnp.exp(-4.5 * du2 / r2), 0.0)
+            weight = jnp.where(dv2 + du2 <= r2_j, jnp.exp(-4.5 * dv2 / r2_j) * w[..., j] * jnp.exp(-4.5 * du2 / r2_j), 0.0)
             for k in range(3):
-                sums[k] = sums[k] + weight * slot_attr(colour[..., k], j)
+                sums[k] = sums[k] + weight * paint[k][..., j]
             sums[3] = sums[3] + weight
         total = jnp.maximum(sums[3], jnp.finfo(jnp.float32).tiny)
         image = jnp.stack([sums[k] / total for k in range(3)], axis=-1)  # (B, TY, 16, TX, 16, 3)
