@@ -40,14 +40,20 @@ def build_config(name: str, overrides: Sequence[str] = ()) -> dict:
 class FrameData:
     """Training and held-out frames, uint8 ``(N, H, W, 3)`` per kind ("rgb", "splat")."""
 
-    def __init__(self, train: dict, held_out: dict, splat_fraction: float, flip: bool, seed: int):
+    def __init__(self, train: dict, held_out: dict, splat_fraction: float, flip: bool, seed: int, crop: int = 0,
+                 multiple: int = 8):
         self.train, self.held_out = train, held_out
-        self.splat_fraction, self.flip, self.seed = splat_fraction, flip, seed
+        self.splat_fraction, self.flip, self.seed, self.crop = splat_fraction, flip, seed, int(crop)
         if not any(len(v) for v in train.values()):
             raise ValueError("no training frames")
+        side = min(min(v.shape[1:3]) for v in train.values() if len(v))
+        if self.crop and (self.crop < 0 or self.crop % multiple or self.crop > side):
+            raise ValueError(f"data.crop={self.crop} must be 0 (whole frames) or a positive multiple of "
+                             f"{multiple} no larger than the frames ({side})")
 
     def batch(self, step: int, batch_size: int) -> np.ndarray:
-        """The batch of ``step`` (deterministic in (seed, step)), float32 in [0, 1]."""
+        """The batch of ``step`` (deterministic in (seed, step)), float32 in [0, 1]: whole frames
+        ``(B, H, W, 3)``, or with ``crop`` one random ``crop x crop`` window of each frame."""
         rng = np.random.default_rng([self.seed, step, 7])
         n_splat = int(round(batch_size * self.splat_fraction)) if len(self.train.get("splat", ())) else 0
         if not len(self.train.get("rgb", ())):
@@ -57,7 +63,18 @@ class FrameData:
             if n:
                 frames = self.train[kind]
                 parts.append(frames[np.sort(rng.integers(0, len(frames), size=n))])
-        x = np.concatenate(parts).astype(np.float32) / 255.0
+        x = np.concatenate(parts)
+        if self.crop and self.crop < min(x.shape[1:3]):
+            # The tokenizer is fully convolutional (no attention, per-image GroupNorm), so it trains
+            # on windows and encodes whole frames; a window of a quarter of the pixels costs about a
+            # quarter of the step.
+            c = self.crop
+            top = rng.integers(0, x.shape[1] - c + 1, size=len(x))
+            left = rng.integers(0, x.shape[2] - c + 1, size=len(x))
+            rows = top[:, None] + np.arange(c)
+            cols = left[:, None] + np.arange(c)
+            x = x[np.arange(len(x))[:, None, None], rows[:, :, None], cols[:, None, :]]
+        x = x.astype(np.float32) / 255.0
         if self.flip:
             flips = rng.uniform(size=len(x)) < 0.5
             x[flips] = x[flips, :, ::-1]
@@ -97,7 +114,7 @@ def build_data(config: dict, data_path: Optional[str]) -> FrameData:
         if train["rgb"].shape[1:3] != (size, size):
             raise ValueError(f"{d['root']}: frames are {train['rgb'].shape[1]}x{train['rgb'].shape[2]}, the config "
                              f"wants {size}x{size} (set model.image_size)")
-        return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"])
+        return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
     if data_path is not None or d["source"] == "npy":
         if data_path is None:
             raise ValueError("data.source is 'npy' but no --data path was given")
@@ -110,12 +127,12 @@ def build_data(config: dict, data_path: Optional[str]) -> FrameData:
         n_eval = min(d["num_eval"], len(frames) // 10)
         frames = np.asarray(frames)
         train, held = {"rgb": frames[: len(frames) - n_eval]}, {"rgb": frames[len(frames) - n_eval:]}
-        return FrameData(train, held, 0.0, d["flip"], d["seed"])
+        return FrameData(train, held, 0.0, d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
     train = {"rgb": synthetic.rgb_frames(d["num_rgb"], size, d["seed"]),
              "splat": synthetic.splat_frames(d["num_splat"], size, d["seed"])}
     held = {"rgb": synthetic.rgb_frames(d["num_eval"], size, d["eval_seed"]),
             "splat": synthetic.splat_frames(d["num_eval"], size, d["eval_seed"])}
-    return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"])
+    return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
 
 
 def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optim: dict, total_steps: int):

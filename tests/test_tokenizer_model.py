@@ -191,6 +191,29 @@ def test_training_data_from_npy_and_synthetic(tmp_path):
     assert b[:2].mean() > 0.3 and np.mean(b[2:].max(axis=-1) == 0) > 0.5
 
 
+def test_training_crops_are_windows_of_the_frames():
+    """``data.crop``: each image of a batch is one ``crop x crop`` window of a training frame, at a
+    random place (deterministic in (seed, step)); bad sizes are refused."""
+    from experiments import train_tokenizer as tt
+    frames = _images(6, 32, seed=4)
+    data = tt.FrameData({"rgb": frames}, {"rgb": frames[:1]}, 0.0, False, 0, crop=16)
+    batch = data.batch(3, 8)
+    assert batch.shape == (8, 16, 16, 3) and batch.dtype == np.float32
+    np.testing.assert_array_equal(batch, data.batch(3, 8))
+    corners = set()
+    for window in (batch * 255).round().astype(np.uint8):
+        hits = [(i, y, x) for i in range(len(frames)) for y in range(17) for x in range(17)
+                if np.array_equal(frames[i, y:y + 16, x:x + 16], window)]
+        assert hits, "a crop that is no window of any training frame"
+        corners.add(hits[0][1:])
+    assert len(corners) > 1  # not always the same place
+    whole = tt.FrameData({"rgb": frames}, {"rgb": frames[:1]}, 0.0, False, 0, crop=32).batch(3, 2)
+    assert whole.shape == (2, 32, 32, 3)  # a crop as large as the frame is the frame
+    for bad in (12, 40, -8):
+        with pytest.raises(ValueError, match="data.crop"):
+            tt.FrameData({"rgb": frames}, {"rgb": frames[:1]}, 0.0, False, 0, crop=bad)
+
+
 def test_fg_weight_loss_matches_numpy_reference(monkeypatch):
     """``loss.fg_weight``: per-image weighted means of L1 / L2, w = 1 + fg_weight·[target > 0]."""
     from chronodreamer_jax.tokenizer import losses

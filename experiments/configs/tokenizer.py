@@ -25,7 +25,9 @@ Sections:
          ``num_rgb`` / ``num_splat`` synthetic training frames (pre-rendered once), ``seed`` of
          the training frames, ``eval_seed`` and ``num_eval`` for held-out frames of each kind,
          ``splat_fraction`` of each batch drawn from splat frames (one tokenizer serves both),
-         ``flip``: random horizontal flips.
+         ``flip``: random horizontal flips; ``crop``: train on one random ``crop x crop`` window
+         of each frame (a multiple of the spatial compression; 0 = whole frames). The tokenizer is
+         fully convolutional, so it still encodes whole frames; evaluation is on whole frames.
 """
 
 from __future__ import annotations
@@ -48,8 +50,8 @@ SMALL = {
     "train": {"steps": 800, "batch_size": 16, "seed": 0, "log_every": 20, "eval_every": 200,
               "ckpt_every": 200, "max_to_keep": 2, "time_limit_s": 0.0},
     "data": {"source": "synthetic", "num_rgb": 2048, "num_splat": 2048, "seed": 0, "eval_seed": 1000,
-             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "root": "data/dreamerbench",
-             "holdout_every": 4},
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "crop": 0,
+             "root": "data/dreamerbench", "holdout_every": 4},
 }
 
 PAPER = {
@@ -60,8 +62,8 @@ PAPER = {
     "train": {"steps": 100_000, "batch_size": 16, "seed": 0, "log_every": 50, "eval_every": 2000,
               "ckpt_every": 2000, "max_to_keep": 3, "time_limit_s": 0.0},
     "data": {"source": "synthetic", "num_rgb": 4096, "num_splat": 4096, "seed": 0, "eval_seed": 1000,
-             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "root": "data/dreamerbench",
-             "holdout_every": 5},
+             "num_eval": 64, "splat_fraction": 0.5, "flip": True, "crop": 0,
+             "root": "data/dreamerbench", "holdout_every": 5},
 }
 
 CONFIGS = {"small": SMALL, "paper": PAPER}
