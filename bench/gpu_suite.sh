@@ -53,18 +53,18 @@ fi
 # 7. The paper data config at scale (issue 3), last: it takes the rest of the call.
 if want data; then
   setup_egl
-  n=${DATA_EPISODES:-50}; per=$(( (n + 1) / 2 )); data_cfg=${DATA_CONFIG:-paper}
+  n=${DATA_EPISODES:-50}; per=$(( (n + 1) / 2 )); data_cfg=${DATA_CONFIG:-paper}; data_out=${DATA_OUT:-runs/gpu_data}
   export MUJOCO_GL=egl JAX_COMPILATION_CACHE_DIR=runs/gpu_data.jax_cache
   echo "### data: $data_cfg config, $n episodes per scenario, $per per archive, from $SECONDS s" | tee -a "$log"
   # Stop 30 s before DATA_UNTIL_S, so that the validator (collision fractions) runs over whatever
   # was written even when the generation is cut off (SIGKILL 15 s after the SIGTERM: writes are
   # atomic, and the background compile threads would otherwise hold the exit up to ~40 s); the
   # generator's own validation is skipped.
-  timeout -k 15 $(( ${DATA_UNTIL_S:-560} - 30 - SECONDS )) python3 -m data_gen --config "$data_cfg" --out "${DATA_OUT:-runs/gpu_data}" \
+  timeout -k 15 $(( ${DATA_UNTIL_S:-560} - 30 - SECONDS )) python3 -m data_gen --config "$data_cfg" --out "$data_out" \
     --set episodes_per_scenario="$n" --set episodes_per_archive="$per" --set batch_size="$per" --set validate=false 2>&1 \
     | grep -v -i warp | tr '\r' '\n' | grep -v '^ *$' | tail -80 > "$out/data.log"
-  echo "data stopped at $SECONDS s" | tee -a "$log"; ls -la "${DATA_OUT:-runs/gpu_data}" | tee "$out/data_ls.txt"
+  echo "data stopped at $SECONDS s" | tee -a "$log"; ls -la "$data_out" | tee "$out/data_ls.txt"
   grep -v "frame/s\]$" "$out/data.log" | tail -30; tail -2 "$out/data.log"
-  timeout 28 python3 -m data_gen.validate "${DATA_OUT:-runs/gpu_data}" --no-crc 2>&1 | tail -40 | tee "$out/data_validate.txt"
+  timeout 28 python3 -m data_gen.validate "$data_out" --no-crc 2>&1 | tail -40 | tee "$out/data_validate.txt"
 fi
 exit 0

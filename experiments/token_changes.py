@@ -42,6 +42,20 @@ def level_digits(indices, levels: Sequence[int] = PAPER_LEVELS) -> np.ndarray:
     return np.asarray(fsq.indices_to_digits(indices, levels)).astype(np.int64)
 
 
+def _stream(video_FS, segment_ids_F):
+    """``(F, S)`` int64 token ids and ``(F,)`` segment ids of one stream, shapes checked."""
+    video_FS = np.asarray(video_FS, np.int64)
+    seg = np.asarray(segment_ids_F)
+    if video_FS.ndim != 2 or seg.shape != video_FS.shape[:1]:
+        raise ValueError(f"need video (F, S) and segment ids (F,), got {video_FS.shape} and {seg.shape}")
+    return video_FS, seg
+
+
+def _triples_within_segments(seg_F):
+    """``(F - 2,)`` bool: frames t-2, t-1, t (t = 2..F-1) all of one segment."""
+    return (seg_F[2:] == seg_F[1:-1]) & (seg_F[1:-1] == seg_F[:-2])
+
+
 def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) -> dict:
     """Counts of token changes between consecutive frames of the same segment.
 
@@ -54,10 +68,7 @@ def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) 
       (``{k: count}``, k = 1..C), ``l1`` (``{d: count}``), and for the single-step tokens of t-1:
       ``single_step`` (their number), ``then_stay``, ``then_repeat``, ``then_back``.
     """
-    video_FS = np.asarray(video_FS)
-    seg = np.asarray(segment_ids_F)
-    if video_FS.ndim != 2 or seg.shape != video_FS.shape[:1]:
-        raise ValueError(f"need video (F, S) and segment ids (F,), got {video_FS.shape} and {seg.shape}")
+    video_FS, seg = _stream(video_FS, segment_ids_F)
     digits = level_digits(video_FS, levels)  # (F, S, C)
     num_channels = len(levels)
     out = {"tokens": 0, "changed": 0, "channels_changed": {k: 0 for k in range(1, num_channels + 1)},
@@ -71,7 +82,7 @@ def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) 
         out["channels_changed"][int(k)] = int(c)
     for d, c in zip(*np.unique(np.abs(step[changed]).sum(-1), return_counts=True)):
         out["l1"][int(d)] = int(c)
-    triple = (seg[2:] == seg[1:-1]) & (seg[1:-1] == seg[:-2])
+    triple = _triples_within_segments(seg)
     before = digits[1:-1][triple] - digits[:-2][triple]  # t-2 -> t-1
     after = digits[2:][triple] - digits[1:-1][triple]  # t-1 -> t
     single = np.abs(before).sum(-1) == 1
@@ -89,17 +100,14 @@ def token_triples(video_FS, segment_ids_F, positional: bool = False):
     """``(keys, prev, next)`` int64 arrays over every (t-2, t-1, t) inside one segment and every
     position: ``keys`` encodes the tokens at t-2 and t-1 (and the position when ``positional``),
     ``prev`` is the token at t-1 (the copy), ``next`` the token at t."""
-    video_FS = np.asarray(video_FS, np.int64)
-    seg = np.asarray(segment_ids_F)
-    if video_FS.ndim != 2 or seg.shape != video_FS.shape[:1]:
-        raise ValueError(f"need video (F, S) and segment ids (F,), got {video_FS.shape} and {seg.shape}")
+    video_FS, seg = _stream(video_FS, segment_ids_F)
     if video_FS.size and (video_FS.min() < 0 or video_FS.max() >= _KEY_VOCAB):
         raise ValueError(f"token ids must be >= 0 and < {_KEY_VOCAB}, got {video_FS.min()}..{video_FS.max()}")
     F, S = video_FS.shape
     if F < 3:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
-    ok = (seg[2:] == seg[1:-1]) & (seg[1:-1] == seg[:-2])
+    ok = _triples_within_segments(seg)
     a, b, c = video_FS[:-2][ok], video_FS[1:-1][ok], video_FS[2:][ok]
     keys = a * _KEY_VOCAB + b
     if positional:
@@ -117,10 +125,9 @@ def transition_table(keys, prev, nxt) -> dict:
     pairs, counts = np.unique(np.stack([keys, nxt], 1), axis=0, return_counts=True)
     pk, pn = pairs[:, 0], pairs[:, 1]
     # The copy token of a key: the t-1 token it encodes (recovered from any row with that key).
-    first = np.unique(keys, return_index=True)
-    copy_of_key = prev[first[1]]
-    group_keys, group = np.unique(pk, return_inverse=True)
-    is_copy = pn == copy_of_key[group]
+    group_keys, first = np.unique(keys, return_index=True)
+    group = np.searchsorted(group_keys, pk)  # pairs are sorted by key: its group, 0..len(group_keys)-1
+    is_copy = pn == prev[first][group]
     # Most common next per key; among equal counts the copy first, then the smaller id.
     order = np.lexsort((pn, ~is_copy, -counts, group))
     starts = np.r_[0, np.flatnonzero(np.diff(group[order])) + 1]

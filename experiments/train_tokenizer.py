@@ -109,12 +109,14 @@ def dataset_frames(root: str, holdout_every: int, num_eval: int, seed: int):
 
 def build_data(config: dict, data_path: Optional[str]) -> FrameData:
     d, size = config["data"], config["model"]["image_size"]
+    frame_data = functools.partial(FrameData, flip=d["flip"], seed=d["seed"], crop=d["crop"],
+                                   multiple=config["model"]["spatial_compression"])
     if d["source"] == "dataset":
         train, held = dataset_frames(d["root"], d["holdout_every"], d["num_eval"], d["seed"])
         if train["rgb"].shape[1:3] != (size, size):
             raise ValueError(f"{d['root']}: frames are {train['rgb'].shape[1]}x{train['rgb'].shape[2]}, the config "
                              f"wants {size}x{size} (set model.image_size)")
-        return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
+        return frame_data(train, held, d["splat_fraction"])
     if data_path is not None or d["source"] == "npy":
         if data_path is None:
             raise ValueError("data.source is 'npy' but no --data path was given")
@@ -127,12 +129,12 @@ def build_data(config: dict, data_path: Optional[str]) -> FrameData:
         n_eval = min(d["num_eval"], len(frames) // 10)
         frames = np.asarray(frames)
         train, held = {"rgb": frames[: len(frames) - n_eval]}, {"rgb": frames[len(frames) - n_eval:]}
-        return FrameData(train, held, 0.0, d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
+        return frame_data(train, held, 0.0)
     train = {"rgb": synthetic.rgb_frames(d["num_rgb"], size, d["seed"]),
              "splat": synthetic.splat_frames(d["num_splat"], size, d["seed"])}
     held = {"rgb": synthetic.rgb_frames(d["num_eval"], size, d["eval_seed"]),
             "splat": synthetic.splat_frames(d["num_eval"], size, d["eval_seed"])}
-    return FrameData(train, held, d["splat_fraction"], d["flip"], d["seed"], d["crop"], config["model"]["spatial_compression"])
+    return frame_data(train, held, d["splat_fraction"])
 
 
 def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optim: dict, total_steps: int):
