@@ -13,13 +13,14 @@ TH = CFG.num_history_frames
 K, VF = CFG.num_factored_vocabs, CFG.factored_vocab_size
 
 
-def _inputs(B=2, seed=0, mask_rate=0.4):
+def _inputs(B=2, seed=0, mask_rate=0.4, cfg=CFG):
+    """Random (video with a share masked, actions, joints, contact) inputs of ``cfg``'s shapes."""
     rng = np.random.default_rng(seed)
-    v = rng.integers(0, CFG.vocab_size, (B, CFG.T, CFG.S)).astype(np.int32)
-    v[rng.random(v.shape) < mask_rate] = CFG.mask_id
-    return (v, rng.normal(size=(B, CFG.T, CFG.action_dim)).astype(np.float32),
-            rng.normal(size=(B, CFG.T, CFG.num_joints)).astype(np.float32),
-            rng.integers(0, CFG.vocab_size, (B, CFG.T, CFG.S)).astype(np.int32))
+    v = rng.integers(0, cfg.vocab_size, (B, cfg.T, cfg.S)).astype(np.int32)
+    v[rng.random(v.shape) < mask_rate] = cfg.mask_id
+    return (v, rng.normal(size=(B, cfg.T, cfg.action_dim)).astype(np.float32),
+            rng.normal(size=(B, cfg.T, cfg.num_joints)).astype(np.float32),
+            rng.integers(0, cfg.vocab_size, (B, cfg.T, cfg.S)).astype(np.int32))
 
 
 def _live_gates(params, seed=1):
@@ -128,9 +129,14 @@ def test_a_large_gate_makes_generation_copy_the_last_prompt_frame():
 
 
 def test_generate_cached_equals_uncached(params):
-    v, a, j, c = _inputs(seed=4, mask_rate=0.0)
-    kw = dict(num_frames=CFG.T - TH, maskgit_steps=3, temperature=1.0, return_logits=True, prompt_contact=c[:, :TH])
-    args = (params, CFG, v[:, :TH], j[:, :TH], a, jax.random.key(7))
+    assert_cached_generate_equals_uncached(params, CFG)
+
+
+def assert_cached_generate_equals_uncached(params, cfg):
+    th = cfg.num_history_frames
+    v, a, j, c = _inputs(seed=4, mask_rate=0.0, cfg=cfg)
+    kw = dict(num_frames=cfg.T - th, maskgit_steps=3, temperature=1.0, return_logits=True, prompt_contact=c[:, :th])
+    args = (params, cfg, v[:, :th], j[:, :th], a, jax.random.key(7))
     plain, cached = generate(*args, cached=False, **kw), generate(*args, cached=True, **kw)
     for key in ("video_tokens", "contact_tokens"):
         np.testing.assert_array_equal(np.asarray(cached[key]), np.asarray(plain[key]))

@@ -24,7 +24,8 @@ class WorldModelConfig:
     Architecture: ``num_layers`` ST-blocks of width ``d_model`` with ``num_heads`` heads and an FFN of
     ``d_ff``; sequences of ``T`` frames of ``S`` video tokens plus one control token each.
     Tokens are ids in ``[0, vocab_size)``; ``vocab_size`` (the mask id) marks a masked token.
-    ``vocab_size == factored_vocab_size ** num_factored_vocabs`` (z = sum_k z_k V_f^k).
+    ``vocab_size == factored_vocab_size ** num_factored_vocabs`` (z = sum_k z_k V_f^k), or with
+    ``factor_sizes`` the mixed radix z = sum_k z_k prod_{j<k} n_j, z_k in [0, n_k).
 
     Numerics: ``dtype`` is the compute dtype ("bfloat16" or "float32"); parameters, LayerNorm and
     softmax statistics are always float32.
@@ -104,10 +105,34 @@ class WorldModelConfig:
     # cells, and in the demo data 6.7% of the tokens that change between frames take the previous
     # frame's token one cell away in that frame's most common direction. Off in both presets.
     copy_neighbours: bool = False
+    # Mixed-radix factors (n_0, ..., n_{K-1}) instead of K equal ones of V_f: with an FSQ tokenizer's
+    # levels, e.g. (8, 8, 8, 5, 5, 5), each factor is one FSQ channel's level, so a token that moves
+    # one level in one channel (over half of the changes between frames in the demo data,
+    # docs/results.md) differs from its copy in one factor by one. When given, ``vocab_size`` =
+    # prod n_k, ``num_factored_vocabs`` = K and ``factored_vocab_size`` = max n_k are derived from it
+    # (the logit arrays stay (..., K, max n_k), entries past a factor's size masked). Empty: equal
+    # factors, as the paper (65536 = 256^2). Not in either preset.
+    factor_sizes: tuple = ()
+    # With copy_prior, the gate covers the factor values within +-copy_offsets of the copied token's
+    # (one gate per offset and factor) instead of only the copy: with ``factor_sizes`` from the FSQ
+    # levels, "this channel steps one level up or down". 0: the copy only.
+    copy_offsets: int = 0
 
     def __post_init__(self):
         def bad(msg):
             raise ValueError(f"WorldModelConfig: {msg}")
+
+        if isinstance(self.factor_sizes, list):  # from a JSON config: a tuple keeps the config hashable
+            object.__setattr__(self, "factor_sizes", tuple(self.factor_sizes))
+        if self.factor_sizes:
+            sizes = self.factor_sizes
+            if (not isinstance(sizes, (tuple, list))
+                    or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 2 for n in sizes)):
+                bad(f"factor_sizes must be a sequence of ints >= 2, got {sizes!r}")
+            # Frozen: the derived fields are set once, here.
+            object.__setattr__(self, "num_factored_vocabs", len(sizes))
+            object.__setattr__(self, "factored_vocab_size", max(sizes))
+            object.__setattr__(self, "vocab_size", math.prod(sizes))
 
         for name in ("num_layers", "d_model", "num_heads", "d_ff", "T", "S", "vocab_size",
                      "num_factored_vocabs", "factored_vocab_size", "num_joints", "action_dim"):
@@ -115,7 +140,7 @@ class WorldModelConfig:
                 bad(f"{name} must be a positive int, got {getattr(self, name)!r}")
         if self.d_model % self.num_heads:
             bad(f"d_model={self.d_model} is not divisible by num_heads={self.num_heads}")
-        if self.factored_vocab_size ** self.num_factored_vocabs != self.vocab_size:
+        if not self.factor_sizes and self.factored_vocab_size ** self.num_factored_vocabs != self.vocab_size:
             bad(f"vocab_size={self.vocab_size} != factored_vocab_size**num_factored_vocabs = "
                 f"{self.factored_vocab_size}**{self.num_factored_vocabs}")
         if not 1 <= self.num_history_frames < self.T:
@@ -133,6 +158,10 @@ class WorldModelConfig:
             bad("copy_neighbours needs copy_prior=True")
         if self.copy_neighbours and math.isqrt(self.S) ** 2 != self.S:
             bad(f"copy_neighbours needs a square token grid, S={self.S}")
+        if not isinstance(self.copy_offsets, int) or self.copy_offsets < 0:
+            bad(f"copy_offsets must be an int >= 0, got {self.copy_offsets!r}")
+        if self.copy_offsets and not self.copy_prior:
+            bad("copy_offsets needs copy_prior=True")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:
@@ -144,6 +173,16 @@ class WorldModelConfig:
     @property
     def head_dim(self) -> int:
         return self.d_model // self.num_heads
+
+    @property
+    def radix(self) -> tuple:
+        """The size of each of the K factors: ``factor_sizes``, or K times ``factored_vocab_size``."""
+        return self.factor_sizes or (self.factored_vocab_size,) * self.num_factored_vocabs
+
+    @property
+    def factor_strides(self) -> tuple:
+        """What one unit of each factor is worth in the token id: prod_{j<k} n_j."""
+        return tuple(math.prod(self.radix[:k]) for k in range(self.num_factored_vocabs))
 
     @property
     def mask_id(self) -> int:

@@ -36,7 +36,8 @@ f32 = jnp.float32
 # Random draws are batched into few calls: each ``jax.random`` call compiles a separate generator.
 def _corrupt_with(u_hit_BTSK, u_value_BTSK, cfg: WorldModelConfig, tokens_BTS, rate):
     factors_BTSK = factorize(tokens_BTS, cfg)
-    random_ids = jnp.minimum((u_value_BTSK * cfg.factored_vocab_size).astype(jnp.int32), cfg.factored_vocab_size - 1)
+    sizes_K = jnp.asarray(cfg.radix, jnp.int32)  # a uniform value of each factor's own range
+    random_ids = jnp.minimum((u_value_BTSK * sizes_K).astype(jnp.int32), sizes_K - 1)
     return unfactorize(jnp.where(u_hit_BTSK < rate, random_ids, factors_BTSK), cfg)
 
 

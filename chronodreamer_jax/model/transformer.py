@@ -25,22 +25,27 @@ from chronodreamer_jax.model.config import REMAT_POLICIES, WorldModelConfig
 Params = Any
 f32 = jnp.float32
 _TRACER = getattr(jax.core, "Tracer", ())
+_INVALID_LOGIT = -1e9
 
 
 # ----------------------------------------------------------------------------- token factorization
 def factorize(tokens, cfg: WorldModelConfig):
-    """Splits ids z in [0, V_f^K) into K factors, z = sum_k z_k V_f^k: (...) -> (..., K) int32."""
+    """Splits ids into K factors, z = sum_k z_k s_k with s_k = ``cfg.factor_strides`` (V_f^k for equal
+    factors) and z_k in [0, n_k) (``cfg.radix``): (...) -> (..., K) int32."""
     tokens = jnp.asarray(tokens, jnp.int32)
-    base = cfg.factored_vocab_size
-    return jnp.stack([(tokens // base**k) % base for k in range(cfg.num_factored_vocabs)], axis=-1)
+    return jnp.stack([(tokens // stride) % size for stride, size in zip(cfg.factor_strides, cfg.radix)], axis=-1)
 
 
 def unfactorize(factors, cfg: WorldModelConfig):
     """Inverse of ``factorize``: (..., K) factor ids -> (...) token ids (int32)."""
     factors = jnp.asarray(factors, jnp.int32)
-    base = cfg.factored_vocab_size
-    weights = jnp.asarray([base**k for k in range(cfg.num_factored_vocabs)], jnp.int32)
-    return jnp.sum(factors * weights, axis=-1)
+    return jnp.sum(factors * jnp.asarray(cfg.factor_strides, jnp.int32), axis=-1)
+
+
+def factor_value_mask(cfg: WorldModelConfig) -> np.ndarray:
+    """``(K, V_f)`` bool: which entries of a factor's logits are values of that factor (all of them
+    for equal factors; with ``factor_sizes``, v < n_k)."""
+    return np.arange(cfg.factored_vocab_size)[None, :] < np.asarray(cfg.radix)[:, None]
 
 
 # ----------------------------------------------------------------------------- attention
@@ -443,9 +448,22 @@ class Heads(nn.Module):
         return jnp.sum(jnp.where(hit, gate_BTSCK[..., None], 0.0), axis=-3)
 
     def _copy_bias(self, name, h_BTSD, source_BTS):
-        """``copy_prior``: gate g_k(h) (B,T,S,K) on the logit of each factor of ``source`` (-1: none)."""
-        gate_BTSK = nn.Dense(self.cfg.num_factored_vocabs, dtype=f32, name=name)(h_BTSD.astype(f32))
-        return self._gated_bias(gate_BTSK[..., None, :], source_BTS[..., None])
+        """``copy_prior``: gate g_k(h) (B,T,S,K) on the logit of each factor of ``source`` (-1: none);
+        with ``copy_offsets`` R, gates g_kr(h) (B,T,S,K,2R+1) on the logits of the factor values
+        source_k + r, r = -R..R (those inside the factor's range)."""
+        cfg = self.cfg
+        K, R = cfg.num_factored_vocabs, cfg.copy_offsets
+        if R == 0:
+            gate_BTSK = nn.Dense(K, dtype=f32, name=name)(h_BTSD.astype(f32))
+            return self._gated_bias(gate_BTSK[..., None, :], source_BTS[..., None])
+        # (init: the copy's own value starts at copy_gate_init, its neighbours in value at 0; ``_init``)
+        gate = nn.Dense(K * (2 * R + 1), dtype=f32, name=name)(h_BTSD.astype(f32))
+        gate = gate.reshape(*source_BTS.shape, K, 2 * R + 1)
+        factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
+        offset_BTSKV = jnp.arange(cfg.factored_vocab_size, dtype=jnp.int32) - factors_BTSK[..., None]
+        near = (jnp.abs(offset_BTSKV) <= R) & (source_BTS >= 0)[..., None, None]
+        picked = jnp.take_along_axis(gate, jnp.clip(offset_BTSKV + R, 0, 2 * R), axis=-1)
+        return jnp.where(near, picked, 0.0)
 
     def _neighbour_bias(self, h_BTSD, sources_BTSC):
         """``copy_neighbours``: one gate per grid neighbour c and factor, g_ck(h) (B,T,S,C,K), on the
@@ -483,6 +501,12 @@ class Heads(nn.Module):
                 video = video + self._neighbour_bias(h[:, :, 1:], copy_BTS["video_neighbours"])
             if cfg.contact_input:
                 contact = contact + self._copy_bias("contact_copy_gate", h[:, :, 1:], copy_BTS["contact"])
+        if cfg.factor_sizes:
+            # Entries past a factor's size are no token: a large negative logit, never -inf (a
+            # softmax over them stays finite, their gradient zero).
+            valid_KV = factor_value_mask(cfg)
+            video = jnp.where(valid_KV, video, _INVALID_LOGIT)
+            contact = jnp.where(valid_KV, contact, _INVALID_LOGIT)
         return {"video_logits": video, "contact_logits": contact, "joints": joints.astype(f32)}
 
 
@@ -606,8 +630,13 @@ def _init(key, cfg: WorldModelConfig) -> Params:
             leaves.append(jnp.ones(leaf.shape, f32))
         elif "video_neighbour_gate" in modules:  # neighbour gates start at 0: no change to the model
             leaves.append(jnp.zeros(leaf.shape, f32))
-        elif modules & _COPY_GATE_MODULES:  # the gate starts constant: zero kernel, bias copy_gate_init
-            leaves.append(jnp.full(leaf.shape, cfg.copy_gate_init if name == "bias" else 0.0, f32))
+        elif modules & _COPY_GATE_MODULES and name == "bias":  # the gate starts constant: copy_gate_init
+            # on the copy's own factor value (with copy_offsets R, the middle of each 2R+1), 0 elsewhere
+            R = cfg.copy_offsets
+            on_copy = (np.arange(leaf.shape[-1]) % (2 * R + 1)) == R
+            leaves.append(jnp.asarray(np.where(on_copy, cfg.copy_gate_init, 0.0), f32))
+        elif modules & _COPY_GATE_MODULES:  # zero kernel
+            leaves.append(jnp.zeros(leaf.shape, f32))
         elif name in ("bias", "video_bias") or name in _ZERO_EMBEDDINGS:
             leaves.append(jnp.zeros(leaf.shape, f32))
         elif name == "kernel" and cfg.zero_init_residual and modules & _RESIDUAL_OUTPUT_MODULES:
