@@ -153,3 +153,42 @@ def test_the_offset_gates_are_trained():
     for name in ("video_copy_gate", "contact_copy_gate"):
         g = np.asarray(grads["heads"][name]["bias"]).reshape(CFG.num_factored_vocabs, 3)
         assert np.all(np.isfinite(g)) and np.all(g != 0)
+
+
+# ----------------------------------------------------------------------------- copy_context
+XCFG = CFG.replace(copy_context=True)
+
+
+def test_copy_context_starts_as_the_model_without_and_is_trained():
+    p = init(jax.random.key(0), XCFG)
+    assert not np.any(np.asarray(p["heads"]["video_copy_context_out"]["kernel"]))
+    p_plain = dict(p, heads={k: w for k, w in p["heads"].items() if "copy_context" not in k})
+    v, a, j, c = _inputs()
+    out, ref = apply(p, XCFG, v, a, j, contact_tokens=c), apply(p_plain, CFG, v, a, j, contact_tokens=c)
+    for key in out:
+        np.testing.assert_array_equal(np.asarray(out[key]), np.asarray(ref[key]))
+    v, a, j, c = _inputs(mask_rate=0.0)
+    batch = {"video_tokens": v, "contact_tokens": c, "actions": a, "joints": j}
+    grads = jax.grad(lambda q: loss_fn(q, XCFG, batch, jax.random.key(3), train=False)[0])(p)
+    g = np.asarray(grads["heads"]["video_copy_context_out"]["kernel"])
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
+def test_copy_context_sees_the_neighbours_copies():
+    """With live weights, changing only a grid neighbour's token of the previous frame changes the
+    copy gate's output at a cell (through the context features, with the trunk's output fixed)."""
+    p = init(jax.random.key(0), XCFG)
+    heads = dict(p["heads"])
+    out_layer = heads["video_copy_context_out"]
+    heads["video_copy_context_out"] = {"kernel": jax.random.normal(jax.random.key(5), out_layer["kernel"].shape),
+                                       "bias": out_layer["bias"]}
+    p = dict(p, heads=heads)
+    v, a, j, c = _inputs(B=1, mask_rate=0.0)
+    x = tr.trunk(p, XCFG, v, a, j, contact_tokens_BTS=c)
+    src = tr.copy_sources(XCFG, v, c, history_frames=TH)
+    moved = dict(src, video=np.asarray(src["video"]).copy())
+    moved["video"][0, 2, 1] = (moved["video"][0, 2, 1] + 1) % XCFG.vocab_size  # cell 1 = right neighbour of cell 0
+    a_out = np.asarray(tr.heads(p, XCFG, x, src)["video_logits"])
+    b_out = np.asarray(tr.heads(p, XCFG, x, moved)["video_logits"])
+    assert not np.allclose(a_out[0, 2, 0], b_out[0, 2, 0])  # cell 0 sees its neighbour's copy
+    np.testing.assert_array_equal(a_out[0, 2, 10], b_out[0, 2, 10])  # cell 10 is not next to cell 1

@@ -117,6 +117,10 @@ class WorldModelConfig:
     # (one gate per offset and factor) instead of only the copy: with ``factor_sizes`` from the FSQ
     # levels, "this channel steps one level up or down". 0: the copy only.
     copy_offsets: int = 0
+    # With copy_prior, the video copy gate also sees the copied token's factor values and their
+    # differences to its 8 grid neighbours' copies, through a small MLP whose output starts at zero
+    # (experiments.step_probe's "own" and "nb" inputs). Off in every preset.
+    copy_context: bool = False
 
     def __post_init__(self):
         def bad(msg):

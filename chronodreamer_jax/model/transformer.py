@@ -458,12 +458,29 @@ class Heads(nn.Module):
             return self._gated_bias(gate_BTSK[..., None, :], source_BTS[..., None])
         # (init: the copy's own value starts at copy_gate_init, its neighbours in value at 0; ``_init``)
         gate = nn.Dense(K * (2 * R + 1), dtype=f32, name=name)(h_BTSD.astype(f32))
+        if cfg.copy_context and name == "video_copy_gate":
+            gate = gate + self._copy_context_gate(source_BTS, h_BTSD, K * (2 * R + 1))
         gate = gate.reshape(*source_BTS.shape, K, 2 * R + 1)
         factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
         offset_BTSKV = jnp.arange(cfg.factored_vocab_size, dtype=jnp.int32) - factors_BTSK[..., None]
         near = (jnp.abs(offset_BTSKV) <= R) & (source_BTS >= 0)[..., None, None]
         picked = jnp.take_along_axis(gate, jnp.clip(offset_BTSKV + R, 0, 2 * R), axis=-1)
         return jnp.where(near, picked, 0.0)
+
+    def _copy_context_gate(self, source_BTS, h_BTSD, width):
+        """``copy_context``: an MLP of the hidden state, the copy's factor values (scaled to [0, 1])
+        and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width); zero at init."""
+        cfg = self.cfg
+        sizes_K = jnp.asarray(cfg.radix, f32)
+        valid_BTS = source_BTS >= 0
+        own = factorize(jnp.maximum(source_BTS, 0), cfg).astype(f32)  # (B,T,S,K)
+        nb_ids = grid_neighbours(source_BTS, cfg)  # (B,T,S,8), -1 off the grid / none
+        nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
+        nb = jnp.where(((nb_ids >= 0) & valid_BTS[..., None])[..., None], nb, 0.0)
+        feats = jnp.concatenate([jnp.where(valid_BTS[..., None], own / (sizes_K - 1), -1.0),
+                                 nb.reshape(*nb.shape[:-2], -1) / sizes_K.max(), h_BTSD.astype(f32)], axis=-1)
+        hidden = jax.nn.gelu(nn.Dense(128, dtype=f32, name="video_copy_context_in")(feats))
+        return nn.Dense(width, dtype=f32, name="video_copy_context_out")(hidden)
 
     def _neighbour_bias(self, h_BTSD, sources_BTSC):
         """``copy_neighbours``: one gate per grid neighbour c and factor, g_ck(h) (B,T,S,C,K), on the
@@ -628,7 +645,7 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
-        elif "video_neighbour_gate" in modules:  # neighbour gates start at 0: no change to the model
+        elif "video_neighbour_gate" in modules or "video_copy_context_out" in modules:  # start at 0: no change
             leaves.append(jnp.zeros(leaf.shape, f32))
         elif modules & _COPY_GATE_MODULES and name == "bias":  # the gate starts constant: copy_gate_init
             # on the copy's own factor value (with copy_offsets R, the middle of each 2R+1), 0 elsewhere

@@ -34,7 +34,7 @@ _MODEL_FIELDS_NONE = {
     "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
     "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
     "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
-    "factor_sizes": None, "copy_offsets": None,
+    "factor_sizes": None, "copy_offsets": None, "copy_context": None,
 }
 
 PAPER = {
