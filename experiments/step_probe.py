@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from experiments.token_changes import level_digits
+from experiments.token_changes import triples_within_segments, level_digits
 
 FEATURE_GROUPS = ("own", "nb", "hist", "nbh", "glob", "pos")
 _NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0))
@@ -70,7 +70,7 @@ def step_features(video_FHW, segment_ids_F, actions_FA, qdot_FJ, levels: Sequenc
                          f"{seg.shape}, {np.shape(actions_FA)}, {np.shape(qdot_FJ)}")
     levels_C = np.asarray(levels)
     digits = level_digits(video_FHW.reshape(F, -1), levels).reshape(F, H, W, -1).astype(np.float32)
-    t = np.arange(2, F)[(seg[2:] == seg[1:-1]) & (seg[1:-1] == seg[:-2])]
+    t = np.arange(2, F)[triples_within_segments(seg)]
     n = len(t)
     prev, prev2 = digits[t - 1], digits[t - 2]
     grid = lambda a: np.broadcast_to(np.asarray(a, np.float32)[:, None, None, :], (n, H, W, np.shape(a)[-1]))  # noqa: E731

@@ -51,7 +51,7 @@ def _stream(video_FS, segment_ids_F):
     return video_FS, seg
 
 
-def _triples_within_segments(seg_F):
+def triples_within_segments(seg_F):
     """``(F - 2,)`` bool: frames t-2, t-1, t (t = 2..F-1) all of one segment."""
     return (seg_F[2:] == seg_F[1:-1]) & (seg_F[1:-1] == seg_F[:-2])
 
@@ -82,7 +82,7 @@ def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) 
         out["channels_changed"][int(k)] = int(c)
     for d, c in zip(*np.unique(np.abs(step[changed]).sum(-1), return_counts=True)):
         out["l1"][int(d)] = int(c)
-    triple = _triples_within_segments(seg)
+    triple = triples_within_segments(seg)
     before = digits[1:-1][triple] - digits[:-2][triple]  # t-2 -> t-1
     after = digits[2:][triple] - digits[1:-1][triple]  # t-1 -> t
     single = np.abs(before).sum(-1) == 1
@@ -107,7 +107,7 @@ def token_triples(video_FS, segment_ids_F, positional: bool = False):
     if F < 3:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
-    ok = _triples_within_segments(seg)
+    ok = triples_within_segments(seg)
     a, b, c = video_FS[:-2][ok], video_FS[1:-1][ok], video_FS[2:][ok]
     keys = a * _KEY_VOCAB + b
     if positional:

@@ -50,6 +50,7 @@ def test_the_config_derives_the_vocabulary_from_the_factor_sizes():
     (dict(factor_sizes=(8, 1)), "ints >= 2"), (dict(factor_sizes=(8, 2.5)), "ints >= 2"),
     (dict(factor_sizes="885"), "ints >= 2"), (dict(copy_offsets=1), "copy_offsets needs copy_prior"),
     (dict(copy_prior=True, copy_offsets=-1), "copy_offsets must be"),
+    (dict(copy_context=True), "copy_context needs copy_prior"),
 ])
 def test_bad_factor_settings_raise(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -192,3 +193,16 @@ def test_copy_context_sees_the_neighbours_copies():
     b_out = np.asarray(tr.heads(p, XCFG, x, moved)["video_logits"])
     assert not np.allclose(a_out[0, 2, 0], b_out[0, 2, 0])  # cell 0 sees its neighbour's copy
     np.testing.assert_array_equal(a_out[0, 2, 10], b_out[0, 2, 10])  # cell 10 is not next to cell 1
+
+
+def test_copy_context_works_without_offsets_too():
+    cfg = XCFG.replace(copy_offsets=0)
+    p = init(jax.random.key(0), cfg)
+    assert p["heads"]["video_copy_context_out"]["kernel"].shape[-1] == cfg.num_factored_vocabs
+    heads = dict(p["heads"])
+    heads["video_copy_context_out"] = dict(heads["video_copy_context_out"], kernel=jax.random.normal(
+        jax.random.key(5), heads["video_copy_context_out"]["kernel"].shape))
+    v, a, j, c = _inputs()
+    live = apply(dict(p, heads=heads), cfg, v, a, j, contact_tokens=c)["video_logits"]
+    start = apply(p, cfg, v, a, j, contact_tokens=c)["video_logits"]
+    assert not np.allclose(np.asarray(live), np.asarray(start))

@@ -4,7 +4,7 @@ import pytest
 
 from chronodreamer_jax.tokenizer import fsq
 from experiments.token_changes import (change_stats, level_digits, merge_stats, summary_lines, token_triples,
-                                      transition_accuracy, transition_table)
+                                      transition_accuracy, transition_table, triples_within_segments)
 
 LEVELS = (8, 8, 8, 5, 5, 5)
 
@@ -96,3 +96,10 @@ def test_lookup_table_breaks_ties_towards_the_copy_and_respects_segments():
         token_triples(np.zeros((4, 3), int), np.zeros(3, int))
     with pytest.raises(ValueError, match=">= 0"):
         token_triples(-np.ones((4, 3), int), np.zeros(4, int))
+
+
+def test_triples_within_segments_never_span_an_episode_change():
+    seg = np.array([0, 0, 0, 1, 1, 1, 1, 2])
+    # t = 2..7: (0,0,0) yes, (0,0,1) no, (0,1,1) no, (1,1,1) yes, (1,1,1) yes, (1,1,2) no
+    np.testing.assert_array_equal(triples_within_segments(seg), [True, False, False, True, True, False])
+    assert triples_within_segments(np.zeros(2)).shape == (0,)

@@ -166,6 +166,8 @@ class WorldModelConfig:
             bad(f"copy_offsets must be an int >= 0, got {self.copy_offsets!r}")
         if self.copy_offsets and not self.copy_prior:
             bad("copy_offsets needs copy_prior=True")
+        if self.copy_context and not self.copy_prior:
+            bad("copy_context needs copy_prior=True")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -447,33 +447,32 @@ class Heads(nn.Module):
                & (sources_BTSC >= 0)[..., None, None])  # (B,T,S,C,K,V)
         return jnp.sum(jnp.where(hit, gate_BTSCK[..., None], 0.0), axis=-3)
 
-    def _copy_bias(self, name, h_BTSD, source_BTS):
-        """``copy_prior``: gate g_k(h) (B,T,S,K) on the logit of each factor of ``source`` (-1: none);
-        with ``copy_offsets`` R, gates g_kr(h) (B,T,S,K,2R+1) on the logits of the factor values
-        source_k + r, r = -R..R (those inside the factor's range)."""
+    def _copy_bias(self, name, h_BTSD, source_BTS, with_context: bool = False):
+        """``copy_prior``: gates g_kr(h) (B,T,S,K,2R+1) on the logits of the factor values source_k + r,
+        r = -R..R (R = ``copy_offsets``; those inside the factor's range) of ``source`` (B,T,S; -1:
+        none); R = 0 is one gate g_k(h) on the logit of each factor of the source. ``with_context``
+        adds :meth:`_copy_context_gate` to the gates."""
         cfg = self.cfg
         K, R = cfg.num_factored_vocabs, cfg.copy_offsets
-        if R == 0:
-            gate_BTSK = nn.Dense(K, dtype=f32, name=name)(h_BTSD.astype(f32))
-            return self._gated_bias(gate_BTSK[..., None, :], source_BTS[..., None])
+        factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
         # (init: the copy's own value starts at copy_gate_init, its neighbours in value at 0; ``_init``)
         gate = nn.Dense(K * (2 * R + 1), dtype=f32, name=name)(h_BTSD.astype(f32))
-        if cfg.copy_context and name == "video_copy_gate":
-            gate = gate + self._copy_context_gate(source_BTS, h_BTSD, K * (2 * R + 1))
+        if with_context:
+            gate = gate + self._copy_context_gate(source_BTS, factors_BTSK, h_BTSD, K * (2 * R + 1))
         gate = gate.reshape(*source_BTS.shape, K, 2 * R + 1)
-        factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
         offset_BTSKV = jnp.arange(cfg.factored_vocab_size, dtype=jnp.int32) - factors_BTSK[..., None]
         near = (jnp.abs(offset_BTSKV) <= R) & (source_BTS >= 0)[..., None, None]
         picked = jnp.take_along_axis(gate, jnp.clip(offset_BTSKV + R, 0, 2 * R), axis=-1)
         return jnp.where(near, picked, 0.0)
 
-    def _copy_context_gate(self, source_BTS, h_BTSD, width):
-        """``copy_context``: an MLP of the hidden state, the copy's factor values (scaled to [0, 1])
-        and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width); zero at init."""
+    def _copy_context_gate(self, source_BTS, factors_BTSK, h_BTSD, width):
+        """``copy_context``: an MLP of the hidden state, the copy's factor values ``factors_BTSK``
+        (scaled to [0, 1]) and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width);
+        zero at init."""
         cfg = self.cfg
         sizes_K = jnp.asarray(cfg.radix, f32)
         valid_BTS = source_BTS >= 0
-        own = factorize(jnp.maximum(source_BTS, 0), cfg).astype(f32)  # (B,T,S,K)
+        own = factors_BTSK.astype(f32)
         nb_ids = grid_neighbours(source_BTS, cfg)  # (B,T,S,8), -1 off the grid / none
         nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
         nb = jnp.where(((nb_ids >= 0) & valid_BTS[..., None])[..., None], nb, 0.0)
@@ -513,7 +512,8 @@ class Heads(nn.Module):
             if copy_BTS is None:
                 raise ValueError("this world model has copy_prior=True: its heads need the copy sources "
                                  "(copy_sources(...) of the input tokens)")
-            video = video + self._copy_bias("video_copy_gate", h[:, :, 1:], copy_BTS["video"])
+            video = video + self._copy_bias("video_copy_gate", h[:, :, 1:], copy_BTS["video"],
+                                            with_context=cfg.copy_context)
             if cfg.copy_neighbours:
                 video = video + self._neighbour_bias(h[:, :, 1:], copy_BTS["video_neighbours"])
             if cfg.contact_input:
