@@ -65,6 +65,10 @@ if want data; then
     | grep -v -i warp | tr '\r' '\n' | grep -v '^ *$' | tail -80 > "$out/data.log"
   echo "data stopped at $SECONDS s" | tee -a "$log"; ls -la "$data_out" | tee "$out/data_ls.txt"
   grep -v "frame/s\]$" "$out/data.log" | tail -30; tail -2 "$out/data.log"
-  timeout 28 python3 -m data_gen.validate "$data_out" --no-crc 2>&1 | tail -40 | tee "$out/data_validate.txt"
+  # The validator gets what is left of the call (at least 28 s): 28 s did not cover 200 paper
+  # episodes (1.2 GB) on an H100 in the eleventh session, which left the file empty.
+  left=$(( ${DATA_UNTIL_S:-560} + 10 - SECONDS )); [ "$left" -lt 28 ] && left=28
+  timeout "$left" python3 -m data_gen.validate "$data_out" --no-crc 2>&1 | tail -40 | tee "$out/data_validate.txt"
+  [ -s "$out/data_validate.txt" ] || echo "validator printed nothing within $left s" | tee "$out/data_validate.txt"
 fi
 exit 0

@@ -34,6 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from chronodreamer_jax import model as wm
 from chronodreamer_jax import train_utils
 from chronodreamer_jax.config import apply_overrides
+from chronodreamer_jax.model.step_prior import pretrain_step_prior, step_prior_triples
 from chronodreamer_jax.data.windows import (
     LoaderConfig, WindowLoader, split_archives, streams_from_dataset, synthetic_streams,
 )
@@ -193,9 +194,22 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
     loader, held_out = build_data(config, model_cfg, process_index, process_count)
     optimizer = train_utils.build_optimizer(config["optim"], total_steps)
     seed = config["train"]["seed"]
+    prior_info: dict = {}
 
     def init_state():
         params = wm.init(jax.random.PRNGKey(seed), model_cfg)
+        epochs = config["train"]["step_prior_epochs"]
+        if epochs and not model_cfg.step_prior:
+            raise ValueError("train.step_prior_epochs needs a model with model.step_prior=true")
+        # (init_state is also the restore template: a run that resumes restores its fitted prior)
+        if epochs and not (resume and manager.latest_step() is not None):
+            t0 = time.perf_counter()
+            video, actions = step_prior_triples(loader.streams)
+            params, prior_losses = pretrain_step_prior(jax.random.PRNGKey(seed + 2), params, model_cfg, video,
+                                                       actions, epochs=epochs)
+            prior_info.update(epochs=epochs, triples=len(video), seconds=time.perf_counter() - t0, losses=prior_losses)
+            print(f"step prior: {epochs} epochs over {len(video):,} triples in {prior_info['seconds']:.1f} s, "
+                  f"loss {prior_losses[0]:.3f} -> {prior_losses[-1]:.3f}", flush=True)
         return train_utils.make_state(params, optimizer.init(params), 0, {"next_batch": np.asarray(0, np.int64)})
 
     manager = train_utils.build_checkpoint_manager(os.path.join(out_dir, "checkpoints"),
@@ -264,7 +278,7 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
                    devices=mesh.shape["data"], device_kind=jax.devices()[0].device_kind,
                    losses=losses, wall_s=time.perf_counter() - run_t0, resumed_from=start_step if resumed else None,
                    windows=loader.num_windows, future_contact_fraction=loader.future_contact_fraction,
-                   held_out_archives=[s.name for s in held_out])
+                   held_out_archives=[s.name for s in held_out], step_prior_pretraining=prior_info or None)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
     return summary

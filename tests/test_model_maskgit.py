@@ -64,6 +64,31 @@ def test_case2_mask_probabilities_rise_after_boundary():
     assert abs(float(np.mean(case2)) - CFG.non_mlm_prob) < 0.015
 
 
+def test_next_frame_case_masks_whole_frames_after_the_boundary():
+    """next_frame_prob: that share of samples has clean frames < t* and fully masked frames >= t*
+    (t* ~ U{T_h..T-1}); the others keep the paper's draws exactly (the case has its own key)."""
+    base = WorldModelConfig.tiny(T=8, num_history_frames=3, max_corruption_rate=0.0)
+    cfg = base.replace(next_frame_prob=0.3)
+    p_base, _ = mask_probabilities(jax.random.key(6), base, 20000, 8, 3)
+    p_BT, _ = mask_probabilities(jax.random.key(6), cfg, 20000, 8, 3)
+    p_base, p_BT = np.asarray(p_base), np.asarray(p_BT)
+    changed = np.any(p_BT != p_base, axis=1)
+    assert abs(changed.mean() - 0.3) < 0.02
+    np.testing.assert_array_equal(p_BT[~changed], p_base[~changed])
+    rows = p_BT[changed]
+    assert set(np.unique(rows)) == {0.0, 1.0}  # whole frames, masked or clean
+    assert np.all(np.diff(rows, axis=1) >= 0) and not rows[:, :3].any() and rows[:, -1].all()
+    t_star = rows.argmax(1)
+    assert t_star.min() == 3 and t_star.max() == 7
+    assert np.all(np.abs(np.bincount(t_star, minlength=8)[3:] / len(t_star) - 0.2) < 0.03)
+    tokens = np.random.default_rng(0).integers(0, cfg.vocab_size, (2000, cfg.T, cfg.S)).astype(np.int32)
+    inputs, mask = jax.jit(lambda k, t: corrupt_and_mask(k, cfg.replace(next_frame_prob=1.0), t))(
+        jax.random.key(4), tokens)
+    per_frame = np.asarray(mask).mean(-1)  # (B, T): 0 or 1 only
+    assert set(np.unique(per_frame)) == {0.0, 1.0} and not per_frame[:, :3].any() and per_frame[:, -1].all()
+    np.testing.assert_array_equal(np.asarray(inputs)[~np.asarray(mask)], tokens[~np.asarray(mask)])
+
+
 def test_corrupt_and_mask_realizes_the_probabilities():
     cfg = WorldModelConfig.tiny(non_mlm_prob=0.0, max_corruption_rate=0.0)
     tokens = np.random.default_rng(0).integers(0, cfg.vocab_size, (4000, cfg.T, cfg.S)).astype(np.int32)

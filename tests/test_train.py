@@ -147,6 +147,28 @@ def test_killed_and_resumed_run_gives_the_same_losses(tmp_path):
     assert {"loss", "tokens_per_s", "data_wait_s", "acc_video"} <= set(records[-1])
 
 
+def test_step_prior_pretraining_runs_before_the_first_step_and_resumes_exactly(tmp_path):
+    def config(steps):
+        c = _tiny_config(steps=steps, step_prior_epochs=3)
+        c["model"].update(copy_prior=True, copy_offsets=1, step_prior=True, step_prior_hidden=16)
+        return c
+
+    full = train_mod.train(config(4), str(tmp_path / "full"), progress=False)
+    info = full["step_prior_pretraining"]
+    assert info["epochs"] == 3 and info["triples"] > 0 and info["losses"][-1] < info["losses"][0]
+    records = [json.loads(l) for l in open(tmp_path / "full" / "metrics.jsonl")]
+    assert all(r["loss_step_prior"] > 0 for r in records)
+    part = train_mod.train(config(4), str(tmp_path / "part"), stop_after=2, progress=False)
+    rest = train_mod.train(config(4), str(tmp_path / "part"), resume=True, progress=False)
+    assert rest["step_prior_pretraining"] is None  # the resumed run restores the prior, no second fit
+    losses = dict(part["losses"]) | dict(rest["losses"])
+    np.testing.assert_allclose([losses[s] for s in range(1, 5)], [dict(full["losses"])[s] for s in range(1, 5)],
+                               rtol=1e-6)
+    bad = _tiny_config(steps=1, step_prior_epochs=1)
+    with pytest.raises(ValueError, match="step_prior_epochs needs a model with model.step_prior"):
+        train_mod.train(bad, str(tmp_path / "bad"), progress=False)
+
+
 def test_unknown_override_is_an_error():
     with pytest.raises(ValueError, match="unknown config key 'train.batchsize'"):
         train_mod.build_config("demo", ["train.batchsize=4"])

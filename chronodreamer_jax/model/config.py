@@ -57,6 +57,9 @@ class WorldModelConfig:
     num_history_frames: int = 8  # T_h: frames given as context; joints of later frames are unknown
     max_corruption_rate: float = 0.2  # r: random per-factor token corruption at rate r * u
     non_mlm_prob: float = 0.5  # rho_non_mlm: probability of the autoregressive-style masking case
+    # Not in the paper: the share of samples whose frames t >= t* are all masked (clean history,
+    # then a fully masked frame: the next-frame question the evaluation asks); 0 = the paper's mix.
+    next_frame_prob: float = 0.0
     contact_loss_weight: float = 2.0
     joint_loss_weight: float = 1.0
     # Numerics and performance.
@@ -121,6 +124,20 @@ class WorldModelConfig:
     # differences to its 8 grid neighbours' copies, through a small MLP whose output starts at zero
     # (experiments.step_probe's "own" and "nb" inputs). Off in every preset.
     copy_context: bool = False
+    # With copy_context, the context MLP also sees the copy's own step (its factor values minus those
+    # of the token it copied in turn, the same position's latest visible token before the copy's
+    # frame) and its 8 grid neighbours' steps: experiments.step_probe's "hist" and "nbh" inputs.
+    copy_steps: bool = False
+    # With copy_offsets >= 1: a local step prior, experiments.step_probe inside the model. An MLP
+    # (two hidden layers of ``step_prior_hidden``) of the copy's factor values, its 8 neighbours'
+    # differences, its own and its neighbours' steps from its own copy, the actions of t-1 and t
+    # and the cell gives per factor the log-odds of stepping -1 / +1 against staying, added to the
+    # copy gates (zero at init). Besides the masked loss it is trained on every clean frame triple
+    # of the batch (weight ``step_prior_weight``), the probe's question, which the masked loss asks
+    # too seldom for a CPU budget. Off in every preset.
+    step_prior: bool = False
+    step_prior_hidden: int = 256
+    step_prior_weight: float = 1.0
 
     def __post_init__(self):
         def bad(msg):
@@ -168,12 +185,23 @@ class WorldModelConfig:
             bad("copy_offsets needs copy_prior=True")
         if self.copy_context and not self.copy_prior:
             bad("copy_context needs copy_prior=True")
+        if self.copy_steps and not self.copy_context:
+            bad("copy_steps needs copy_context=True")
+        if self.step_prior and not (self.copy_prior and self.copy_offsets >= 1):
+            bad("step_prior needs copy_prior=True and copy_offsets >= 1")
+        if self.step_prior and math.isqrt(self.S) ** 2 != self.S:
+            bad(f"step_prior needs a square token grid, S={self.S}")
+        if not isinstance(self.step_prior_hidden, int) or self.step_prior_hidden < 1 or self.step_prior_weight < 0:
+            bad(f"step_prior_hidden must be an int >= 1 and step_prior_weight >= 0, got "
+                f"{self.step_prior_hidden!r}, {self.step_prior_weight!r}")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:
             bad(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.max_corruption_rate <= 1.0 or not 0.0 <= self.non_mlm_prob <= 1.0:
             bad("max_corruption_rate and non_mlm_prob must be in [0, 1]")
+        if not 0.0 <= self.next_frame_prob <= 1.0:
+            bad(f"next_frame_prob must be in [0, 1], got {self.next_frame_prob}")
 
     # Derived quantities.
     @property

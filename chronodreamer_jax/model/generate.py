@@ -185,7 +185,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                 copy = None
                 if cfg.copy_prior:
                     copy = jax.tree_util.tree_map(lambda a: frame_slice(a, t), tr.copy_sources(
-                        cfg, seq_BTS, contact_BTS, history_frames=Th))
+                        cfg, seq_BTS, contact_BTS, history_frames=Th, actions_BTA=actions_BTA))
                 return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t), copy))
 
             out = decode(logits_fn, jax.random.fold_in(key, t))
@@ -204,22 +204,28 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         # The copy prior's sources of a future frame t: frame t-1's final tokens (always fully
         # decoded) and the last prompt frame's contact, i.e. copy_sources of the whole sequence.
         last_contact_B1S = maybe(lambda c: c[:, -1:].astype(jnp.int32), prompt_contact_BHS)
-        def copy_of(prev_B1S):
+        step_actions_BT2A = tr.copy_step_actions(actions_BTA) if cfg.step_prior else None
+
+        def copy_of(prev_B1S, prev2_B1S, t):
             sources = {"video": prev_B1S, "contact": last_contact_B1S}
             if cfg.copy_neighbours:
                 sources["video_neighbours"] = tr.grid_neighbours(prev_B1S, cfg)
+            if cfg.copy_steps or cfg.step_prior:  # the copy's own copy: frame t-2's tokens (-1 before the prompt)
+                sources["video_prev"] = prev2_B1S
+            if cfg.step_prior:
+                sources["step_actions"] = frame_slice(step_actions_BT2A, t)
             return sources
         two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
 
         def frame(carry, j):
-            cache, prev_BS = carry
+            cache, prev_BS, prev2_BS = carry
             t = Th + j
             # One 2-frame pass: frame t-1 with its final tokens (its keys/values go into the cache)
             # and frame t fully masked (step 0's logits: that input does not depend on any sample).
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
             # (frame t-1's own logits are discarded: its copy sources are left "none".)
             copy_B2S = jax.tree_util.tree_map(lambda a: jnp.concatenate([jnp.full_like(a, -1), a], axis=1),
-                                              copy_of(prev_BS[:, None]))  # (a None contact stays None)
+                                              copy_of(prev_BS[:, None], prev2_BS[:, None], t))  # (None stays None)
             outputs, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
                                           two_slice(joints_BTJ, t), t - 1, history_frames=Th,
                                           contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
@@ -228,7 +234,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             first = jax.tree_util.tree_map(lambda a: a[:, 1:], outputs)
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
-            copy_B1S = copy_of(prev_BS[:, None])
+            copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
@@ -239,9 +245,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # while loop around the model takes the key/value cache as a loop operand, and XLA
             # copied it (an H100: 432 copies of 67 MB per call, 10 ms; 32 once unrolled).
             out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first), unroll_max=2)
-            return (cache, out["video_tokens"]), out
+            return (cache, out["video_tokens"], prev_BS), out
 
-        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1]), jnp.arange(num_frames))
+        prev2_BS = prompt_video_BHS[:, -2] if Th > 1 else jnp.full((B, S), -1, jnp.int32)
+        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1], prev2_BS.astype(jnp.int32)),
+                               jnp.arange(num_frames))
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
 
 

@@ -12,6 +12,10 @@ Masking (paper, "Masking Strategy"), per sample:
   * Case 2 (prob. rho_non_mlm = 0.5): a boundary t* ~ U{T_h, ..., T-1}; frames < t* unmasked; frames
     t >= t* mask with a probability rising linearly from p0 = cos(pi/2 u) at t* to 1 at T-1:
     p_t = p0 + (1 - p0) (t - t*) / max(T - 1 - t*, 1)   (u ~ U(0, 1) per sample).
+  * Case 3 (not in the paper; prob. ``cfg.next_frame_prob``, default 0, taking precedence over the
+    other two): the same boundary t*, frames t >= t* fully masked: clean history, then the
+    next-frame question the evaluation asks. Drawn from its own key, so with 0 the draws of the
+    paper's cases are unchanged.
 Losses: factorized cross-entropy (sum over K) averaged over masked positions for video and for
 contact tokens, MSE of the joints (squared L2 over J) averaged over future frames t >= T_h; total
 L_video + w_contact L_contact + w_joint L_joint.
@@ -27,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax.model.config import WorldModelConfig
-from chronodreamer_jax.model.transformer import (check_inputs, check_tokens, copy_sources, factorize, heads, trunk,
-                                                 unfactorize)
+from chronodreamer_jax.model.transformer import (StepPrior, check_inputs, check_tokens, copy_sources, copy_step_actions,
+                                                 factorize, heads, step_prior_features, trunk, unfactorize)
 
 f32 = jnp.float32
 
@@ -61,12 +65,25 @@ def _mask_probabilities_from(u_BX, cfg: WorldModelConfig, num_frames: int, histo
     return jnp.where(case2_B[:, None], p2_BT, p1_BT), case2_B
 
 
+def _with_next_frame_case(key, p_BT, u_BX, cfg: WorldModelConfig, num_frames: int, history_frames: int):
+    """Case 3 (``cfg.next_frame_prob``): frames >= the case-2 boundary t* fully masked, earlier clean."""
+    if not cfg.next_frame_prob:
+        return p_BT
+    case3_B = jax.random.uniform(jax.random.fold_in(key, 3), (p_BT.shape[0],)) < cfg.next_frame_prob
+    span = num_frames - history_frames
+    tstar_B1 = history_frames + jnp.minimum((u_BX[:, -2:-1] * span).astype(jnp.int32), span - 1)
+    p3_BT = (jnp.arange(num_frames)[None] >= tstar_B1).astype(p_BT.dtype)
+    return jnp.where(case3_B[:, None], p3_BT, p_BT)
+
+
 def mask_probabilities(key, cfg: WorldModelConfig, batch: int, num_frames: int, history_frames: int):
-    """Per-sample, per-frame masking probabilities (B, T) and the case-2 flags (B,) (see module doc)."""
+    """Per-sample, per-frame masking probabilities (B, T) and the case-2 flags (B,) (see module doc;
+    a case-3 sample keeps its case-2 flag, the draw it would have had)."""
     if not 1 <= history_frames < num_frames:
         raise ValueError(f"history_frames={history_frames} must be in [1, T={num_frames})")
     u_BX = jax.random.uniform(key, (batch, num_frames + 3))
-    return _mask_probabilities_from(u_BX, cfg, num_frames, history_frames)
+    p_BT, case2_B = _mask_probabilities_from(u_BX, cfg, num_frames, history_frames)
+    return _with_next_frame_case(key, p_BT, u_BX, cfg, num_frames, history_frames), case2_B
 
 
 def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None):
@@ -82,6 +99,7 @@ def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None
     rate = cfg.max_corruption_rate * u_sample[0, 0]  # r * u, u once per batch
     corrupted_BTS = _corrupt_with(u_token[..., :K], u_token[..., K:2 * K], cfg, tokens_BTS, rate)
     p_BT, _ = _mask_probabilities_from(u_sample[:, 1:], cfg, T, history_frames)
+    p_BT = _with_next_frame_case(k_sample, p_BT, u_sample[:, 1:], cfg, T, history_frames)
     mask_BTS = u_token[..., -1] < p_BT[..., None]
     return jnp.where(mask_BTS, cfg.mask_id, corrupted_BTS), mask_BTS
 
@@ -147,6 +165,25 @@ def _loss(params, batch, key, *, cfg, train, history_frames):
     inputs_BTS, mask_BTS = corrupt_and_mask(k_mask, cfg, batch["video_tokens"], history_frames)
     x_BTPD = trunk(params, cfg, inputs_BTS, batch["actions"], batch["joints"], train=train, key=k_dropout,
                    history_frames=history_frames, contact_tokens_BTS=batch["contact_tokens"])
-    copy = (copy_sources(cfg, inputs_BTS, batch["contact_tokens"], history_frames=history_frames)
-            if cfg.copy_prior else None)
-    return masked_losses(heads(params, cfg, x_BTPD, copy), batch, mask_BTS, cfg, history_frames)
+    copy = (copy_sources(cfg, inputs_BTS, batch["contact_tokens"], history_frames=history_frames,
+                         actions_BTA=batch["actions"]) if cfg.copy_prior else None)
+    loss, metrics = masked_losses(heads(params, cfg, x_BTPD, copy), batch, mask_BTS, cfg, history_frames)
+    if cfg.step_prior:
+        step_loss = step_prior_loss(params, cfg, batch["video_tokens"], batch["actions"])
+        loss = loss + cfg.step_prior_weight * step_loss
+        metrics = dict(metrics, loss=loss, loss_step_prior=step_loss)
+    return loss, metrics
+
+
+def step_prior_loss(params, cfg: WorldModelConfig, video_BTS, actions_BTA):
+    """``step_prior``'s own loss: on every clean triple (t-2, t-1, t), t >= 2, of the batch, the
+    cross-entropy of each factor's step from t-1 to t (clipped to -1..1) under the prior's logits
+    from frames t-1 and t-2 and the actions, summed over factors, averaged over positions
+    (``experiments.step_probe``'s objective)."""
+    video_BTS = jnp.asarray(video_BTS, jnp.int32)
+    source, prev, target = video_BTS[:, 1:-1], video_BTS[:, :-2], video_BTS[:, 2:]
+    feats = step_prior_features(cfg, source, prev, copy_step_actions(actions_BTA)[:, 2:])
+    logits = StepPrior(cfg).apply({"params": params["heads"]["video_step_prior"]}, feats)
+    step = jnp.clip(factorize(target, cfg) - factorize(source, cfg), -1, 1) + 1
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.take_along_axis(logp, step[..., None], axis=-1)[..., 0].sum(-1).mean()

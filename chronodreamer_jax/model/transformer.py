@@ -433,6 +433,66 @@ class STBlock(nn.Module):
         return self._ffn(x_BCPD, False), (k, v)
 
 
+def _grid_shift(values_BTSC):
+    """``(B, T, S, C)`` values on the token grid -> ``(B, T, S, 8 C)``: the 8 grid neighbours' values
+    (:data:`GRID_NEIGHBOURS` order), 0 off the grid."""
+    B, T, S, C = values_BTSC.shape
+    side = int(round(S ** 0.5))
+    grid = jnp.pad(values_BTSC.reshape(B, T, side, side, C), ((0, 0), (0, 0), (1, 1), (1, 1), (0, 0)))
+    return jnp.concatenate([grid[:, :, 1 + dy:1 + dy + side, 1 + dx:1 + dx + side].reshape(B, T, S, C)
+                            for dy, dx in GRID_NEIGHBOURS], axis=-1)
+
+
+def step_prior_features(cfg: WorldModelConfig, source_BTS, prev_BTS, actions_BT2A):
+    """The step prior's inputs per position (B, T, S, F), as ``experiments.step_probe``'s: the copy
+    ``source_BTS``'s factor values scaled to [0, 1] (-1 where none), its 8 grid neighbours' values
+    minus its own, its own step from ``prev_BTS`` (the token it copied; -1: none, step 0) and its
+    neighbours' steps (differences scaled by the largest factor size), the actions of t-1 and t
+    ``actions_BT2A`` and the cell's row and column in [0, 1)."""
+    sizes_K = jnp.asarray(cfg.radix, f32)
+    B, T, S = source_BTS.shape
+    valid = source_BTS >= 0
+    own = factorize(jnp.maximum(source_BTS, 0), cfg).astype(f32)
+    nb_ids = grid_neighbours(source_BTS, cfg)
+    nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
+    nb = jnp.where(((nb_ids >= 0) & valid[..., None])[..., None], nb, 0.0).reshape(B, T, S, -1)
+    known = valid & (prev_BTS >= 0)
+    step = jnp.where(known[..., None], own - factorize(jnp.maximum(prev_BTS, 0), cfg).astype(f32), 0.0)
+    side = int(round(S ** 0.5))
+    cell = jnp.stack(jnp.meshgrid(jnp.arange(side) / side, jnp.arange(side) / side, indexing="ij"), -1)
+    return jnp.concatenate([jnp.where(valid[..., None], own / (sizes_K - 1), -1.0), nb / sizes_K.max(),
+                            step / sizes_K.max(), _grid_shift(step) / sizes_K.max(),
+                            jnp.broadcast_to(actions_BT2A.astype(f32)[:, :, None], (B, T, S, actions_BT2A.shape[-1])),
+                            jnp.broadcast_to(cell.reshape(1, 1, S, 2), (B, T, S, 2))], axis=-1)
+
+
+class StepPrior(nn.Module):
+    """``step_prior``: features (B,T,S,F) -> per factor the logits of the steps -1, 0, +1 (B,T,S,K,3);
+    the output layer starts at zero."""
+
+    cfg: WorldModelConfig
+
+    @nn.compact
+    def __call__(self, feats_BTSF):
+        cfg = self.cfg
+        h = jax.nn.gelu(nn.Dense(cfg.step_prior_hidden, dtype=f32, name="in")(feats_BTSF))
+        h = jax.nn.gelu(nn.Dense(cfg.step_prior_hidden, dtype=f32, name="mid")(h))
+        out = nn.Dense(3 * cfg.num_factored_vocabs, dtype=f32, kernel_init=nn.initializers.zeros, name="out")(h)
+        return out.reshape(*feats_BTSF.shape[:-1], cfg.num_factored_vocabs, 3)
+
+
+def step_prior_log_odds(cfg: WorldModelConfig, step_logits_BTSK3):
+    """Step logits -> the log-odds of -1 / 0 / +1 against staying (the middle entry is 0)."""
+    return step_logits_BTSK3 - step_logits_BTSK3[..., 1:2]
+
+
+def copy_step_actions(actions_BTA):
+    """``(B, T, A)`` actions -> ``(B, T, 2A)``: per frame t the actions of t-1 (0 for t = 0) and t."""
+    actions_BTA = jnp.asarray(actions_BTA, f32)
+    before = jnp.concatenate([jnp.zeros_like(actions_BTA[:, :1]), actions_BTA[:, :-1]], axis=1)
+    return jnp.concatenate([before, actions_BTA], axis=-1)
+
+
 class Heads(nn.Module):
     """Final LayerNorm; video and contact logits (K*V_f) per video position, joints per control token."""
 
@@ -447,28 +507,37 @@ class Heads(nn.Module):
                & (sources_BTSC >= 0)[..., None, None])  # (B,T,S,C,K,V)
         return jnp.sum(jnp.where(hit, gate_BTSCK[..., None], 0.0), axis=-3)
 
-    def _copy_bias(self, name, h_BTSD, source_BTS, with_context: bool = False):
+    def _copy_bias(self, name, h_BTSD, source_BTS, with_context: bool = False, prev_source_BTS=None,
+                   step_actions_BT2A=None):
         """``copy_prior``: gates g_kr(h) (B,T,S,K,2R+1) on the logits of the factor values source_k + r,
         r = -R..R (R = ``copy_offsets``; those inside the factor's range) of ``source`` (B,T,S; -1:
         none); R = 0 is one gate g_k(h) on the logit of each factor of the source. ``with_context``
-        adds :meth:`_copy_context_gate` to the gates."""
+        adds :meth:`_copy_context_gate` to the gates (``prev_source_BTS``: the copy's own copy, with
+        ``copy_steps`` and ``step_prior``); ``step_actions_BT2A`` (``step_prior``): the actions of
+        t-1 and t, the prior's last input."""
         cfg = self.cfg
         K, R = cfg.num_factored_vocabs, cfg.copy_offsets
         factors_BTSK = factorize(jnp.maximum(source_BTS, 0), cfg)
         # (init: the copy's own value starts at copy_gate_init, its neighbours in value at 0; ``_init``)
         gate = nn.Dense(K * (2 * R + 1), dtype=f32, name=name)(h_BTSD.astype(f32))
         if with_context:
-            gate = gate + self._copy_context_gate(source_BTS, factors_BTSK, h_BTSD, K * (2 * R + 1))
+            gate = gate + self._copy_context_gate(source_BTS, factors_BTSK, h_BTSD, K * (2 * R + 1),
+                                                  prev_source_BTS)
         gate = gate.reshape(*source_BTS.shape, K, 2 * R + 1)
+        if step_actions_BT2A is not None:  # the step prior's log-odds on the offsets -1, 0, +1
+            feats = step_prior_features(cfg, source_BTS, prev_source_BTS, step_actions_BT2A)
+            odds = step_prior_log_odds(cfg, StepPrior(cfg, name="video_step_prior")(feats))
+            gate = gate + jnp.pad(odds, [(0, 0)] * 4 + [(R - 1, R - 1)])
         offset_BTSKV = jnp.arange(cfg.factored_vocab_size, dtype=jnp.int32) - factors_BTSK[..., None]
         near = (jnp.abs(offset_BTSKV) <= R) & (source_BTS >= 0)[..., None, None]
         picked = jnp.take_along_axis(gate, jnp.clip(offset_BTSKV + R, 0, 2 * R), axis=-1)
         return jnp.where(near, picked, 0.0)
 
-    def _copy_context_gate(self, source_BTS, factors_BTSK, h_BTSD, width):
+    def _copy_context_gate(self, source_BTS, factors_BTSK, h_BTSD, width, prev_source_BTS=None):
         """``copy_context``: an MLP of the hidden state, the copy's factor values ``factors_BTSK``
         (scaled to [0, 1]) and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width);
-        zero at init."""
+        zero at init. With ``copy_steps`` also the copy's step from ``prev_source_BTS`` (the token
+        it copied in turn; -1: none, step 0) and its 8 neighbours' steps."""
         cfg = self.cfg
         sizes_K = jnp.asarray(cfg.radix, f32)
         valid_BTS = source_BTS >= 0
@@ -476,8 +545,13 @@ class Heads(nn.Module):
         nb_ids = grid_neighbours(source_BTS, cfg)  # (B,T,S,8), -1 off the grid / none
         nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
         nb = jnp.where(((nb_ids >= 0) & valid_BTS[..., None])[..., None], nb, 0.0)
-        feats = jnp.concatenate([jnp.where(valid_BTS[..., None], own / (sizes_K - 1), -1.0),
-                                 nb.reshape(*nb.shape[:-2], -1) / sizes_K.max(), h_BTSD.astype(f32)], axis=-1)
+        parts = [jnp.where(valid_BTS[..., None], own / (sizes_K - 1), -1.0), nb.reshape(*nb.shape[:-2], -1) / sizes_K.max()]
+        if cfg.copy_steps:
+            known = valid_BTS & (prev_source_BTS >= 0)
+            step = own - factorize(jnp.maximum(prev_source_BTS, 0), cfg).astype(f32)
+            step_BTSK = jnp.where(known[..., None], step, 0.0)
+            parts += [step_BTSK / sizes_K.max(), _grid_shift(step_BTSK) / sizes_K.max()]
+        feats = jnp.concatenate(parts + [h_BTSD.astype(f32)], axis=-1)
         hidden = jax.nn.gelu(nn.Dense(128, dtype=f32, name="video_copy_context_in")(feats))
         return nn.Dense(width, dtype=f32, name="video_copy_context_out")(hidden)
 
@@ -512,8 +586,13 @@ class Heads(nn.Module):
             if copy_BTS is None:
                 raise ValueError("this world model has copy_prior=True: its heads need the copy sources "
                                  "(copy_sources(...) of the input tokens)")
+            if (cfg.copy_steps or cfg.step_prior) and "video_prev" not in copy_BTS:
+                raise ValueError("this model's copy gate needs copy_sources(...)['video_prev'] (copy_steps / step_prior)")
+            if cfg.step_prior and "step_actions" not in copy_BTS:
+                raise ValueError("a step_prior model's copy gate needs copy_sources(..., actions_BTA=...)['step_actions']")
             video = video + self._copy_bias("video_copy_gate", h[:, :, 1:], copy_BTS["video"],
-                                            with_context=cfg.copy_context)
+                                            with_context=cfg.copy_context, prev_source_BTS=copy_BTS.get("video_prev"),
+                                            step_actions_BT2A=copy_BTS.get("step_actions") if cfg.step_prior else None)
             if cfg.copy_neighbours:
                 video = video + self._neighbour_bias(h[:, :, 1:], copy_BTS["video_neighbours"])
             if cfg.contact_input:
@@ -532,13 +611,19 @@ def last_visible_tokens(tokens_BTS, *, mask_id: int, prev_BS=None):
     s is not ``mask_id`` (``prev_BS``, when given, is a frame before frame 0), -1 where there is none
     (int32). What a copy of the visible past can see: the copy prior's source and the evaluation's
     copy-visible baseline."""
+    return _last_visible(tokens_BTS, mask_id, prev_BS)[0]
+
+
+def _last_visible(tokens_BTS, mask_id: int, prev_BS=None):
+    """:func:`last_visible_tokens` and the frame each came from (B, T, S): -1 for ``prev_BS``, -2 for none."""
     tokens_BTS = jnp.asarray(tokens_BTS, jnp.int32)
     B, T, S = tokens_BTS.shape
     first_BS = jnp.full((B, S), mask_id, jnp.int32) if prev_BS is None else jnp.asarray(prev_BS, jnp.int32)
     ext_BTS = jnp.concatenate([first_BS[:, None], tokens_BTS], axis=1)  # frame t is ext[t + 1]
     seen_BTS = jnp.where(ext_BTS != mask_id, jnp.arange(T + 1)[None, :, None], -1)
     latest_BTS = jax.lax.cummax(seen_BTS, axis=1)[:, :-1]  # latest visible ext index <= t, i.e. frame < t
-    return jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
+    ids = jnp.where(latest_BTS >= 0, jnp.take_along_axis(ext_BTS, jnp.maximum(latest_BTS, 0), axis=1), -1)
+    return ids, jnp.where(latest_BTS >= 0, latest_BTS - 1, -2)
 
 
 GRID_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (dy, dx)
@@ -556,18 +641,30 @@ def grid_neighbours(ids_BTS, cfg: WorldModelConfig):
 
 
 def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=None, *, history_frames=None,
-                 prev_video_BS=None):
+                 prev_video_BS=None, actions_BTA=None):
     """What the ``copy_prior`` points at per position of frames t = 0..T-1 (ids, -1 for none).
 
     "video" (B, T, S): the token at the same position in the latest frame t' < t where it is not
     masked (``prev_video_BS``, when given, is a frame before frame 0). "video_neighbours"
     (B, T, S, 8), only with ``cfg.copy_neighbours``: "video" of the 8 grid neighbours. "contact" (B, T, S), only with
     ``cfg.contact_input``: the contact token of frame min(t, T_h) - 1, the last frame whose contact is
-    known before t. Both read only frames < t, so the prior keeps the model causal.
+    known before t. "video_prev" (B, T, S), only with ``cfg.copy_steps``: the copy's own copy, i.e.
+    "video" of the frame "video" came from (-1 where that is ``prev_video_BS`` or none). All read
+    only frames < t, so the prior keeps the model causal. "step_actions" (B, T, 2A), only with
+    ``cfg.step_prior`` (needs ``actions_BTA``): :func:`copy_step_actions`.
     """
     history_frames = cfg.num_history_frames if history_frames is None else history_frames
     T = jnp.shape(video_tokens_BTS)[1]
-    out = {"video": last_visible_tokens(video_tokens_BTS, mask_id=cfg.mask_id, prev_BS=prev_video_BS)}
+    video_BTS, frame_BTS = _last_visible(video_tokens_BTS, cfg.mask_id, prev_video_BS)
+    out = {"video": video_BTS}
+    if cfg.step_prior:
+        if actions_BTA is None:
+            raise ValueError("copy_sources: a step_prior model's copy prior needs the actions (actions_BTA)")
+        out["step_actions"] = copy_step_actions(actions_BTA)
+    if cfg.copy_steps or cfg.step_prior:
+        # The copy's own copy: the source of the copy's frame (none when the copy is prev_video_BS).
+        prev_BTS = jnp.take_along_axis(video_BTS, jnp.maximum(frame_BTS, 0), axis=1)
+        out["video_prev"] = jnp.where(frame_BTS >= 0, prev_BTS, -1)
     if cfg.copy_neighbours:
         out["video_neighbours"] = grid_neighbours(out["video"], cfg)
     if cfg.contact_input:
@@ -602,6 +699,7 @@ def param_shapes(cfg: WorldModelConfig) -> Params:
             jax.random.split(k_blocks, cfg.num_layers))
         table = embed["factor_embed"] if cfg.tie_video_head else None
         copy = {"video": jnp.zeros((1, 1, 1), jnp.int32), "contact": jnp.zeros((1, 1, 1), jnp.int32),
+                "video_prev": jnp.zeros((1, 1, 1), jnp.int32), "step_actions": jnp.zeros((1, 1, 2 * cfg.action_dim)),
                 "video_neighbours": jnp.zeros((1, 1, 1, len(GRID_NEIGHBOURS)), jnp.int32)}
         return {"embed": embed, "blocks": blocks, "heads": Heads(cfg).init(k_heads, dummy, table, copy)["params"]}
 
@@ -645,7 +743,8 @@ def _init(key, cfg: WorldModelConfig) -> Params:
         offset += size
         if name == "scale":
             leaves.append(jnp.ones(leaf.shape, f32))
-        elif "video_neighbour_gate" in modules or "video_copy_context_out" in modules:  # start at 0: no change
+        elif ("video_neighbour_gate" in modules or "video_copy_context_out" in modules
+              or {"video_step_prior", "out"} <= modules):  # start at 0: no change
             leaves.append(jnp.zeros(leaf.shape, f32))
         elif modules & _COPY_GATE_MODULES and name == "bias":  # the gate starts constant: copy_gate_init
             # on the copy's own factor value (with copy_offsets R, the middle of each 2R+1), 0 elsewhere
@@ -815,7 +914,8 @@ def apply(params, cfg: WorldModelConfig, video_tokens, actions, joints, *, train
 def _apply(params, video_tokens, actions, joints, key, contact_tokens, *, cfg, train, history_frames):
     x_BTPD = trunk(params, cfg, video_tokens, actions, joints, train=train, key=key,
                    history_frames=history_frames, contact_tokens_BTS=contact_tokens)
-    copy = copy_sources(cfg, video_tokens, contact_tokens, history_frames=history_frames) if cfg.copy_prior else None
+    copy = (copy_sources(cfg, video_tokens, contact_tokens, history_frames=history_frames, actions_BTA=actions)
+            if cfg.copy_prior else None)
     return heads(params, cfg, x_BTPD, copy)
 
 

@@ -11,7 +11,9 @@ Sections:
          clipping ``grad_clip`` (0 = off).
   train: ``steps``, ``batch_size`` (global, over all devices and hosts), ``seed`` (init and
          masking keys), ``log_every`` (JSONL, progress bar), ``ckpt_every`` (orbax; also on
-         SIGTERM/SIGINT and at the end), ``max_to_keep``, ``time_limit_s`` (stop, save, exit; 0 = none).
+         SIGTERM/SIGINT and at the end), ``max_to_keep``, ``time_limit_s`` (stop, save, exit; 0 = none),
+         ``step_prior_epochs`` (a ``model.step_prior`` model: passes over every frame triple of the
+         training archives that fit the prior alone before the first step, 0 = none).
   data:  ``source`` "dataset" (token files of ``root``, see ``make tokens``) or "synthetic"
          (``synthetic_streams``: learnable random tokens, for tests and smoke runs);
          ``scenarios`` (comma list, "" = all), ``holdout_every`` (every n-th archive of a scenario
@@ -35,6 +37,8 @@ _MODEL_FIELDS_NONE = {
     "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
     "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
     "factor_sizes": None, "copy_offsets": None, "copy_context": None,
+    "copy_steps": None, "next_frame_prob": None, "step_prior": None, "step_prior_hidden": None,
+    "step_prior_weight": None,
 }
 
 PAPER = {
@@ -46,7 +50,7 @@ PAPER = {
     "optim": {"lr": 3e-4, "warmup_steps": 500, "min_lr_ratio": 0.1, "weight_decay": 0.05, "b1": 0.9,
               "b2": 0.95, "grad_clip": 1.0},
     "train": {"steps": 20000, "batch_size": 16, "seed": 0, "log_every": 50, "ckpt_every": 1000,
-              "max_to_keep": 3, "time_limit_s": 0.0},
+              "max_to_keep": 3, "time_limit_s": 0.0, "step_prior_epochs": 0},
     "data": {"source": "dataset", "root": "data/dreamerbench", "scenarios": "", "holdout_every": 5,
              "contact_oversample": 1.0, "prefetch": 4, "shuffle_seed": 0, "synthetic_vocab": 0},
     "mesh": {"data": -1, "param_sharding": False},
