@@ -443,27 +443,38 @@ def _grid_shift(values_BTSC):
                             for dy, dx in GRID_NEIGHBOURS], axis=-1)
 
 
+def _copy_level_features(cfg: WorldModelConfig, source_BTS, prev_BTS=None) -> list:
+    """What the copy gates' MLPs see of the copy ``source_BTS`` (B,T,S; -1: none): its factor values
+    scaled to [0, 1] (-1 where none) and its 8 grid neighbours' values minus its own; with
+    ``prev_BTS`` (the token the copy copied in turn; -1: none, step 0) also its own step and its
+    neighbours' steps. Differences are scaled by the largest factor size. A list of (B,T,S,.) parts."""
+    sizes_K = jnp.asarray(cfg.radix, f32)
+    B, T, S = source_BTS.shape
+    valid = source_BTS >= 0
+    own = factorize(jnp.maximum(source_BTS, 0), cfg).astype(f32)
+    nb_ids = grid_neighbours(source_BTS, cfg)  # (B,T,S,8), -1 off the grid / none
+    nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
+    nb = jnp.where(((nb_ids >= 0) & valid[..., None])[..., None], nb, 0.0).reshape(B, T, S, -1)
+    parts = [jnp.where(valid[..., None], own / (sizes_K - 1), -1.0), nb / sizes_K.max()]
+    if prev_BTS is not None:
+        known = valid & (prev_BTS >= 0)
+        step = jnp.where(known[..., None], own - factorize(jnp.maximum(prev_BTS, 0), cfg).astype(f32), 0.0)
+        parts += [step / sizes_K.max(), _grid_shift(step) / sizes_K.max()]
+    return parts
+
+
 def step_prior_features(cfg: WorldModelConfig, source_BTS, prev_BTS, actions_BT2A):
     """The step prior's inputs per position (B, T, S, F), as ``experiments.step_probe``'s: the copy
     ``source_BTS``'s factor values scaled to [0, 1] (-1 where none), its 8 grid neighbours' values
     minus its own, its own step from ``prev_BTS`` (the token it copied; -1: none, step 0) and its
     neighbours' steps (differences scaled by the largest factor size), the actions of t-1 and t
     ``actions_BT2A`` and the cell's row and column in [0, 1)."""
-    sizes_K = jnp.asarray(cfg.radix, f32)
     B, T, S = source_BTS.shape
-    valid = source_BTS >= 0
-    own = factorize(jnp.maximum(source_BTS, 0), cfg).astype(f32)
-    nb_ids = grid_neighbours(source_BTS, cfg)
-    nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
-    nb = jnp.where(((nb_ids >= 0) & valid[..., None])[..., None], nb, 0.0).reshape(B, T, S, -1)
-    known = valid & (prev_BTS >= 0)
-    step = jnp.where(known[..., None], own - factorize(jnp.maximum(prev_BTS, 0), cfg).astype(f32), 0.0)
     side = int(round(S ** 0.5))
     cell = jnp.stack(jnp.meshgrid(jnp.arange(side) / side, jnp.arange(side) / side, indexing="ij"), -1)
-    return jnp.concatenate([jnp.where(valid[..., None], own / (sizes_K - 1), -1.0), nb / sizes_K.max(),
-                            step / sizes_K.max(), _grid_shift(step) / sizes_K.max(),
-                            jnp.broadcast_to(actions_BT2A.astype(f32)[:, :, None], (B, T, S, actions_BT2A.shape[-1])),
-                            jnp.broadcast_to(cell.reshape(1, 1, S, 2), (B, T, S, 2))], axis=-1)
+    return jnp.concatenate(_copy_level_features(cfg, source_BTS, prev_BTS) + [
+        jnp.broadcast_to(actions_BT2A.astype(f32)[:, :, None], (B, T, S, actions_BT2A.shape[-1])),
+        jnp.broadcast_to(cell.reshape(1, 1, S, 2), (B, T, S, 2))], axis=-1)
 
 
 class StepPrior(nn.Module):
@@ -521,8 +532,7 @@ class Heads(nn.Module):
         # (init: the copy's own value starts at copy_gate_init, its neighbours in value at 0; ``_init``)
         gate = nn.Dense(K * (2 * R + 1), dtype=f32, name=name)(h_BTSD.astype(f32))
         if with_context:
-            gate = gate + self._copy_context_gate(source_BTS, factors_BTSK, h_BTSD, K * (2 * R + 1),
-                                                  prev_source_BTS)
+            gate = gate + self._copy_context_gate(source_BTS, h_BTSD, K * (2 * R + 1), prev_source_BTS)
         gate = gate.reshape(*source_BTS.shape, K, 2 * R + 1)
         if step_actions_BT2A is not None:  # the step prior's log-odds on the offsets -1, 0, +1
             feats = step_prior_features(cfg, source_BTS, prev_source_BTS, step_actions_BT2A)
@@ -533,24 +543,12 @@ class Heads(nn.Module):
         picked = jnp.take_along_axis(gate, jnp.clip(offset_BTSKV + R, 0, 2 * R), axis=-1)
         return jnp.where(near, picked, 0.0)
 
-    def _copy_context_gate(self, source_BTS, factors_BTSK, h_BTSD, width, prev_source_BTS=None):
-        """``copy_context``: an MLP of the hidden state, the copy's factor values ``factors_BTSK``
-        (scaled to [0, 1]) and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width);
-        zero at init. With ``copy_steps`` also the copy's step from ``prev_source_BTS`` (the token
-        it copied in turn; -1: none, step 0) and its 8 neighbours' steps."""
-        cfg = self.cfg
-        sizes_K = jnp.asarray(cfg.radix, f32)
-        valid_BTS = source_BTS >= 0
-        own = factors_BTSK.astype(f32)
-        nb_ids = grid_neighbours(source_BTS, cfg)  # (B,T,S,8), -1 off the grid / none
-        nb = factorize(jnp.maximum(nb_ids, 0), cfg).astype(f32) - own[..., None, :]
-        nb = jnp.where(((nb_ids >= 0) & valid_BTS[..., None])[..., None], nb, 0.0)
-        parts = [jnp.where(valid_BTS[..., None], own / (sizes_K - 1), -1.0), nb.reshape(*nb.shape[:-2], -1) / sizes_K.max()]
-        if cfg.copy_steps:
-            known = valid_BTS & (prev_source_BTS >= 0)
-            step = own - factorize(jnp.maximum(prev_source_BTS, 0), cfg).astype(f32)
-            step_BTSK = jnp.where(known[..., None], step, 0.0)
-            parts += [step_BTSK / sizes_K.max(), _grid_shift(step_BTSK) / sizes_K.max()]
+    def _copy_context_gate(self, source_BTS, h_BTSD, width, prev_source_BTS=None):
+        """``copy_context``: an MLP of the hidden state, the copy's factor values (scaled to [0, 1])
+        and its 8 grid neighbours' copies' values minus its own, -> (B,T,S,width); zero at init.
+        With ``copy_steps`` also the copy's step from ``prev_source_BTS`` (the token it copied in
+        turn; -1: none, step 0) and its 8 neighbours' steps (:func:`_copy_level_features`)."""
+        parts = _copy_level_features(self.cfg, source_BTS, prev_source_BTS if self.cfg.copy_steps else None)
         feats = jnp.concatenate(parts + [h_BTSD.astype(f32)], axis=-1)
         hidden = jax.nn.gelu(nn.Dense(128, dtype=f32, name="video_copy_context_in")(feats))
         return nn.Dense(width, dtype=f32, name="video_copy_context_out")(hidden)
