@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from experiments.token_changes import triples_within_segments, level_digits
+from chronodreamer_jax.data.windows import triples_within_segments
+from experiments.token_changes import level_digits
 
 FEATURE_GROUPS = ("own", "nb", "hist", "nbh", "glob", "pos")
 _NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0))

@@ -28,6 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
+from chronodreamer_jax.data.windows import triples_within_segments
 from chronodreamer_jax.tokenizer import fsq
 from chronodreamer_jax.tokenizer.fsq import PAPER_LEVELS
 
@@ -49,11 +50,6 @@ def _stream(video_FS, segment_ids_F):
     if video_FS.ndim != 2 or seg.shape != video_FS.shape[:1]:
         raise ValueError(f"need video (F, S) and segment ids (F,), got {video_FS.shape} and {seg.shape}")
     return video_FS, seg
-
-
-def triples_within_segments(seg_F):
-    """``(F - 2,)`` bool: frames t-2, t-1, t (t = 2..F-1) all of one segment."""
-    return (seg_F[2:] == seg_F[1:-1]) & (seg_F[1:-1] == seg_F[:-2])
 
 
 def change_stats(video_FS, segment_ids_F, levels: Sequence[int] = PAPER_LEVELS) -> dict:

@@ -188,6 +188,8 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
     as a SIGTERM would: used by the resume test.
     """
     model_cfg = build_model_config(config)
+    if config["train"]["step_prior_epochs"] and not model_cfg.step_prior:  # before any data is read
+        raise ValueError("train.step_prior_epochs needs a model with model.step_prior=true")
     total_steps = config["train"]["steps"]
     mesh = build_mesh(config["mesh"], devices)
     process_index, process_count = jax.process_index(), jax.process_count()
@@ -199,8 +201,6 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
     def init_state():
         params = wm.init(jax.random.PRNGKey(seed), model_cfg)
         epochs = config["train"]["step_prior_epochs"]
-        if epochs and not model_cfg.step_prior:
-            raise ValueError("train.step_prior_epochs needs a model with model.step_prior=true")
         # (init_state is also the restore template: a run that resumes restores its fitted prior)
         if epochs and not (resume and manager.latest_step() is not None):
             t0 = time.perf_counter()

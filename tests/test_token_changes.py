@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
+from chronodreamer_jax.data.windows import triples_within_segments
 from chronodreamer_jax.tokenizer import fsq
 from experiments.token_changes import (change_stats, level_digits, merge_stats, summary_lines, token_triples,
-                                      transition_accuracy, transition_table, triples_within_segments)
+                                      transition_accuracy, transition_table)
 
 LEVELS = (8, 8, 8, 5, 5, 5)
 

@@ -86,6 +86,11 @@ def window_starts(segment_ids: np.ndarray, num_frames: int) -> np.ndarray:
     return starts[change[starts] == change[starts + num_frames - 1]]
 
 
+def triples_within_segments(seg_F):
+    """``(F - 2,)`` bool: frames t-2, t-1, t (t = 2..F-1) all of one segment."""
+    return (seg_F[2:] == seg_F[1:-1]) & (seg_F[1:-1] == seg_F[:-2])
+
+
 def non_overlapping_windows(streams: Sequence, num_frames: int) -> list[tuple[int, int]]:
     """``(stream index, start frame)`` of disjoint windows of ``num_frames``: in each stream, the
     earliest window inside one segment, then the earliest that starts after it ends, and so on

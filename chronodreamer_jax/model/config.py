@@ -209,6 +209,11 @@ class WorldModelConfig:
         return self.d_model // self.num_heads
 
     @property
+    def uses_copy_of_copy(self) -> bool:
+        """Whether the copy gates read the copy's own copy (``copy_sources(...)["video_prev"]``)."""
+        return self.copy_steps or self.step_prior
+
+    @property
     def radix(self) -> tuple:
         """The size of each of the K factors: ``factor_sizes``, or K times ``factored_vocab_size``."""
         return self.factor_sizes or (self.factored_vocab_size,) * self.num_factored_vocabs

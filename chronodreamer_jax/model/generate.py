@@ -210,7 +210,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             sources = {"video": prev_B1S, "contact": last_contact_B1S}
             if cfg.copy_neighbours:
                 sources["video_neighbours"] = tr.grid_neighbours(prev_B1S, cfg)
-            if cfg.copy_steps or cfg.step_prior:  # the copy's own copy: frame t-2's tokens (-1 before the prompt)
+            if cfg.uses_copy_of_copy:  # frame t-2's tokens (-1 before the prompt)
                 sources["video_prev"] = prev2_B1S
             if cfg.step_prior:
                 sources["step_actions"] = frame_slice(step_actions_BT2A, t)
@@ -248,8 +248,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             return (cache, out["video_tokens"], prev_BS), out
 
         prev2_BS = prompt_video_BHS[:, -2] if Th > 1 else jnp.full((B, S), -1, jnp.int32)
-        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1], prev2_BS.astype(jnp.int32)),
-                               jnp.arange(num_frames))
+        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1], prev2_BS), jnp.arange(num_frames))
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
 
 

@@ -51,8 +51,9 @@ def corrupt_tokens(key, cfg: WorldModelConfig, tokens_BTS, rate):
     return _corrupt_with(u[..., 0], u[..., 1], cfg, tokens_BTS, rate)
 
 
-def _mask_probabilities_from(u_BX, cfg: WorldModelConfig, num_frames: int, history_frames: int):
-    """Case mix from uniforms (B, T + 3): [case, u_1..u_T (case 1), t* draw, u (case 2)]."""
+def _mask_probabilities_from(u_BX, cfg: WorldModelConfig, num_frames: int, history_frames: int, case3_B=None):
+    """Case mix from uniforms (B, T + 3): [case, u_1..u_T (case 1), t* draw, u (case 2)]; ``case3_B``
+    (B,) bool (:func:`_next_frame_flags`): these samples take case 3 on the same t*."""
     t_T = jnp.arange(num_frames)
     case2_B = u_BX[:, 0] < cfg.non_mlm_prob
     u_BT = u_BX[:, 1:num_frames + 1]
@@ -62,18 +63,18 @@ def _mask_probabilities_from(u_BX, cfg: WorldModelConfig, num_frames: int, histo
     p0_B1 = jnp.cos(0.5 * math.pi * u_BX[:, -1:])
     ramp_BT = (t_T[None] - tstar_B1) / jnp.maximum(num_frames - 1 - tstar_B1, 1)
     p2_BT = jnp.where(t_T[None] >= tstar_B1, p0_B1 + (1.0 - p0_B1) * ramp_BT, 0.0)
-    return jnp.where(case2_B[:, None], p2_BT, p1_BT), case2_B
+    p_BT = jnp.where(case2_B[:, None], p2_BT, p1_BT)
+    if case3_B is not None:  # frames >= t* fully masked, earlier ones clean
+        p_BT = jnp.where(case3_B[:, None], (t_T[None] >= tstar_B1).astype(p_BT.dtype), p_BT)
+    return p_BT, case2_B
 
 
-def _with_next_frame_case(key, p_BT, u_BX, cfg: WorldModelConfig, num_frames: int, history_frames: int):
-    """Case 3 (``cfg.next_frame_prob``): frames >= the case-2 boundary t* fully masked, earlier clean."""
+def _next_frame_flags(key, cfg: WorldModelConfig, batch: int):
+    """Case 3's (B,) flags, drawn from their own key (``fold_in(key, 3)``); None when
+    ``cfg.next_frame_prob`` is 0, so the paper's draws stay exactly as they were."""
     if not cfg.next_frame_prob:
-        return p_BT
-    case3_B = jax.random.uniform(jax.random.fold_in(key, 3), (p_BT.shape[0],)) < cfg.next_frame_prob
-    span = num_frames - history_frames
-    tstar_B1 = history_frames + jnp.minimum((u_BX[:, -2:-1] * span).astype(jnp.int32), span - 1)
-    p3_BT = (jnp.arange(num_frames)[None] >= tstar_B1).astype(p_BT.dtype)
-    return jnp.where(case3_B[:, None], p3_BT, p_BT)
+        return None
+    return jax.random.uniform(jax.random.fold_in(key, 3), (batch,)) < cfg.next_frame_prob
 
 
 def mask_probabilities(key, cfg: WorldModelConfig, batch: int, num_frames: int, history_frames: int):
@@ -82,8 +83,7 @@ def mask_probabilities(key, cfg: WorldModelConfig, batch: int, num_frames: int, 
     if not 1 <= history_frames < num_frames:
         raise ValueError(f"history_frames={history_frames} must be in [1, T={num_frames})")
     u_BX = jax.random.uniform(key, (batch, num_frames + 3))
-    p_BT, case2_B = _mask_probabilities_from(u_BX, cfg, num_frames, history_frames)
-    return _with_next_frame_case(key, p_BT, u_BX, cfg, num_frames, history_frames), case2_B
+    return _mask_probabilities_from(u_BX, cfg, num_frames, history_frames, _next_frame_flags(key, cfg, batch))
 
 
 def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None):
@@ -98,8 +98,7 @@ def corrupt_and_mask(key, cfg: WorldModelConfig, tokens_BTS, history_frames=None
     u_token = jax.random.uniform(k_token, (B, T, S, 2 * K + 1))  # [hit K, value K, mask]
     rate = cfg.max_corruption_rate * u_sample[0, 0]  # r * u, u once per batch
     corrupted_BTS = _corrupt_with(u_token[..., :K], u_token[..., K:2 * K], cfg, tokens_BTS, rate)
-    p_BT, _ = _mask_probabilities_from(u_sample[:, 1:], cfg, T, history_frames)
-    p_BT = _with_next_frame_case(k_sample, p_BT, u_sample[:, 1:], cfg, T, history_frames)
+    p_BT, _ = _mask_probabilities_from(u_sample[:, 1:], cfg, T, history_frames, _next_frame_flags(k_sample, cfg, B))
     mask_BTS = u_token[..., -1] < p_BT[..., None]
     return jnp.where(mask_BTS, cfg.mask_id, corrupted_BTS), mask_BTS
 

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from chronodreamer_jax.data.windows import triples_within_segments
 from chronodreamer_jax.model.config import WorldModelConfig
 from chronodreamer_jax.model.maskgit import step_prior_loss
 
@@ -28,7 +29,7 @@ def step_prior_triples(streams: Sequence) -> tuple[np.ndarray, np.ndarray]:
     videos, actions = [], []
     for stream in streams:
         seg = np.asarray(stream.segment_ids)
-        t = np.arange(2, len(seg))[(seg[2:] == seg[1:-1]) & (seg[1:-1] == seg[:-2])]
+        t = np.arange(2, len(seg))[triples_within_segments(seg)]
         frames = t[:, None] + np.arange(-2, 1)[None]  # (N, 3)
         videos.append(np.asarray(stream.video, np.int64)[frames].astype(np.int32))
         actions.append(np.asarray(stream.actions, np.float32)[frames])

@@ -584,7 +584,7 @@ class Heads(nn.Module):
             if copy_BTS is None:
                 raise ValueError("this world model has copy_prior=True: its heads need the copy sources "
                                  "(copy_sources(...) of the input tokens)")
-            if (cfg.copy_steps or cfg.step_prior) and "video_prev" not in copy_BTS:
+            if cfg.uses_copy_of_copy and "video_prev" not in copy_BTS:
                 raise ValueError("this model's copy gate needs copy_sources(...)['video_prev'] (copy_steps / step_prior)")
             if cfg.step_prior and "step_actions" not in copy_BTS:
                 raise ValueError("a step_prior model's copy gate needs copy_sources(..., actions_BTA=...)['step_actions']")
@@ -659,7 +659,7 @@ def copy_sources(cfg: WorldModelConfig, video_tokens_BTS, contact_tokens_BTS=Non
         if actions_BTA is None:
             raise ValueError("copy_sources: a step_prior model's copy prior needs the actions (actions_BTA)")
         out["step_actions"] = copy_step_actions(actions_BTA)
-    if cfg.copy_steps or cfg.step_prior:
+    if cfg.uses_copy_of_copy:
         # The copy's own copy: the source of the copy's frame (none when the copy is prev_video_BS).
         prev_BTS = jnp.take_along_axis(video_BTS, jnp.maximum(frame_BTS, 0), axis=1)
         out["video_prev"] = jnp.where(frame_BTS >= 0, prev_BTS, -1)
