@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from typing import Sequence
@@ -71,7 +72,7 @@ def main(argv: Sequence[str] | None = None, backend=None) -> int:
         print(f"nothing to do: all {len(result['skipped'])} archives are complete in {args.out}")
     if not config["validate"]:
         return 0
-    report = validate.validate_dataset(args.out)
+    report = validate.validate_dataset(args.out, jobs=os.cpu_count() or 1)
     print(validate.format_summary(report))
     return 0 if report.ok else 1
 

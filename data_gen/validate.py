@@ -10,13 +10,22 @@ are present. Prints a table per scenario (archives, episodes, frames, collision-
 valid contacts per frame, mean and 95th percentile of valid contact-force magnitudes, diverged
 re-draws), a note for a collision fraction outside the 20-70% target, and exits 1 on any problem,
 0 otherwise.
+
+Archives are checked in parallel worker processes (``--jobs``, default: one per core): a paper
+dataset holds gigabytes of deflated images, and one process inflating them took longer than a
+device call had left. Interrupted (Ctrl-C, SIGTERM from a time limit), it still prints the table
+of the archives it finished, marked as partial, and exits 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import concurrent.futures
 import math
+import multiprocessing
+import os
+import signal
 import sys
 import zipfile
 from pathlib import Path
@@ -58,6 +67,15 @@ class ScenarioStats:
             return math.nan, math.nan
         return float(mags.mean()), float(np.percentile(mags, 95))
 
+    def merge(self, other: "ScenarioStats") -> None:
+        """Adds ``other`` (the same scenario, other archives) into this one."""
+        for attr in ("archives", "episodes", "frames", "collision_frames", "valid_contacts", "redraws"):
+            setattr(self, attr, getattr(self, attr) + getattr(other, attr))
+        if other.expected_archives is not None:
+            self.expected_archives = max(self.expected_archives or 0, other.expected_archives)
+        self.indices += other.indices
+        self.magnitudes += other.magnitudes
+
 
 # The issue's target for arm-object contact: 20-70% of recorded frames in every scenario.
 COLLISION_TARGET = (0.2, 0.7)
@@ -68,6 +86,8 @@ class Report:
     root: Path
     stats: dict
     problems: list
+    checked: int | None = None  # archives checked, when interrupted before all of them
+    total: int | None = None
 
     @property
     def warnings(self) -> list:
@@ -78,8 +98,12 @@ class Report:
                 if s.frames and not lo <= s.collision_fraction <= hi]
 
     @property
+    def partial(self) -> bool:
+        return self.checked is not None and self.checked < (self.total or 0)
+
+    @property
     def ok(self) -> bool:
-        return not self.problems
+        return not self.problems and not self.partial
 
 
 def _check_episode(archive: Archive, j: int, stats: ScenarioStats, problems: list) -> None:
@@ -152,7 +176,41 @@ def check_archive(path, stats: dict, problems: list, check_crc: bool = True) -> 
                     problems.append(f"{path}: segment_ids.bin disagrees with the metadata's segmentation")
 
 
-def validate_dataset(root, check_crc: bool = True, scenarios: Sequence[str] | None = None) -> Report:
+def _check_one(path, check_crc: bool) -> tuple[dict, list]:
+    stats: dict = {}
+    problems: list = []
+    check_archive(path, stats, problems, check_crc)
+    return stats, problems
+
+
+def _ignore_sigint() -> None:
+    # Workers leave Ctrl-C / SIGTERM to the parent, which prints the partial table.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _check_archives(paths: list, check_crc: bool, jobs: int):
+    """Yields ``(stats, problems)`` per archive, in the order of ``paths``."""
+    if jobs <= 1 or len(paths) <= 1:
+        for path in paths:
+            yield _check_one(path, check_crc)
+        return
+    # spawn, not fork: the caller may hold JAX's threads (experiments.demo), which fork can deadlock.
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(min(jobs, len(paths)), mp_context=context,
+                                                  initializer=_ignore_sigint)
+    try:
+        futures = [pool.submit(_check_one, path, check_crc) for path in paths]
+        for future in futures:
+            yield future.result()
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def validate_dataset(root, check_crc: bool = True, scenarios: Sequence[str] | None = None,
+                     jobs: int = 1) -> Report:
+    """Checks every archive under ``root`` (see the module docstring); ``jobs`` worker processes
+    check archives in parallel (1: in this process)."""
     root = Path(root)
     stats: dict = {}
     problems: list = []
@@ -168,8 +226,17 @@ def validate_dataset(root, check_crc: bool = True, scenarios: Sequence[str] | No
                 paths.append(entry)
     if not paths:
         problems.append(f"{root}: no archives")
-    for path in paths:
-        check_archive(path, stats, problems, check_crc)
+    checked = 0
+    try:
+        for archive_stats, archive_problems in _check_archives(paths, check_crc, jobs):
+            for name, scen in archive_stats.items():
+                stats.setdefault(name, ScenarioStats(name)).merge(scen)
+            problems += archive_problems
+            checked += 1
+    except KeyboardInterrupt:
+        # Only the archives finished so far are summarized; the missing-archive check below would
+        # call every unchecked one missing, so it is skipped.
+        return Report(root, stats, problems, checked=checked, total=len(paths))
     present: dict = {}
     for path in paths:  # by file name: an unreadable archive is a problem, not a missing one
         stem, index = layout.parse_archive_name(path.name)
@@ -189,15 +256,15 @@ def format_summary(report: Report) -> str:
     head = (f"{'scenario':<18} {'archives':>8} {'episodes':>8} {'frames':>8} {'collision':>9} "
             f"{'contacts/frame':>14} {'|f| mean N':>10} {'|f| p95 N':>10} {'redraws':>7}")
     lines = [f"DreamerBench at {report.root}", head, "-" * len(head)]
+    if report.partial:
+        lines.insert(1, f"PARTIAL: interrupted after {report.checked} of {report.total} archives")
     totals = ScenarioStats("total")
     for name in sorted(report.stats):
         s = report.stats[name]
         mean, p95 = s.force_stats()
         lines.append(f"{name:<18} {s.archives:>8} {s.episodes:>8} {s.frames:>8} {s.collision_fraction:>9.1%} "
                      f"{s.contacts_per_frame:>14.2f} {mean:>10.3f} {p95:>10.3f} {s.redraws:>7}")
-        for attr in ("archives", "episodes", "frames", "collision_frames", "valid_contacts", "redraws"):
-            setattr(totals, attr, getattr(totals, attr) + getattr(s, attr))
-        totals.magnitudes += s.magnitudes
+        totals.merge(s)
     if len(report.stats) > 1:
         mean, p95 = totals.force_stats()
         lines.append(f"{'all':<18} {totals.archives:>8} {totals.episodes:>8} {totals.frames:>8} "
@@ -208,7 +275,9 @@ def format_summary(report: Report) -> str:
     if report.problems:
         lines.append(f"PROBLEMS ({len(report.problems)}):")
         lines += [f"  - {p}" for p in report.problems]
-    else:
+    if report.partial:
+        lines.append(f"INCOMPLETE: {report.total - report.checked} archives not checked")
+    elif not report.problems:
         lines.append("OK: every archive agrees with its metadata")
     return "\n".join(lines)
 
@@ -218,11 +287,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("root", help="dataset folder holding <scenario>_<NN>.zip archives")
     parser.add_argument("--no-crc", action="store_true", help="skip the zip CRC pass (faster on big archives)")
     parser.add_argument("--scenarios", default=None, help="comma-separated scenarios to check (default: all)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="worker processes checking archives in parallel (default: one per core)")
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
     scenarios = args.scenarios.split(",") if args.scenarios else None
-    report = validate_dataset(args.root, check_crc=not args.no_crc, scenarios=scenarios)
-    print(format_summary(report))
-    return 0 if report.ok else 1
+    # A time limit's SIGTERM becomes KeyboardInterrupt, so the partial table is still printed.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    report = validate_dataset(args.root, check_crc=not args.no_crc, scenarios=scenarios, jobs=args.jobs)
+    print(format_summary(report), flush=True)
+    return 2 if report.partial else 0 if report.ok else 1
 
 
 if __name__ == "__main__":

@@ -261,6 +261,44 @@ def test_validator_catches_non_finite_forces_and_bad_modes(tmp_path, capsys):
     assert "contact slots have mode 0" in text
 
 
+def test_validator_in_parallel_agrees_with_one_process(tmp_path):
+    out = tmp_path / "data"
+    _run(out, scenarios=["flashlight-box", "flashlight-coca"])
+    (out / "flashlight_coca_01.zip").write_bytes(b"broken")
+    one, two = (validate.validate_dataset(out, jobs=j) for j in (1, 2))
+    assert not one.ok and one.problems == two.problems and len(one.problems) == 1
+    assert sorted(one.stats) == sorted(two.stats) == ["flashlight-box", "flashlight-coca"]
+    for name in one.stats:
+        a, b = one.stats[name], two.stats[name]
+        assert (a.archives, a.episodes, a.frames, a.collision_frames, a.valid_contacts, a.indices) == \
+               (b.archives, b.episodes, b.frames, b.collision_frames, b.valid_contacts, b.indices)
+        assert a.force_stats() == b.force_stats()
+    assert one.stats["flashlight-box"].episodes == 3 and one.stats["flashlight-coca"].episodes == 2
+
+
+def test_validator_interrupted_prints_the_archives_it_finished(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "data"
+    _run(out, scenarios=["flashlight-box"])
+    real, calls = validate.check_archive, []
+
+    def interrupted_on_second(path, *args):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what SIGTERM becomes in main()
+        return real(path, *args)
+
+    monkeypatch.setattr(validate, "check_archive", interrupted_on_second)
+    code = validate.main([str(out), "--jobs", "1"])
+    text = capsys.readouterr().out
+    assert code == 2, text
+    assert "PARTIAL: interrupted after 1 of 2 archives" in text and "INCOMPLETE: 1 archives not checked" in text
+    row = next(line for line in text.splitlines() if line.startswith("flashlight-box"))
+    assert row.split()[1:4] == ["1", "2", str(2 * fake_episode(0)["collision"].shape[0])]
+    assert "lacks archives" not in text and "OK" not in text
+    with pytest.raises(SystemExit):
+        validate.main([str(out), "--jobs", "0"])
+
+
 def test_cli_reports_invalid_sim_config(tmp_path, capsys):
     class Strict(FakeBackend):
         @dataclasses.dataclass(frozen=True)
