@@ -28,7 +28,7 @@ import numpy as np
 
 from chronodreamer_jax import model as wm
 from chronodreamer_jax import viz
-from chronodreamer_jax.model.maskgit import factorized_cross_entropy
+from chronodreamer_jax.model.maskgit import factorize, factorized_cross_entropy, keep_copy_within_margin
 from chronodreamer_jax.model.transformer import last_visible_tokens  # the copy-visible baseline
 
 
@@ -75,12 +75,18 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
     never a model input, so frame t-1's are more than the model can know for t > T_h). Returns
     ``tokens`` (predicted positions), ``video_correct``, ``contact_correct``, ``video_nll``,
     ``contact_nll``, ``video_copy_correct``, ``contact_copy_correct``, and per future frame
-    ``video_correct_T`` / ``video_copy_correct_T`` (T_f,).
+    ``video_correct_T`` / ``video_copy_correct_T`` (T_f,). ``video_correct`` counts the model's
+    decision (``cfg.copy_margin``'s rule: its argmax only where it beats frame t-1's token by more
+    than the margin); ``video_argmax_correct`` the plain argmax (the same at margin 0);
+    ``contact_correct`` the decision of ``cfg.contact_copy_margin`` against the known contact.
     """
     t_h = cfg.num_history_frames if history_frames is None else history_frames
     video, contact = batch["video_tokens"], batch["contact_tokens"]
     B, T, S = video.shape
     time_T = jnp.arange(T)
+
+    def prev_video(t):
+        return jax.lax.dynamic_index_in_dim(video, t - 1, axis=1, keepdims=False)
 
     def one_frame(t):
         inputs = jnp.where((time_T >= t)[None, :, None], cfg.mask_id, video)
@@ -93,13 +99,25 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
             return correct.sum(), nll.sum()
 
         v_ok, v_nll = score(at_t(out["video_logits"]), at_t(video))
+        v_argmax_ok = v_ok
+        if cfg.copy_margin > 0:  # the model's decision: its argmax only where it beats the copy by the margin
+            logits_BSKV = at_t(out["video_logits"])
+            decided = keep_copy_within_margin(logits_BSKV, jnp.argmax(logits_BSKV, axis=-1), prev_video(t),
+                                              cfg.copy_margin, cfg)
+            v_ok = jnp.sum(jnp.all(decided == factorize(at_t(video), cfg), axis=-1))
         c_ok, c_nll = score(at_t(out["contact_logits"]), at_t(contact))
-        v_copy = jnp.sum(at_t(video) == jax.lax.dynamic_index_in_dim(video, t - 1, axis=1, keepdims=False))
-        c_copy = jnp.sum(at_t(contact) == jax.lax.dynamic_index_in_dim(contact, t - 1, axis=1, keepdims=False))
         # The contact the model can know: frames >= T_h have no contact input, so copy frame T_h - 1's.
         known = jax.lax.dynamic_index_in_dim(contact, jnp.minimum(t, t_h) - 1, axis=1, keepdims=False)
+        if cfg.contact_copy_margin > 0:
+            logits_BSKV = at_t(out["contact_logits"])
+            decided = keep_copy_within_margin(logits_BSKV, jnp.argmax(logits_BSKV, axis=-1), known,
+                                              cfg.contact_copy_margin, cfg)
+            c_ok = jnp.sum(jnp.all(decided == factorize(at_t(contact), cfg), axis=-1))
+        v_copy = jnp.sum(at_t(video) == prev_video(t))
+        c_copy = jnp.sum(at_t(contact) == jax.lax.dynamic_index_in_dim(contact, t - 1, axis=1, keepdims=False))
         c_copy_known = jnp.sum(at_t(contact) == known)
-        return jnp.stack([v_ok, c_ok, v_copy, c_copy, c_copy_known]).astype(jnp.float32), jnp.stack([v_nll, c_nll])
+        counts = jnp.stack([v_ok, c_ok, v_copy, c_copy, c_copy_known, v_argmax_ok]).astype(jnp.float32)
+        return counts, jnp.stack([v_nll, c_nll])
 
     counts_FX, nll_FX = jax.lax.map(one_frame, jnp.arange(t_h, T))
     return {
@@ -109,6 +127,7 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
         "contact_copy_known_correct": counts_FX[:, 4].sum(),
         "video_nll": nll_FX[:, 0].sum(), "contact_nll": nll_FX[:, 1].sum(),
         "video_correct_T": counts_FX[:, 0], "video_copy_correct_T": counts_FX[:, 2],
+        "video_argmax_correct": counts_FX[:, 5].sum(),
     }
 
 

@@ -100,7 +100,7 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
     if "data" in stages:
         import data_gen.__main__ as data_cli
 
-        episodes = 4 if quick else 8
+        episodes = 4 if quick else 32  # the demo config's make data (its step prior overfits fewer)
         argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
                 "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}"]
 

@@ -81,8 +81,15 @@ def _summ(values) -> float:
 
 
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, batch_size: int = 8,
-             maskgit_steps: int = 2, seed: int = 0) -> dict:
+             maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
+             contact_copy_margin: float | None = None) -> dict:
+    """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
+    ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own)."""
     params, cfg, config, step = load_world_model(run_dir)
+    if copy_margin is not None:
+        cfg = cfg.replace(copy_margin=float(copy_margin))
+    if contact_copy_margin is not None:
+        cfg = cfg.replace(contact_copy_margin=float(contact_copy_margin))
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
     dataset = open_dataset(config["data"]["root"])
     train_archives, held_archives = split_archives(dataset, config)
@@ -104,7 +111,8 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         train_scores.append(ev.contact_event_scores(decoded))
         train_flags.append(archive.frames("collision"))
     threshold = ev.best_threshold(np.concatenate(train_scores), np.concatenate(train_flags))
-    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": threshold, "scenarios": {}}
+    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": threshold,
+               "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
     key = jax.random.PRNGKey(seed)
     by_scenario = {}
@@ -135,6 +143,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         n = max(float(nf_sums["tokens"]), 1.0)
         per_frame = nf_sums["tokens"] / (cfg.T - cfg.num_history_frames)
         teacher = {"video_acc": float(nf_sums["video_correct"]) / n,
+                   "video_acc_argmax": float(nf_sums["video_argmax_correct"]) / n,
                    "video_acc_copy_last": float(nf_sums["video_copy_correct"]) / n,
                    "contact_acc": float(nf_sums["contact_correct"]) / n,
                    "contact_acc_copy_last": float(nf_sums["contact_copy_correct"]) / n,
@@ -231,10 +240,13 @@ def results_table(results: dict) -> str:
              "PSNR pre-contact: model / tokens / raw | PSNR post-contact: model / tokens / raw | SSIM | "
              "contact F1: model / tokens / sim flag | joint RMSE |",
              "|---|---|---|---|---|---|---|---|"]
+    margin = results.get("copy_margin", 0.0)
+    # At a copy margin the model's accuracy is its decision's; its plain argmax follows in brackets.
+    argmax = lambda t: f" (argmax {t['video_acc_argmax']:.3f})" if margin and "video_acc_argmax" in t else ""  # noqa: E731
     for scenario, r in results["scenarios"].items():
         t, o = r["teacher_forced"], r["rollout"]
         lines.append(
-            f"| {scenario} | {t['video_acc']:.3f} / {t['video_acc_copy_last']:.3f} | "
+            f"| {scenario} | {t['video_acc']:.3f} / {t['video_acc_copy_last']:.3f}{argmax(t)} | "
             f"{t['contact_acc']:.3f} / {t['contact_acc_copy_last']:.3f} / {t['contact_acc_copy_known']:.3f} | "
             f"{o['psnr_before_contact']:.2f} / {o['psnr_before_contact_copy_last_tokens']:.2f} / "
             f"{o['psnr_before_contact_copy_last']:.2f} | "
@@ -255,10 +267,15 @@ def main(argv=None):
     parser.add_argument("--max-rollouts", type=int, default=16,
                         help="held-out windows rolled out per scenario (contact F1, PSNR); fewer if fewer exist")
     parser.add_argument("--maskgit-steps", type=int, default=2)
+    parser.add_argument("--copy-margin", type=float, default=None,
+                        help="the video decision margin to evaluate at (default: the model's copy_margin)")
+    parser.add_argument("--contact-copy-margin", type=float, default=None,
+                        help="the contact decision margin (default: the model's contact_copy_margin)")
     args = parser.parse_args(argv)
     out_dir = args.out or os.path.join(args.checkpoint, "eval")
     results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,
-                       maskgit_steps=args.maskgit_steps)
+                       maskgit_steps=args.maskgit_steps, copy_margin=args.copy_margin,
+                       contact_copy_margin=args.contact_copy_margin)
     print(results_table(results))
     print(f"(model / copy-last-frame) written to {os.path.join(out_dir, 'eval.json')}")
     return results

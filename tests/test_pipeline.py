@@ -89,6 +89,14 @@ def test_train_on_token_files_then_evaluate(pipeline):
     assert "| flashlight-box |" in eval_mod.results_table(results)
     json.loads((run / "eval" / "eval.json").read_text())
 
+    from experiments import copy_margin
+    margins = copy_margin.main(["--checkpoint", str(run), "--margins", "0", "100", "--out", str(run / "margin.json")])
+    assert margins == json.loads((run / "margin.json").read_text())
+    for split in margins["splits"].values():
+        scen = split["scenarios"]["flashlight-box"]  # the only scenario: its rows are the split's
+        assert scen["tokens"] == split["tokens"] > 0 and scen["margins"] == split["margins"]
+        assert split["margins"][1]["accuracy"] == pytest.approx(split["copy_last"])  # b = 100: copy-last
+
 
 def test_training_refuses_a_dataset_without_tokens(tmp_path):
     data = tmp_path / "data"

@@ -138,6 +138,15 @@ class WorldModelConfig:
     step_prior: bool = False
     step_prior_hidden: int = 256
     step_prior_weight: float = 1.0
+    # Decision margin b of the video prediction (experiments.copy_margin): a predicted video token
+    # replaces frame t-1's token at its position only where its log-probability (factors summed)
+    # exceeds the copy's by more than b, else the copy is kept. Used by generate and by the
+    # teacher-forced evaluation; training ignores it. 0: the plain argmax / draw. A decoding rule,
+    # like a temperature: choose it on the training archives (copy_margin prints both splits).
+    copy_margin: float = 0.0
+    # The same rule for contact tokens against the last contact the model is given (the last
+    # prompt frame's; frames >= T_h have no contact input). 0: the plain argmax / draw.
+    contact_copy_margin: float = 0.0
 
     def __post_init__(self):
         def bad(msg):
@@ -194,6 +203,10 @@ class WorldModelConfig:
         if not isinstance(self.step_prior_hidden, int) or self.step_prior_hidden < 1 or self.step_prior_weight < 0:
             bad(f"step_prior_hidden must be an int >= 1 and step_prior_weight >= 0, got "
                 f"{self.step_prior_hidden!r}, {self.step_prior_weight!r}")
+        for name in ("copy_margin", "contact_copy_margin"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                bad(f"{name} must be a finite number >= 0, got {value!r}")
         if self.remat_policy not in REMAT_POLICIES:
             bad(f"remat_policy must be one of {tuple(REMAT_POLICIES)}, got {self.remat_policy!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -30,6 +30,7 @@ import numpy as np
 
 from chronodreamer_jax.model import transformer as tr
 from chronodreamer_jax.model.config import WorldModelConfig
+from chronodreamer_jax.model.maskgit import keep_copy_within_margin
 
 f32 = jnp.float32
 
@@ -55,13 +56,18 @@ def _sample(u, logits, temperature: float):
 
 def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, steps: int,
                          temperature: float, unmask_mode: str, return_logits: bool = False,
-                         first_outputs=None, unroll_max: int = 0):
+                         first_outputs=None, unroll_max: int = 0, copy_tokens_BS=None,
+                         copy_contact_BS=None):
     """Decodes one frame with ``steps`` MaskGIT iterations (``lax.scan``).
 
     ``logits_fn(tokens_BS)`` -> (video_logits (B,S,K,V), contact_logits (B,S,K,V), joints (B,J)),
     with masked positions holding ``cfg.mask_id``. ``unroll_max``: unroll the step loop when it has at
     most this many steps (0: never). ``first_outputs``: that triple for the all-masked
     frame of step 0, when the caller already has it (then ``logits_fn`` serves steps 1..N-1 only).
+    ``copy_tokens_BS``: frame t-1's tokens, for ``cfg.copy_margin`` > 0 (a drawn video token only
+    replaces the copy where it is more likely by more than the margin; its unmasking score is then
+    that of the token kept). ``copy_contact_BS``: the last prompt frame's contact tokens, for
+    ``cfg.contact_copy_margin`` > 0 (the same rule for contact tokens).
     Returns a dict of video_tokens (B,S), contact_tokens (B,S), joints (B,J) and, with
     ``return_logits``, video_logits / contact_logits (B,S,K,V).
     """
@@ -89,6 +95,8 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         elif unmask_mode == "random":
             u_order = jax.random.uniform(step_key, (batch, S))
         factors_BSK = _sample(u_video, video_BSKV, temperature)
+        if cfg.copy_margin > 0 and copy_tokens_BS is not None:
+            factors_BSK = keep_copy_within_margin(video_BSKV, factors_BSK, copy_tokens_BS, cfg.copy_margin, cfg)
         logp_BSK = jnp.take_along_axis(jax.nn.log_softmax(video_BSKV, axis=-1), factors_BSK[..., None], -1)[..., 0]
         if unmask_mode == "greedy":
             score_BS = logp_BSK.sum(-1)  # log of the product over factors of the chosen probabilities
@@ -98,7 +106,10 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         rank_BS = jnp.argsort(jnp.argsort(score_BS, axis=-1, stable=True), axis=-1, stable=True)
         still_masked = rank_BS < n_masked
         newly = state["masked"] & ~still_masked
-        contact_ids = tr.unfactorize(_sample(u_contact, contact_BSKV, temperature), cfg)
+        contact_BSK = _sample(u_contact, contact_BSKV, temperature)
+        if cfg.contact_copy_margin > 0 and copy_contact_BS is not None:
+            contact_BSK = keep_copy_within_margin(contact_BSKV, contact_BSK, copy_contact_BS, cfg.contact_copy_margin, cfg)
+        contact_ids = tr.unfactorize(contact_BSK, cfg)
         new = dict(state)
         new["tokens"] = jnp.where(newly, tr.unfactorize(factors_BSK, cfg), state["tokens"])
         new["contact"] = jnp.where(newly, contact_ids, state["contact"])
@@ -171,7 +182,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     joints_BTJ = jnp.concatenate([prompt_joints_BHJ.astype(f32), jnp.zeros((B, num_frames, cfg.num_joints), f32)], 1)
     actions_BTA = actions_BTA.astype(f32)
     decode = functools.partial(maskgit_decode_frame, cfg=cfg, batch=B, steps=maskgit_steps,
-                               temperature=temperature, unmask_mode=unmask_mode, return_logits=return_logits)
+                               temperature=temperature, unmask_mode=unmask_mode, return_logits=return_logits,
+                               copy_contact_BS=maybe(lambda c: c[:, -1].astype(jnp.int32), prompt_contact_BHS))
     frame_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t, 1, axis=1)  # noqa: E731
 
     if not cached:
@@ -188,7 +200,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                         cfg, seq_BTS, contact_BTS, history_frames=Th, actions_BTA=actions_BTA))
                 return _frame_outputs(tr.heads(params, cfg, frame_slice(x_BTPD, t), copy))
 
-            out = decode(logits_fn, jax.random.fold_in(key, t))
+            out = decode(logits_fn, jax.random.fold_in(key, t), copy_tokens_BS=video_BTS[:, t - 1])
             return jax.lax.dynamic_update_slice_in_dim(video_BTS, out["video_tokens"][:, None], t, axis=1), out
 
         _, outs = jax.lax.scan(frame, video_BTS, jnp.arange(num_frames))
@@ -244,7 +256,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # The step loop unrolled when short (the planner's 2 steps leave one after the first): a
             # while loop around the model takes the key/value cache as a loop operand, and XLA
             # copied it (an H100: 432 copies of 67 MB per call, 10 ms; 32 once unrolled).
-            out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first), unroll_max=2)
+            out = decode(logits_fn, jax.random.fold_in(key, t), first_outputs=_frame_outputs(first), unroll_max=2,
+                         copy_tokens_BS=prev_BS)
             return (cache, out["video_tokens"], prev_BS), out
 
         prev2_BS = prompt_video_BHS[:, -2] if Th > 1 else jnp.full((B, S), -1, jnp.int32)

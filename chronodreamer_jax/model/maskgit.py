@@ -112,6 +112,17 @@ def factorized_cross_entropy(logits_BTSKV, targets_BTS, cfg: WorldModelConfig):
     return nll_BTSK.sum(-1), correct_BTS
 
 
+def keep_copy_within_margin(logits_BSKV, proposed_BSK, copy_BS, margin: float, cfg: WorldModelConfig):
+    """``cfg.copy_margin``'s rule: the proposed factors (..., K) where their log-probability, summed
+    over factors, exceeds that of ``copy_BS``'s token (...) by more than ``margin``, else the copy's
+    factors. Copies < 0 (no frame to copy) always keep the proposal. Returns (..., K) int32."""
+    copy_BSK = factorize(jnp.maximum(copy_BS, 0), cfg)
+    logp = jax.nn.log_softmax(logits_BSKV.astype(f32), axis=-1)
+    pick = lambda idx: jnp.take_along_axis(logp, idx[..., None], axis=-1)[..., 0].sum(-1)  # noqa: E731
+    keep = (pick(proposed_BSK) - pick(copy_BSK) > margin) | (copy_BS < 0)
+    return jnp.where(keep[..., None], proposed_BSK, copy_BSK).astype(jnp.int32)
+
+
 def masked_losses(outputs, batch, mask_BTS, cfg: WorldModelConfig, history_frames=None):
     """Losses and metrics of model ``outputs`` against clean ``batch`` targets over ``mask_BTS``."""
     history_frames = cfg.num_history_frames if history_frames is None else history_frames

@@ -4,9 +4,11 @@ CONFIG = {
     # SimConfig preset the `sim` section starts from: "demo" (SimConfig.demo()) or "paper".
     "sim_preset": "demo",
     # Episodes generated per scenario; they go into ceil(episodes / episodes_per_archive) archives.
-    "episodes_per_scenario": 8,
+    # 32: the demo world model's step prior learns 8 by heart (docs/results.md, eleventh session);
+    # about 5 minutes of simulation on 2 cores.
+    "episodes_per_scenario": 32,
     # Episodes per <scenario>_<NN>.zip (the last archive of a scenario may hold fewer).
-    # 2 per archive -> 4 archives per scenario: the trainers hold out every 4th for evaluation.
+    # 2 per archive -> 16 archives per scenario: the trainers hold out every 4th for evaluation.
     "episodes_per_archive": 2,
     # Environments simulated together (SimConfig.batch_size) = episodes per record_episodes call;
     # a call may span consecutive archives of one scenario, never two scenarios. Host memory per call

@@ -38,7 +38,7 @@ _MODEL_FIELDS_NONE = {
     "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
     "factor_sizes": None, "copy_offsets": None, "copy_context": None,
     "copy_steps": None, "next_frame_prob": None, "step_prior": None, "step_prior_hidden": None,
-    "step_prior_weight": None,
+    "step_prior_weight": None, "copy_margin": None, "contact_copy_margin": None,
 }
 
 PAPER = {
@@ -73,9 +73,18 @@ DEMO["model"].update(preset="paper", remat=None, num_layers=4, d_model=128, num_
                      # next-frame video accuracy 0.06 below copy-last -> equal to it. With the copy in
                      # the gate, small embeddings (init_std 0.02) start the model as copy-last, and the
                      # paper's random token corruption is off (+0.002-0.007 accuracy without it).
-                     copy_prior=True, copy_gate_init=5.0, max_corruption_rate=0.0)
+                     copy_prior=True, copy_gate_init=5.0, max_corruption_rate=0.0,
+                     # The first model above copy-last on video tokens (docs/results.md, eleventh and
+                     # twelfth sessions; needs make data's 32 episodes per scenario, it overfits 8):
+                     # the copy gate per FSQ channel of the demo tokenizer (levels 8,8,8,5,5,5) with
+                     # steps of one level, a step prior of the copy's neighbourhood, history and
+                     # actions (pre-trained below), half the samples masked as whole next frames ...
+                     factor_sizes=(8, 8, 8, 5, 5, 5), copy_offsets=1, step_prior=True, next_frame_prob=0.5,
+                     # ... and the decision margins that are best on the training archives (0.5 of
+                     # 0 / 0.5 / 1, video and contact): held out every scenario beats copy-last.
+                     copy_margin=0.5, contact_copy_margin=0.5)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
-DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200)
+DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=20)
 # No contact oversampling with the copy prior (docs/results.md, fifth session: contact F1 up in all
 # three scenarios with contact, the gate 58% -> 85% fewer collisions); it helped without the prior.
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=1.0)
