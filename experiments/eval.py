@@ -80,16 +80,21 @@ def _summ(values) -> float:
     return float(values.mean()) if values.size else float("nan")
 
 
+def override_margins(cfg, copy_margin: float | None = None, contact_copy_margin: float | None = None):
+    """``cfg`` with the decision margins that are not None replaced (``experiments.eval`` and
+    ``experiments.plan``'s ``--copy-margin`` / ``--contact-copy-margin``); validated by the config."""
+    changes = {name: float(value) for name, value in
+               (("copy_margin", copy_margin), ("contact_copy_margin", contact_copy_margin)) if value is not None}
+    return cfg.replace(**changes) if changes else cfg
+
+
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, batch_size: int = 8,
              maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
              contact_copy_margin: float | None = None) -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
     ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own)."""
     params, cfg, config, step = load_world_model(run_dir)
-    if copy_margin is not None:
-        cfg = cfg.replace(copy_margin=float(copy_margin))
-    if contact_copy_margin is not None:
-        cfg = cfg.replace(contact_copy_margin=float(contact_copy_margin))
+    cfg = override_margins(cfg, copy_margin, contact_copy_margin)
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
     dataset = open_dataset(config["data"]["root"])
     train_archives, held_archives = split_archives(dataset, config)

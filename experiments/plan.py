@@ -36,7 +36,7 @@ from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
 from chronodreamer_jax.sim.render import EpisodeRenderer
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
-from experiments.eval import _episode_frames, load_world_model, split_archives
+from experiments.eval import _episode_frames, load_world_model, override_margins, split_archives
 
 
 def sim_config_of(dataset, scenario: str) -> SimConfig:
@@ -114,6 +114,7 @@ def plot_results(results: dict, path: str) -> str:
 
 def run(args) -> dict:
     params, wm_cfg, config, step = load_world_model(args.checkpoint)
+    wm_cfg = override_margins(wm_cfg, args.copy_margin, args.contact_copy_margin)  # the rollouts' decisions
     tok_params, tok_cfg, _ = load_tokenizer(args.tokenizer)
     models = RolloutModels(params, wm_cfg, tok_params, tok_cfg)
     t_h, t_f = wm_cfg.num_history_frames, wm_cfg.T - wm_cfg.num_history_frames
@@ -125,6 +126,7 @@ def run(args) -> dict:
     if unknown:
         raise ValueError(f"unknown scenarios {unknown}; known: {SCENARIOS}")
     results = {"checkpoint_step": step, "judge": args.judge, "planner": dataclasses.asdict(planner_cfg),
+               "copy_margin": wm_cfg.copy_margin, "contact_copy_margin": wm_cfg.contact_copy_margin,
                "scenarios": {}}
     if args.judge == "contact":
         judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
@@ -214,6 +216,10 @@ def parse_args(argv=None):
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--sampler", default="gaussian", help="gaussian | ou")
     parser.add_argument("--maskgit-steps", type=int, default=2)
+    parser.add_argument("--copy-margin", type=float, default=None,
+                        help="the rollouts' video decision margin (default: the model's copy_margin)")
+    parser.add_argument("--contact-copy-margin", type=float, default=None,
+                        help="the rollouts' contact decision margin (default: the model's contact_copy_margin)")
     parser.add_argument("--out", default="runs/plan")
     args = parser.parse_args(argv)
     if args.judge == "vlm" and not (args.judge_url and args.judge_model):

@@ -98,6 +98,25 @@ def test_next_frame_metrics_equals_one_pass_per_frame_and_copy_baseline():
     assert out["video_copy_correct_T"][0] == B * S
 
 
+def copy_heavy_batch(cfg, seed: int, B: int = 3) -> dict:
+    """Random windows whose future frames keep 60% of the last history frame's tokens."""
+    rng = np.random.default_rng(seed)
+    T, S, t_h = cfg.T, cfg.S, cfg.num_history_frames
+    video = rng.integers(0, cfg.vocab_size, (B, T, S)).astype(np.int32)
+    video[:, t_h:] = np.where(rng.random((B, T - t_h, S)) < 0.6, video[:, t_h - 1:t_h], video[:, t_h:])
+    return {"video_tokens": video, "contact_tokens": video % 4,
+            "actions": rng.normal(size=(B, T, 3)).astype(np.float32),
+            "joints": rng.normal(size=(B, T, cfg.num_joints)).astype(np.float32)}
+
+
+def margins_of_every_future_frame(params, cfg, batch):
+    """``experiments.copy_margin.margin_stats`` stacked over t = T_h..T-1: three (T_f, B, S) arrays."""
+    from experiments import copy_margin as cm
+
+    parts = [jax.device_get(cm.margin_stats(params, cfg, batch, t)) for t in range(cfg.num_history_frames, cfg.T)]
+    return tuple(np.stack([p[i] for p in parts]) for i in range(3))
+
+
 def test_copy_margin_spans_model_argmax_to_copy_last():
     """``experiments.copy_margin``: margin 0 is the model's argmax (``next_frame_metrics``' video
     accuracy), a margin above every observed one is copy-last; margins are never negative."""
@@ -105,15 +124,9 @@ def test_copy_margin_spans_model_argmax_to_copy_last():
 
     cfg = wm.WorldModelConfig.tiny()
     params = wm.init(jax.random.PRNGKey(0), cfg)
-    rng = np.random.default_rng(2)
     B, T, S, t_h = 3, cfg.T, cfg.S, cfg.num_history_frames
-    video = rng.integers(0, cfg.vocab_size, (B, T, S)).astype(np.int32)
-    video[:, t_h:] = np.where(rng.random((B, T - t_h, S)) < 0.6, video[:, t_h - 1:t_h], video[:, t_h:])
-    batch = {"video_tokens": video, "contact_tokens": video % 4,
-             "actions": rng.normal(size=(B, T, 3)).astype(np.float32),
-             "joints": rng.normal(size=(B, T, cfg.num_joints)).astype(np.float32)}
-    parts = [jax.device_get(cm.margin_stats(params, cfg, batch, t)) for t in range(t_h, T)]
-    margin, model_ok, copy_ok = (np.stack([p[i] for p in parts]) for i in range(3))
+    batch = copy_heavy_batch(cfg, 2, B)
+    margin, model_ok, copy_ok = margins_of_every_future_frame(params, cfg, batch)
     assert margin.shape == (T - t_h, B, S) and np.all(margin >= -1e-5)
     ref = jax.device_get(ev.next_frame_metrics(params, cfg, batch))
     assert model_ok.sum() == ref["video_correct"] and copy_ok.sum() == ref["video_copy_correct"]

@@ -89,17 +89,11 @@ def test_next_frame_metrics_count_the_margin_decision():
     """``video_correct`` at margin b equals experiments.copy_margin's accuracy at b (one rule, two
     implementations); ``video_argmax_correct`` is the b = 0 argmax either way."""
     from experiments import copy_margin as cm
+    from tests.test_evaluation import copy_heavy_batch, margins_of_every_future_frame
 
     params = init(jax.random.key(0), CFG)
-    rng = np.random.default_rng(4)
-    B, T, S, t_h = 3, CFG.T, CFG.S, CFG.num_history_frames
-    video = rng.integers(0, CFG.vocab_size, (B, T, S)).astype(np.int32)
-    video[:, t_h:] = np.where(rng.random((B, T - t_h, S)) < 0.6, video[:, t_h - 1:t_h], video[:, t_h:])
-    batch = {"video_tokens": video, "contact_tokens": video % 4,
-             "actions": rng.normal(size=(B, T, 3)).astype(np.float32),
-             "joints": rng.normal(size=(B, T, CFG.num_joints)).astype(np.float32)}
-    parts = [jax.device_get(cm.margin_stats(params, CFG, batch, t)) for t in range(t_h, T)]
-    margin, model_ok, copy_ok = (np.stack([p[i] for p in parts]) for i in range(3))
+    batch = copy_heavy_batch(CFG, 4)
+    margin, model_ok, copy_ok = margins_of_every_future_frame(params, CFG, batch)
     b = float(np.median(margin))
     want = cm.accuracy_at_margins(margin, model_ok, copy_ok, [b])[0]["accuracy"] * margin.size
     plain = jax.device_get(ev.next_frame_metrics(params, CFG, batch))

@@ -217,3 +217,18 @@ def test_plan_cli_calibration_windows_is_validated_and_passed():
     assert plan.parse_args(["--calibration-windows", "128"]).calibration_windows == 128
     with pytest.raises(SystemExit):
         plan.parse_args(["--calibration-windows", "0"])
+
+
+def test_plan_and_eval_margin_overrides():
+    from chronodreamer_jax.model import WorldModelConfig
+    from experiments import plan
+    from experiments.eval import override_margins
+
+    args = plan.parse_args(["--copy-margin", "0.5", "--contact-copy-margin", "2"])
+    cfg = WorldModelConfig.tiny().replace(copy_margin=1.0)
+    got = override_margins(cfg, args.copy_margin, args.contact_copy_margin)
+    assert (got.copy_margin, got.contact_copy_margin) == (0.5, 2.0)
+    assert override_margins(cfg) is cfg and plan.parse_args([]).copy_margin is None
+    assert override_margins(cfg, contact_copy_margin=0.25).copy_margin == 1.0
+    with pytest.raises(ValueError, match="copy_margin must be a finite number >= 0"):
+        override_margins(cfg, copy_margin=-1)
