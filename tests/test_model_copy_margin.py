@@ -63,26 +63,32 @@ def _prompt(B=2, Th=2, seed=3):
             rng.normal(size=(B, CFG.T, CFG.action_dim)).astype(np.float32))
 
 
-def test_generate_with_a_margin_cached_equals_uncached_and_a_huge_margin_copies():
-    """With draws (temperature 1, random order); the greedy path is the contact test's."""
-    params = init(jax.random.key(0), CFG)
+def test_generate_with_margins_cached_equals_uncached_and_huge_margins_copy():
+    """Video margin with draws (temperature 1, random order): cached = uncached and more copies
+    than without; huge margins copy the last prompt frame's video and contact tokens."""
+    cfg0 = CFG.replace(contact_input=True)
+    params = init(jax.random.key(0), cfg0)
     v, j, a = _prompt()
-    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, unmask_mode="random")
-    free = generate(params, CFG, v, j, a, jax.random.key(1), cached=True, return_logits=True, **kw)
+    contact = (v + 3) % cfg0.vocab_size
+    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, unmask_mode="random", prompt_contact=contact)
+    free = generate(params, cfg0, v, j, a, jax.random.key(1), cached=True, return_logits=True, **kw)
     # A margin inside the range of the free run's first-frame margins splits its decisions.
     logits = np.asarray(free["video_logits"][:, 0], np.float64)
     logp = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
     pick = lambda f: np.take_along_axis(logp, f[..., None], -1)[..., 0].sum(-1)  # noqa: E731
-    gains = pick(np.asarray(factorize(free["video_tokens"][:, 0], CFG))) - pick(np.asarray(factorize(v[:, -1], CFG)))
-    cfg = CFG.replace(copy_margin=float(np.median(gains)))
-    free = free["video_tokens"]
-    plain = generate(params, cfg, v, j, a, jax.random.key(1), cached=False, **kw)["video_tokens"]
-    cached = generate(params, cfg, v, j, a, jax.random.key(1), cached=True, **kw)["video_tokens"]
-    np.testing.assert_array_equal(np.asarray(cached), np.asarray(plain))
-    copied = np.asarray(plain[:, 0]) == v[:, -1]
-    assert copied.mean() > (np.asarray(free[:, 0]) == v[:, -1]).mean() and not copied.all()
-    huge = generate(params, CFG.replace(copy_margin=1e9), v, j, a, jax.random.key(1), cached=True, **kw)
+    gains = pick(np.asarray(factorize(free["video_tokens"][:, 0], cfg0))) - pick(np.asarray(factorize(v[:, -1], cfg0)))
+    cfg = cfg0.replace(copy_margin=float(np.median(gains)))
+    plain = generate(params, cfg, v, j, a, jax.random.key(1), cached=False, **kw)
+    cached = generate(params, cfg, v, j, a, jax.random.key(1), cached=True, **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(cached[name]), np.asarray(plain[name]))
+    copied = np.asarray(plain["video_tokens"][:, 0]) == v[:, -1]
+    assert copied.mean() > (np.asarray(free["video_tokens"][:, 0]) == v[:, -1]).mean() and not copied.all()
+    huge = generate(params, cfg0.replace(copy_margin=1e9, contact_copy_margin=1e9), v, j, a, jax.random.key(1),
+                    cached=True, **kw)
     np.testing.assert_array_equal(np.asarray(huge["video_tokens"]), np.repeat(v[:, -1:], 2, axis=1))
+    np.testing.assert_array_equal(np.asarray(huge["contact_tokens"]), np.repeat(contact[:, -1:], 2, axis=1))
+    assert not np.array_equal(np.asarray(free["contact_tokens"]), np.repeat(contact[:, -1:], 2, axis=1))
 
 
 def test_next_frame_metrics_count_the_margin_decision():
@@ -103,22 +109,10 @@ def test_next_frame_metrics_count_the_margin_decision():
     assert at_b["video_copy_correct"] == plain["video_copy_correct"] and at_b["video_nll"] == plain["video_nll"]
 
 
-def test_contact_margin_copies_the_last_known_contact():
-    """``contact_copy_margin``: a huge margin makes generate's contact tokens the last prompt
-    frame's, and the teacher-forced contact accuracy the copy-known baseline's; video unchanged."""
+def test_contact_margin_in_the_teacher_forced_metrics_is_the_copy_known_baseline_when_huge():
     cfg = CFG.replace(contact_input=True)
     params = init(jax.random.key(0), cfg)
-    v, j, a = _prompt()
-    contact = (v + 3) % cfg.vocab_size
-    kw = dict(num_frames=2, maskgit_steps=2, temperature=0.0, unmask_mode="greedy", prompt_contact=contact)
-    free = generate(params, cfg, v, j, a, jax.random.key(1), cached=True, **kw)
     huge = cfg.replace(contact_copy_margin=1e9)
-    for cached in (True, False):
-        out = generate(params, huge, v, j, a, jax.random.key(1), cached=cached, **kw)
-        np.testing.assert_array_equal(np.asarray(out["contact_tokens"]), np.repeat(contact[:, -1:], 2, axis=1))
-        np.testing.assert_array_equal(np.asarray(out["video_tokens"]), np.asarray(free["video_tokens"]))
-    assert not np.array_equal(np.asarray(free["contact_tokens"]), np.repeat(contact[:, -1:], 2, axis=1))
-
     rng = np.random.default_rng(5)
     B, T = 2, cfg.T
     batch = {"video_tokens": rng.integers(0, cfg.vocab_size, (B, T, cfg.S)).astype(np.int32),
