@@ -98,21 +98,21 @@ def next_frame_metrics(params, cfg: wm.WorldModelConfig, batch: dict, history_fr
             nll, correct = factorized_cross_entropy(logits_BSKV, targets_BS, cfg)
             return correct.sum(), nll.sum()
 
+        def decided_correct(logits_BSKV, copy_BS, margin, targets_BS):
+            """Correct tokens of the model's decision: its argmax only where it beats the copy by the margin."""
+            decided = keep_copy_within_margin(jax.nn.log_softmax(logits_BSKV.astype(jnp.float32), axis=-1),
+                                              jnp.argmax(logits_BSKV, axis=-1), copy_BS, margin, cfg)
+            return jnp.sum(jnp.all(decided == factorize(targets_BS, cfg), axis=-1))
+
         v_ok, v_nll = score(at_t(out["video_logits"]), at_t(video))
         v_argmax_ok = v_ok
-        if cfg.copy_margin > 0:  # the model's decision: its argmax only where it beats the copy by the margin
-            logits_BSKV = at_t(out["video_logits"])
-            decided = keep_copy_within_margin(logits_BSKV, jnp.argmax(logits_BSKV, axis=-1), prev_video(t),
-                                              cfg.copy_margin, cfg)
-            v_ok = jnp.sum(jnp.all(decided == factorize(at_t(video), cfg), axis=-1))
+        if cfg.copy_margin > 0:
+            v_ok = decided_correct(at_t(out["video_logits"]), prev_video(t), cfg.copy_margin, at_t(video))
         c_ok, c_nll = score(at_t(out["contact_logits"]), at_t(contact))
         # The contact the model can know: frames >= T_h have no contact input, so copy frame T_h - 1's.
         known = jax.lax.dynamic_index_in_dim(contact, jnp.minimum(t, t_h) - 1, axis=1, keepdims=False)
         if cfg.contact_copy_margin > 0:
-            logits_BSKV = at_t(out["contact_logits"])
-            decided = keep_copy_within_margin(logits_BSKV, jnp.argmax(logits_BSKV, axis=-1), known,
-                                              cfg.contact_copy_margin, cfg)
-            c_ok = jnp.sum(jnp.all(decided == factorize(at_t(contact), cfg), axis=-1))
+            c_ok = decided_correct(at_t(out["contact_logits"]), known, cfg.contact_copy_margin, at_t(contact))
         v_copy = jnp.sum(at_t(video) == prev_video(t))
         c_copy = jnp.sum(at_t(contact) == jax.lax.dynamic_index_in_dim(contact, t - 1, axis=1, keepdims=False))
         c_copy_known = jnp.sum(at_t(contact) == known)

@@ -20,8 +20,8 @@ of the archives it finished, marked as partial, and exits 2.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import concurrent.futures
+import dataclasses
 import math
 import multiprocessing
 import os

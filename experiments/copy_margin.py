@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax import model as wm
-from chronodreamer_jax.model.maskgit import factorize
+from chronodreamer_jax.model.maskgit import factorize, log_prob_gain_over_copy
 
 
 def margin_stats(params, cfg: wm.WorldModelConfig, batch: dict, t, history_frames: int | None = None,
@@ -46,8 +46,7 @@ def margin_stats(params, cfg: wm.WorldModelConfig, batch: dict, t, history_frame
     logp_BSKV = jax.nn.log_softmax(at(logits, t).astype(jnp.float32), axis=-1)
     target_BSK, copy_BSK = factorize(at(tokens, t), cfg), factorize(at(tokens, copy_t), cfg)
     pred_BSK = jnp.argmax(logp_BSKV, axis=-1)
-    pick = lambda idx: jnp.take_along_axis(logp_BSKV, idx[..., None], axis=-1)[..., 0].sum(-1)  # noqa: E731
-    return (pick(pred_BSK) - pick(copy_BSK), jnp.all(pred_BSK == target_BSK, -1),
+    return (log_prob_gain_over_copy(logp_BSKV, pred_BSK, copy_BSK), jnp.all(pred_BSK == target_BSK, -1),
             jnp.all(copy_BSK == target_BSK, -1))
 
 

@@ -36,17 +36,18 @@ def test_keep_copy_within_margin_matches_a_numpy_reference():
     B, S, K, V = 3, CFG.S, CFG.num_factored_vocabs, CFG.factored_vocab_size
     logits = rng.normal(size=(B, S, K, V)).astype(np.float32) * 2
     proposed = logits.argmax(-1).astype(np.int32)
+    logp = jax.nn.log_softmax(logits, axis=-1)  # the rule takes log-probabilities
     copy = rng.integers(0, CFG.vocab_size, (B, S)).astype(np.int32)
     copy[0, :3] = -1  # nothing to copy: the proposal stays
     np.testing.assert_array_equal(np.asarray(factorize(np.arange(CFG.vocab_size), CFG))[37],
                                   [37 % V, 37 // V])  # the factor order the reference assumes
     for margin in (0.0, 0.7, 3.0):
-        got = np.asarray(keep_copy_within_margin(logits, proposed, copy, margin, CFG))
+        got = np.asarray(keep_copy_within_margin(logp, proposed, copy, margin, CFG))
         np.testing.assert_array_equal(got, _reference(logits, proposed, copy, margin, [V] * K))
-    huge = np.asarray(keep_copy_within_margin(logits, proposed, copy, 1e9, CFG))
+    huge = np.asarray(keep_copy_within_margin(logp, proposed, copy, 1e9, CFG))
     np.testing.assert_array_equal(huge[copy >= 0], np.asarray(factorize(copy, CFG))[copy >= 0])
     np.testing.assert_array_equal(huge[0, :3], proposed[0, :3])
-    kept = np.asarray(keep_copy_within_margin(logits, proposed, copy, 0.7, CFG))
+    kept = np.asarray(keep_copy_within_margin(logp, proposed, copy, 0.7, CFG))
     assert 0 < np.mean(np.all(kept == proposed, -1)) < 1  # the middle margin splits the positions
 
 

@@ -95,9 +95,10 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         elif unmask_mode == "random":
             u_order = jax.random.uniform(step_key, (batch, S))
         factors_BSK = _sample(u_video, video_BSKV, temperature)
+        video_logp_BSKV = jax.nn.log_softmax(video_BSKV, axis=-1)  # fp32 logits
         if cfg.copy_margin > 0 and copy_tokens_BS is not None:
-            factors_BSK = keep_copy_within_margin(video_BSKV, factors_BSK, copy_tokens_BS, cfg.copy_margin, cfg)
-        logp_BSK = jnp.take_along_axis(jax.nn.log_softmax(video_BSKV, axis=-1), factors_BSK[..., None], -1)[..., 0]
+            factors_BSK = keep_copy_within_margin(video_logp_BSKV, factors_BSK, copy_tokens_BS, cfg.copy_margin, cfg)
+        logp_BSK = jnp.take_along_axis(video_logp_BSKV, factors_BSK[..., None], -1)[..., 0]
         if unmask_mode == "greedy":
             score_BS = logp_BSK.sum(-1)  # log of the product over factors of the chosen probabilities
         else:
@@ -108,7 +109,8 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         newly = state["masked"] & ~still_masked
         contact_BSK = _sample(u_contact, contact_BSKV, temperature)
         if cfg.contact_copy_margin > 0 and copy_contact_BS is not None:
-            contact_BSK = keep_copy_within_margin(contact_BSKV, contact_BSK, copy_contact_BS, cfg.contact_copy_margin, cfg)
+            contact_BSK = keep_copy_within_margin(jax.nn.log_softmax(contact_BSKV, axis=-1), contact_BSK,
+                                                  copy_contact_BS, cfg.contact_copy_margin, cfg)
         contact_ids = tr.unfactorize(contact_BSK, cfg)
         new = dict(state)
         new["tokens"] = jnp.where(newly, tr.unfactorize(factors_BSK, cfg), state["tokens"])

@@ -112,14 +112,20 @@ def factorized_cross_entropy(logits_BTSKV, targets_BTS, cfg: WorldModelConfig):
     return nll_BTSK.sum(-1), correct_BTS
 
 
-def keep_copy_within_margin(logits_BSKV, proposed_BSK, copy_BS, margin: float, cfg: WorldModelConfig):
-    """``cfg.copy_margin``'s rule: the proposed factors (..., K) where their log-probability, summed
-    over factors, exceeds that of ``copy_BS``'s token (...) by more than ``margin``, else the copy's
-    factors. Copies < 0 (no frame to copy) always keep the proposal. Returns (..., K) int32."""
+def log_prob_gain_over_copy(logp_BSKV, proposed_BSK, copy_BSK):
+    """log p(proposed) - log p(copy), each summed over the K factors: log-probabilities
+    (..., K, V), factor ids (..., K) -> (...)."""
+    pick = lambda idx: jnp.take_along_axis(logp_BSKV, idx[..., None], axis=-1)[..., 0].sum(-1)  # noqa: E731
+    return pick(proposed_BSK) - pick(copy_BSK)
+
+
+def keep_copy_within_margin(logp_BSKV, proposed_BSK, copy_BS, margin: float, cfg: WorldModelConfig):
+    """``cfg.copy_margin``'s rule on log-probabilities (..., K, V): the proposed factors (..., K)
+    where their log-probability, summed over factors, exceeds that of ``copy_BS``'s token (...) by
+    more than ``margin``, else the copy's factors. Copies < 0 (no frame to copy) always keep the
+    proposal. Returns (..., K) int32."""
     copy_BSK = factorize(jnp.maximum(copy_BS, 0), cfg)
-    logp = jax.nn.log_softmax(logits_BSKV.astype(f32), axis=-1)
-    pick = lambda idx: jnp.take_along_axis(logp, idx[..., None], axis=-1)[..., 0].sum(-1)  # noqa: E731
-    keep = (pick(proposed_BSK) - pick(copy_BSK) > margin) | (copy_BS < 0)
+    keep = (log_prob_gain_over_copy(logp_BSKV, proposed_BSK, copy_BSK) > margin) | (copy_BS < 0)
     return jnp.where(keep[..., None], proposed_BSK, copy_BSK).astype(jnp.int32)
 
 

@@ -81,7 +81,8 @@ DEMO["model"].update(preset="paper", remat=None, num_layers=4, d_model=128, num_
                      # actions (pre-trained below), half the samples masked as whole next frames ...
                      factor_sizes=(8, 8, 8, 5, 5, 5), copy_offsets=1, step_prior=True, next_frame_prob=0.5,
                      # ... and the decision margins that are best on the training archives (0.5 of
-                     # 0 / 0.5 / 1, video and contact): held out every scenario beats copy-last.
+                     # 0 / 0.5 / 1, video and contact): held out, every scenario's video accuracy
+                     # beats copy-last; contact only reaches the copy of the last known contact.
                      copy_margin=0.5, contact_copy_margin=0.5)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=20)
