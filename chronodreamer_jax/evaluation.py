@@ -9,9 +9,9 @@
   frame's clean token (which the model may not see: under the training masks the previous frame
   is often masked too, so this one is an upper bound of copying, not a fair baseline) and the
   most recent token the model does see at that position (``*_copy_visible_correct``).
-* :func:`contact_event_scores` / :func:`best_threshold` / :func:`precision_recall_f1`: per-frame
-  contact events from contact splats (red-channel mass) against the simulator's arm-object
-  contact flag.
+* :func:`contact_event_scores` / :func:`best_threshold` / :func:`event_thresholds` /
+  :func:`precision_recall_f1`: per-frame contact events from contact splats (red-channel mass,
+  thresholded per scenario) against the simulator's arm-object contact flag.
 * :func:`first_contact_split`: per window, which future frames come before / from the first
   contact (PSNR is reported separately for the two, as the paper sees blur after contact).
 
@@ -156,6 +156,33 @@ def best_threshold(scores, actual) -> float:
     candidates = np.unique(np.concatenate([[-np.inf], scores]))
     f1s = [precision_recall_f1(scores > t, actual)["f1"] for t in candidates]
     return float(candidates[int(np.argmax(f1s))])
+
+
+def event_thresholds(scores_by_group: dict, flags_by_group: dict) -> dict:
+    """Per group (scenario) the :func:`best_threshold` of its own ``(scores, flags)``, and under
+    ``"pooled"`` the threshold of all groups together.
+
+    The resting contacts that every splat draws differ by scene (a box on its face, a can on its
+    end, a bottle on its side), so one red-mass threshold for all scenes misses in some of them. A
+    group whose frames are all of one class (no contact, or contact throughout) cannot place a
+    threshold of its own and gets the pooled one.
+    """
+    if not scores_by_group or set(scores_by_group) != set(flags_by_group):
+        raise ValueError("event_thresholds needs the same non-empty groups of scores and flags, got "
+                         f"{sorted(scores_by_group)} and {sorted(flags_by_group)}")
+    flat = lambda d, g: np.asarray(d[g], np.float64).ravel()  # noqa: E731
+    for g in scores_by_group:
+        if flat(scores_by_group, g).shape != flat(flags_by_group, g).shape:
+            raise ValueError(f"group {g!r}: {flat(scores_by_group, g).size} scores for "
+                             f"{flat(flags_by_group, g).size} flags")
+    pooled = best_threshold(np.concatenate([flat(scores_by_group, g) for g in scores_by_group]),
+                            np.concatenate([flat(flags_by_group, g) for g in scores_by_group]) > 0)
+    out = {"pooled": pooled}
+    for g in scores_by_group:
+        flags = flat(flags_by_group, g) > 0
+        both = flags.any() and not flags.all()
+        out[g] = best_threshold(flat(scores_by_group, g), flags) if both else pooled
+    return out
 
 
 def first_contact_split(collision_BT) -> np.ndarray:

@@ -10,8 +10,8 @@ each number beside its copy-last-frame baseline (two of them where it matters: s
 * rollouts with ``generate`` (prompt ``T_h`` frames, ``T - T_h`` future frames, cached, greedy)
   decoded with the tokenizer: PSNR / SSIM of the future ego RGB against the simulator's frames,
   before and from the first contact; per-frame contact-event precision / recall / F1 from the
-  decoded splats (red-mass threshold fitted on the training archives' splats as the tokenizer
-  decodes them, i.e. passed through the same decoder as the predictions) against the
+  decoded splats (red-mass threshold fitted per scenario on its training archives' splats as the
+  tokenizer decodes them, i.e. passed through the same decoder as the predictions) against the
   simulator's arm-object contact flag; joint-angle RMSE;
 * figures: per scenario a PNG grid (prompt, predicted RGB, true RGB, predicted and true contact
   splats) and a GIF (prediction beside the truth).
@@ -88,6 +88,31 @@ def override_margins(cfg, copy_margin: float | None = None, contact_copy_margin:
     return cfg.replace(**changes) if changes else cfg
 
 
+def contact_event_thresholds(train_archives, decode, h: int, w: int, archives_per_scenario: int = 4) -> dict:
+    """Red-mass thresholds of contact events, per scenario and pooled (``evaluation.event_thresholds``),
+    fitted on the first ``archives_per_scenario`` training archives of each scenario.
+
+    They are fitted on the splats as the tokenizer decodes them: the predictions pass through the
+    same decoder, so a threshold fitted on the clean splats would fire on its reconstruction noise.
+    Every scenario takes part (training archives come scenario by scenario, so the first few of the
+    list would be one scene's only).
+    """
+    if archives_per_scenario < 1:
+        raise ValueError(f"archives_per_scenario must be >= 1, got {archives_per_scenario}")
+    scores, flags = {}, {}
+    for archive in train_archives:
+        if len(scores.get(archive.scenario, [])) >= archives_per_scenario:
+            continue
+        tokens = np.asarray(archive.tokens("contact_splat.bin"), np.int32).reshape(-1, h, w)
+        decoded = np.concatenate([np.asarray(decode(tokens[i:i + 64])) for i in range(0, len(tokens), 64)])
+        scores.setdefault(archive.scenario, []).append(ev.contact_event_scores(decoded))
+        flags.setdefault(archive.scenario, []).append(np.asarray(archive.frames("collision")))
+    if not scores:
+        raise ValueError("no training archive to fit the contact-event threshold on")
+    return ev.event_thresholds({k: np.concatenate(v) for k, v in scores.items()},
+                               {k: np.concatenate(v) for k, v in flags.items()})
+
+
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, batch_size: int = 8,
              maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
              contact_copy_margin: float | None = None) -> dict:
@@ -106,17 +131,8 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     decode = jax.jit(lambda t: tok.decode(tok_params, tok_cfg, t))
     h, w = int(np.sqrt(cfg.S)), int(np.sqrt(cfg.S))
 
-    # Contact-event threshold, fitted on training archives only, on the splats as the tokenizer
-    # decodes them (the predictions pass through the same decoder, so a threshold fitted on the
-    # clean splats would fire on its reconstruction noise).
-    train_scores, train_flags = [], []
-    for archive in train_archives[:8]:
-        tokens = np.asarray(archive.tokens("contact_splat.bin"), np.int32).reshape(-1, h, w)
-        decoded = np.concatenate([np.asarray(decode(tokens[i:i + 64])) for i in range(0, len(tokens), 64)])
-        train_scores.append(ev.contact_event_scores(decoded))
-        train_flags.append(archive.frames("collision"))
-    threshold = ev.best_threshold(np.concatenate(train_scores), np.concatenate(train_flags))
-    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": threshold,
+    thresholds = contact_event_thresholds(train_archives, decode, h, w)
+    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": thresholds,
                "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
     key = jax.random.PRNGKey(seed)
@@ -203,6 +219,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         s_pred = np.asarray(ssim(flat(pred_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
         s_copy = np.asarray(ssim(flat(last_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
         after = ev.first_contact_split(future_collision)
+        threshold = thresholds.get(scenario, thresholds["pooled"])
         pred_events = ev.contact_event_scores(pred_splat) > threshold
         copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
         copy_tok_events = np.repeat((ev.contact_event_scores(last_tok_splat) > threshold)[:, None], t_f, axis=1)
@@ -219,7 +236,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
             "psnr_before_contact_copy_last_tokens": _summ(p_copy_tok[~after]),
             "psnr_after_contact_copy_last_tokens": _summ(p_copy_tok[after]),
             "contact_event_copy_last_tokens": ev.precision_recall_f1(copy_tok_events, future_collision),
-            "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy,
+            "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy, "contact_threshold": threshold,
         }
         results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout}
 

@@ -7,8 +7,8 @@ arm-object collision rate from the simulator's contacts, retreats, task progress
 tool travelled), planning latency, and each judged candidate's verdict against the oracle (MJX
 replay from the true state): precision, recall and AUROC of the judge.
 
-Judges: ``contact`` (default; its threshold is calibrated on held-out dataset windows to
-``--fpr``), ``vlm`` (``--judge-url``, ``--judge-model``, key from ``$CHRONODREAMER_JUDGE_API_KEY``),
+Judges: ``contact`` (default; its threshold is calibrated on the planned scenario's held-out
+dataset windows to ``--fpr``), ``vlm`` (``--judge-url``, ``--judge-model``, key from ``$CHRONODREAMER_JUDGE_API_KEY``),
 ``oracle``. Writes ``plan.json`` and ``plan.png`` under ``--out``.
 """
 
@@ -54,13 +54,20 @@ def sim_config_of(dataset, scenario: str) -> SimConfig:
 
 
 def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float, max_windows: int = 32,
-                            seed: int = 0) -> tuple[ContactJudge, dict]:
+                            seed: int = 0, scenario: str | None = None) -> tuple[ContactJudge, dict]:
     """Threshold of the contact judge from predicted splats of held-out windows (their recorded
-    actions) against "the arm touches an object in the future frames"."""
+    actions) against "the arm touches an object in the future frames".
+
+    With ``scenario``, only that scenario's held-out archives (all of them if it has none): every
+    splat draws the resting contacts too, whose red mass differs by scene (the beams of
+    fea-flashlight stand on the table all the time), so a threshold fitted over all scenes sits
+    above the contacts of the others."""
     cfg = models.wm_cfg
     t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
     _, held = split_archives(dataset, config)
     held = held or dataset.archives
+    if scenario is not None:
+        held = [a for a in held if a.scenario == scenario] or held
     scores, labels = [], []
     key = jax.random.PRNGKey(seed)
     for archive in held:
@@ -82,7 +89,8 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
     else:
         judge = ContactJudge.calibrate(scores, labels, fpr)
     info = {"windows": len(scores), "positives": int(labels.sum()), "threshold": judge.threshold,
-            "auroc": ev.auroc(scores, labels), "target_fpr": fpr}
+            "auroc": ev.auroc(scores, labels), "target_fpr": fpr,
+            "scenarios": sorted({a.scenario for a in held})}
     return judge, info
 
 
@@ -128,15 +136,9 @@ def run(args) -> dict:
     results = {"checkpoint_step": step, "judge": args.judge, "planner": dataclasses.asdict(planner_cfg),
                "copy_margin": wm_cfg.copy_margin, "contact_copy_margin": wm_cfg.contact_copy_margin,
                "scenarios": {}}
-    if args.judge == "contact":
-        judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
-                                               max_windows=args.calibration_windows)
-        results["calibration"] = calib
-        print(f"contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out windows "
-              f"(AUROC {calib['auroc']:.3f})", flush=True)
-    elif args.judge == "vlm":
+    if args.judge == "vlm":
         judge = VLMJudge(url=args.judge_url, model=args.judge_model)
-    elif args.judge != "oracle":
+    elif args.judge not in ("oracle", "contact"):
         raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
 
     def rollout_factory(rgb_hist, q_hist, a_hist, splat_hist):
@@ -149,6 +151,12 @@ def run(args) -> dict:
     for scenario in scenarios:
         sim_cfg = sim_config_of(dataset, scenario)
         sim = sim_functions(scenario, sim_cfg, t_f, args.candidates)
+        calib = None
+        if args.judge == "contact":  # calibrated on this scenario's held-out windows
+            judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
+                                                   max_windows=args.calibration_windows, scenario=scenario)
+            print(f"{scenario} contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out "
+                  f"windows of {', '.join(calib['scenarios'])} (AUROC {calib['auroc']:.3f})", flush=True)
         scenario_judge = OracleJudge(sim) if args.judge == "oracle" else judge
         runs = {"off": [], "on": []}
         with EpisodeRenderer(sim.scene.mj_model, sim_cfg.image_size, cameras=("ego",)) as renderer:
@@ -174,7 +182,7 @@ def run(args) -> dict:
             "progress_m_gate_on": float(np.mean([r["progress_m"] for r in runs["on"]])),
             "plan_latency_ms_median": 1e3 * float(np.median(latencies[1:] or latencies)) if latencies else float("nan"),
             "judge_vs_oracle": judge_metrics([j for r in runs["on"] for j in r["judged"]]),
-            "episodes": args.episodes, "frames": args.frames,
+            "episodes": args.episodes, "frames": args.frames, "calibration": calib,
             "runs": [{k: v for k, v in r.items() if k != "judged"} for g in runs.values() for r in g],
         }
     os.makedirs(args.out, exist_ok=True)

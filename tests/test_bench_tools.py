@@ -40,21 +40,23 @@ def test_kernel_table_without_a_trace_says_so(tmp_path):
 
 
 def test_bench_scaling_on_forced_host_devices(tmp_path):
-    """bench/bench_scaling.py end to end on 4 forced CPU devices (tiny config): the exact loss check
-    holds, the 4-device checkpoint restores identically on one device and on the CPU."""
+    """bench/bench_scaling.py end to end on 2 forced CPU devices (tiny config): the exact loss check
+    holds, the 2-device checkpoint restores identically on one device and on the CPU. (Two, not
+    more: on the 2-core test machine every forced device is a thread pool of its own; the 8-device
+    case is test_train's.)"""
     import os
     import subprocess
     import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     proc = subprocess.run([sys.executable, "-m", "bench.bench_scaling", "--config", "tiny", "--per-device-batch", "1",
                            "--steps", "2", "--log-every", "1", "--loss-check-steps", "2", "--out", str(tmp_path)],
                           cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.load(open(tmp_path / "scaling.json"))
-    assert [r["devices"] for r in result["rows"]] == [1, 4]
+    assert [r["devices"] for r in result["rows"]] == [1, 2]
     assert all(r["tokens_per_s"] > 0 and r["tokens_seen"] == result["rows"][0]["tokens_seen"] for r in result["rows"])
     assert result["rows"][0]["scaling_efficiency"] == 1.0
     assert result["loss_check"]["max_abs_diff"] < 1e-4

@@ -37,6 +37,29 @@ def test_precision_recall_f1_and_best_threshold():
     assert ev.precision_recall_f1(np.zeros(3, bool), np.zeros(3, bool))["f1"] == 0.0
 
 
+def test_event_thresholds_per_scenario_and_pooled():
+    # Scene a's resting contacts put every frame 0.5 higher than scene b's: one pooled threshold
+    # cannot separate both scenes' events, a threshold per scene does.
+    rng = np.random.default_rng(0)
+    flags = {"a": rng.random(200) < 0.4, "b": rng.random(200) < 0.4}
+    scores = {"a": 0.5 + 0.3 * flags["a"] + 0.05 * rng.random(200), "b": 0.3 * flags["b"] + 0.05 * rng.random(200)}
+    t = ev.event_thresholds(scores, flags)
+    assert t["a"] == ev.best_threshold(scores["a"], flags["a"])
+    assert t["pooled"] == ev.best_threshold(np.concatenate([scores["a"], scores["b"]]),
+                                            np.concatenate([flags["a"], flags["b"]]))
+    for g in "ab":
+        assert ev.precision_recall_f1(scores[g] > t[g], flags[g])["f1"] == 1.0
+    pooled_f1 = [ev.precision_recall_f1(scores[g] > t["pooled"], flags[g])["f1"] for g in "ab"]
+    assert min(pooled_f1) < 0.9
+    # A scene without contact in its frames cannot place a threshold: it gets the pooled one.
+    t = ev.event_thresholds({**scores, "c": rng.random(50)}, {**flags, "c": np.zeros(50, bool)})
+    assert t["c"] == t["pooled"]
+    with pytest.raises(ValueError, match="group 'b'"):
+        ev.event_thresholds(scores, {"a": flags["a"], "b": flags["b"][:10]})
+    with pytest.raises(ValueError, match="same non-empty groups"):
+        ev.event_thresholds(scores, {"a": flags["a"]})
+
+
 def test_contact_event_scores_first_contact_split_and_auroc():
     splats = np.zeros((2, 3, 4, 4, 3), np.uint8)
     splats[0, 1, :2, :2, 0] = 255
@@ -134,3 +157,35 @@ def test_copy_margin_spans_model_argmax_to_copy_last():
     assert rows[0]["accuracy"] == pytest.approx(ref["video_correct"] / ref["tokens"])
     assert rows[1]["accuracy"] == pytest.approx(ref["video_copy_correct"] / ref["tokens"]) and rows[1]["model_used"] == 0
     assert rows[1]["model_right_where_used"] is None
+
+
+def test_contact_event_thresholds_take_every_scenario_of_the_training_archives():
+    """experiments.eval fits one threshold per scenario on the first archives of each scenario (the
+    training list comes scenario by scenario: its first few archives would be one scene's only)."""
+    from experiments.eval import contact_event_thresholds
+
+    class FakeArchive:
+        def __init__(self, scenario, level, flags):
+            self.scenario, self.level, self.flags = scenario, level, np.asarray(flags, bool)
+            self.read = 0
+
+        def tokens(self, name):
+            assert name == "contact_splat.bin"
+            self.read += 1
+            return np.full((len(self.flags), 1, 1), self.level, np.int32) + self.flags[:, None, None]
+
+        def frames(self, name):
+            assert name == "collision"
+            return self.flags
+
+    # A token's decoded splat is uniform red at (token / 10); scene b sits 0.5 above scene a.
+    decode = lambda t: np.repeat(np.asarray(t, np.float32)[..., None], 3, -1) / 10.0  # noqa: E731
+    flags = [0, 1, 0, 1, 1, 0]
+    archives = [FakeArchive("a", 0, flags) for _ in range(6)] + [FakeArchive("b", 5, flags) for _ in range(2)]
+    t = contact_event_thresholds(archives, decode, 1, 1, archives_per_scenario=4)
+    assert [a.read for a in archives] == [1, 1, 1, 1, 0, 0, 1, 1]
+    assert 0.0 <= t["a"] < 0.1 and 0.5 <= t["b"] < 0.6 and set(t) == {"a", "b", "pooled"}
+    with pytest.raises(ValueError, match="archives_per_scenario"):
+        contact_event_thresholds(archives, decode, 1, 1, archives_per_scenario=0)
+    with pytest.raises(ValueError, match="no training archive"):
+        contact_event_thresholds([], decode, 1, 1)

@@ -84,6 +84,9 @@ def test_train_on_token_files_then_evaluate(pipeline):
     assert roll["rollouts"] == 2 and roll["future_frames"] == 2
     assert np.isfinite(roll["ssim"]) and np.isfinite(roll["joint_rmse"])
     assert {"precision", "recall", "f1"} <= set(roll["contact_event"])
+    # The event threshold is the scenario's own, fitted on its training archive's decoded splats.
+    assert set(results["contact_threshold"]) == {"pooled", "flashlight-box"}
+    assert roll["contact_threshold"] == results["contact_threshold"]["flashlight-box"]
     for name in ("eval.json", "flashlight-box_rollout.png", "flashlight-box_rollout.gif"):
         assert (run / "eval" / name).exists()
     assert "| flashlight-box |" in eval_mod.results_table(results)
@@ -152,3 +155,44 @@ def test_eval_tokenizer_on_a_dataset_reports_each_scenario(tmp_path, pipeline):
     saved = json.loads((tmp_path / "eval" / "eval_dataset.json").read_text())
     assert set(saved["scenarios"]) == {"flashlight-box", "waterbottle-coca"}
     assert "| waterbottle-coca | 6 |" in ev.scenario_table(result["scenarios"])
+
+
+def test_contact_judge_is_calibrated_on_the_planned_scenarios_held_out_windows(tmp_path, pipeline):
+    """experiments.plan's calibration takes the planned scenario's held-out windows only (all of
+    them where that scenario has none), with the recorded future actions as the candidate."""
+    from types import SimpleNamespace
+
+    from chronodreamer_jax import model as wm
+    from experiments import plan
+
+    _, _, tok_run, _ = pipeline
+    data = tmp_path / "data"
+    argv = ["--out", str(data), "--scenarios", "flashlight-box,waterbottle-coca", "--no-progress",
+            "--set", "episodes_per_scenario=4", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
+            "--set", "sim.frames_per_episode=10", "--set", "sim.image_size=16"]
+    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
+    dataset = open_dataset(data)
+    config = _wm_config(data)  # every 2nd archive of each scenario held out
+    models = SimpleNamespace(wm_cfg=wm.WorldModelConfig.tiny().replace(S=4))
+    seen = []
+
+    def rollout(key, video, joints, actions, candidates, contact):
+        seen.append(np.asarray(video))
+        red = np.full((1, 2, 16, 16, 1), float(np.asarray(video).mean()) / 255.0, np.float32)
+        return None, np.concatenate([red, np.zeros_like(red), np.zeros_like(red)], -1), None
+
+    held = {a.scenario: a for a in dataset.archives if str(a.path).endswith("_01.zip")}
+    for scenario, expected in (("waterbottle-coca", ["waterbottle-coca"]), ("flashlight-box", ["flashlight-box"]),
+                               ("fea-flashlight", ["flashlight-box", "waterbottle-coca"]),
+                               (None, ["flashlight-box", "waterbottle-coca"])):
+        seen.clear()
+        judge, info = plan.calibrate_contact_judge(dataset, config, models, rollout, 0.2, max_windows=4,
+                                                   scenario=scenario)
+        assert info["scenarios"] == expected and info["windows"] == len(seen) > 0
+        # Each window's prompt is the held-out archive's own tokens.
+        prompts = {s: np.asarray(held[s].tokens("video.bin")).reshape(-1, 4) for s in expected}
+        for prompt in seen:
+            assert any(any((prompt[0] == t).all() for t in p) for p in prompts.values())
+        assert np.isfinite(judge.threshold)
+    dataset.close()

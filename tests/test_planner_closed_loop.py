@@ -15,7 +15,8 @@ from chronodreamer_jax.sim import episode as ep
 from chronodreamer_jax.sim.render import EpisodeRenderer
 
 SCENARIO = "flashlight-box"
-CFG = SimConfig.demo().replace(settle_frames=4)
+# Optimization level 0: half the MJX compile time; these few steps need no speed.
+CFG = SimConfig.demo().replace(settle_frames=4, compile_opt_level=0)
 T_H, T_F, N = 2, 2, 4
 
 

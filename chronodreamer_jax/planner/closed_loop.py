@@ -125,18 +125,19 @@ class SimFunctions:
 @functools.lru_cache(maxsize=None)
 def sim_functions(scenario: str, cfg: SimConfig, horizon: int, batch: int = 8) -> SimFunctions:
     scene = ep.make_scene(scenario, cfg)
+    jit = ep.sim_jit(cfg)
 
-    @jax.jit
+    @jit
     def init(raw_key):
         params, carry, _ = ep.init_episode(scene, cfg, jax.random.wrap_key_data(raw_key, impl="threefry2x32"))
         return params, carry
 
-    @jax.jit
+    @jit
     def step_batch(params, carries, commands):
         m = ep.episode_model(scene, params)
         return jax.vmap(lambda c, u: command_step(scene, cfg, m, params, c, u))(carries, commands)
 
-    @jax.jit
+    @jit
     def nominal(params, carry, key, ou_x):
         """The operator's next ``horizon`` OU joystick commands from its state ``ou_x``."""
         ou = _ou_params(cfg, params)
@@ -150,7 +151,7 @@ def sim_functions(scenario: str, cfg: SimConfig, horizon: int, batch: int = 8) -
         _, (commands, xs) = jax.lax.scan(body, (ou_x, carry.target), keys)
         return commands, xs
 
-    splat_fn = jax.jit(lambda d, con: ep.ego_contact_splat(scene, cfg, d, con))
+    splat_fn = jit(lambda d, con: ep.ego_contact_splat(scene, cfg, d, con))
     return SimFunctions(scene, batch, init, step_batch, nominal, cfg.settle_frames, splat_fn)
 
 

@@ -301,12 +301,19 @@ def run_segment(scene: Scene, cfg: SimConfig, params: EpisodeParams, carry: Fram
     return jax.lax.scan(lambda c, kh: frame_step(scene, cfg, m, params, c, kh[0], kh[1]), carry, (keys, holds))
 
 
+def sim_jit(cfg: SimConfig):
+    """``jax.jit`` with the XLA backend optimization level of ``cfg.compile_opt_level`` (None:
+    XLA's default), for every jit of the simulation: level 0 halves MJX's CPU compile times."""
+    if cfg.compile_opt_level is None:
+        return jax.jit
+    return functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": int(cfg.compile_opt_level)})
+
+
 @functools.lru_cache(maxsize=None)
 def compiled_functions(scenario: str, cfg: SimConfig):
     """Jitted, vmapped ``(init(keys_B2), segment(params, carry, run_keys, frame_ids_K))`` (cached)."""
     scene = make_scene(scenario, cfg)
-    opts = {} if cfg.compile_opt_level is None else {"xla_backend_optimization_level": int(cfg.compile_opt_level)}
-    jit = functools.partial(jax.jit, compiler_options=opts or None)
+    jit = sim_jit(cfg)
 
     @jit
     def init(raw_keys):
