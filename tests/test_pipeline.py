@@ -23,14 +23,19 @@ TOK_CFG = tok.TokenizerConfig(image_size=16, base_channels=8, channel_multiplier
                               num_mid_blocks=1, norm_groups=4, levels=(4, 4, 4, 4))
 
 
+def _fake_data(out, scenarios: str, episodes: int, per_archive: int, frames: int) -> None:
+    """A FakeBackend dataset of 16x16 frames under ``out`` (``data_gen``'s CLI, as ``make data``)."""
+    argv = ["--out", str(out), "--scenarios", scenarios, "--no-progress",
+            "--set", f"episodes_per_scenario={episodes}", "--set", f"episodes_per_archive={per_archive}",
+            "--set", "batch_size=2", "--set", f"sim.frames_per_episode={frames}", "--set", "sim.image_size=16"]
+    assert data_cli.main(argv, backend=FakeBackend()) == 0
+
+
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipeline")
     data = root / "data"
-    argv = ["--out", str(data), "--scenarios", "flashlight-box", "--no-progress",
-            "--set", "episodes_per_scenario=4", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
-            "--set", "sim.frames_per_episode=10", "--set", "sim.image_size=16"]
-    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    _fake_data(data, "flashlight-box", episodes=4, per_archive=2, frames=10)
     tok_run = root / "tokenizer"
     params = tok.init(jax.random.PRNGKey(0), TOK_CFG)
     train_utils.save_config(str(tok_run), {"model": TOK_CFG.to_dict()})
@@ -103,10 +108,7 @@ def test_train_on_token_files_then_evaluate(pipeline):
 
 def test_training_refuses_a_dataset_without_tokens(tmp_path):
     data = tmp_path / "data"
-    argv = ["--out", str(data), "--scenarios", "flashlight-box", "--no-progress",
-            "--set", "episodes_per_scenario=2", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
-            "--set", "sim.frames_per_episode=6", "--set", "sim.image_size=16"]
-    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    _fake_data(data, "flashlight-box", episodes=2, per_archive=2, frames=6)
     with pytest.raises(TokenDataError, match=r"flashlight_box_00.zip: cannot read token files"):
         streams_from_dataset(open_dataset(data), 256, 4)
 
@@ -131,10 +133,7 @@ def test_eval_tokenizer_on_a_dataset_reports_each_scenario(tmp_path, pipeline):
 
     _, _, tok_run, params = pipeline
     data = tmp_path / "data"
-    argv = ["--out", str(data), "--scenarios", "flashlight-box,waterbottle-coca", "--no-progress",
-            "--set", "episodes_per_scenario=2", "--set", "episodes_per_archive=1", "--set", "batch_size=2",
-            "--set", "sim.frames_per_episode=6", "--set", "sim.image_size=16"]
-    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    _fake_data(data, "flashlight-box,waterbottle-coca", episodes=2, per_archive=1, frames=6)
     result = ev.main(ev.parse_args(["--run", str(tok_run), "--dataset", str(data), "--holdout-every", "2",
                                     "--batch-size", "4", "--out", str(tmp_path / "eval")]))
     assert list(result["scenarios"]) == ["flashlight-box", "waterbottle-coca"]
@@ -167,10 +166,7 @@ def test_contact_judge_is_calibrated_on_the_planned_scenarios_held_out_windows(t
 
     _, _, tok_run, _ = pipeline
     data = tmp_path / "data"
-    argv = ["--out", str(data), "--scenarios", "flashlight-box,waterbottle-coca", "--no-progress",
-            "--set", "episodes_per_scenario=4", "--set", "episodes_per_archive=2", "--set", "batch_size=2",
-            "--set", "sim.frames_per_episode=10", "--set", "sim.image_size=16"]
-    assert data_cli.main(argv, backend=FakeBackend()) == 0
+    _fake_data(data, "flashlight-box,waterbottle-coca", episodes=4, per_archive=2, frames=10)
     make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
     dataset = open_dataset(data)
     config = _wm_config(data)  # every 2nd archive of each scenario held out
