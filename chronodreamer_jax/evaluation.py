@@ -170,18 +170,16 @@ def event_thresholds(scores_by_group: dict, flags_by_group: dict) -> dict:
     if not scores_by_group or set(scores_by_group) != set(flags_by_group):
         raise ValueError("event_thresholds needs the same non-empty groups of scores and flags, got "
                          f"{sorted(scores_by_group)} and {sorted(flags_by_group)}")
-    flat = lambda d, g: np.asarray(d[g], np.float64).ravel()  # noqa: E731
-    for g in scores_by_group:
-        if flat(scores_by_group, g).shape != flat(flags_by_group, g).shape:
-            raise ValueError(f"group {g!r}: {flat(scores_by_group, g).size} scores for "
-                             f"{flat(flags_by_group, g).size} flags")
-    pooled = best_threshold(np.concatenate([flat(scores_by_group, g) for g in scores_by_group]),
-                            np.concatenate([flat(flags_by_group, g) for g in scores_by_group]) > 0)
+    scores = {g: np.asarray(s, np.float64).ravel() for g, s in scores_by_group.items()}
+    flags = {g: np.asarray(flags_by_group[g], np.float64).ravel() > 0 for g in scores}
+    for g in scores:
+        if scores[g].shape != flags[g].shape:
+            raise ValueError(f"group {g!r}: {scores[g].size} scores for {flags[g].size} flags")
+    pooled = best_threshold(np.concatenate(list(scores.values())), np.concatenate([flags[g] for g in scores]))
     out = {"pooled": pooled}
-    for g in scores_by_group:
-        flags = flat(flags_by_group, g) > 0
-        both = flags.any() and not flags.all()
-        out[g] = best_threshold(flat(scores_by_group, g), flags) if both else pooled
+    for g in scores:
+        both = flags[g].any() and not flags[g].all()
+        out[g] = best_threshold(scores[g], flags[g]) if both else pooled
     return out
 
 

@@ -10,7 +10,7 @@ import pytest
 from mujoco import mjx
 
 from chronodreamer_jax.sim import SCENARIOS, SimConfig, scenes
-from chronodreamer_jax.sim.episode import make_scene
+from chronodreamer_jax.sim.episode import make_scene, sim_jit
 
 CFG = SimConfig.demo()
 
@@ -39,8 +39,7 @@ def test_scene_jit_steps_without_nan(scenario):
     d = mjx.make_data(m).replace(qpos=jnp.asarray(qpos), ctrl=jnp.asarray(scenes.Q_REST, jnp.float32))
     assert d._impl.contact.dist.shape[0] <= CFG.max_contacts
     # Optimization level 0: half the compile time; these few steps need no speed.
-    step = jax.jit(lambda d: jax.lax.fori_loop(0, 10, lambda _, x: mjx.step(m, x), d),
-                   compiler_options={"xla_backend_optimization_level": 0})
+    step = sim_jit(CFG.replace(compile_opt_level=0))(lambda d: jax.lax.fori_loop(0, 10, lambda _, x: mjx.step(m, x), d))
     for _ in range(10):  # 100 steps = 0.2 s
         d = step(d)
     assert np.isfinite(np.asarray(d.qpos)).all() and np.isfinite(np.asarray(d.qvel)).all()
