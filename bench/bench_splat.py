@@ -5,8 +5,10 @@ frames/s on the same scenes, and the memory floor of the batched call: the outpu
 the device-to-device copy bandwidth measured in the same run (bytes read + written per second).
 
 ``--methods`` times the renderer's methods side by side in the same run: ``auto`` (the public
-call, the backend's default), ``loops`` (the CPU method) and ``scatter`` (the GPU method; on the
-CPU in chunks of 1 frame, its previous CPU default). ``--rounds R`` alternates the methods R times
+call, the backend's default), ``loops`` (the CPU method), ``scatter`` (the GPU method; on the
+CPU in chunks of 1 frame, its previous CPU default), ``tiles`` and ``pallas`` (the Pallas/Triton
+kernel; ``pallas-16x64-w8`` names another block and warp count). Every method's images of the
+reference's frames are checked against the NumPy reference (``max err`` column). ``--rounds R`` alternates the methods R times
 per configuration and keeps each one's median, so that a varying load on the machine hits all
 of them alike.
 
@@ -66,6 +68,14 @@ def renderer(method: str, cfg: SplatConfig):
     """The jitted ``(points, forces, valid, camera) -> images`` call of one method."""
     if method == "auto":
         return jax.jit(lambda p, f, v, c: render_contact_splat(p, f, v, c, cfg))
+    if method.startswith("pallas-"):  # pallas-ROWSxCOLS[-wWARPS]: a block (and warps) other than the default's
+        parts = method.split("-")
+        try:
+            block = tuple(int(x) for x in parts[1].split("x"))
+            warps = int(parts[2][1:]) if len(parts) > 2 else splat._PALLAS_WARPS
+        except (IndexError, ValueError):
+            raise ValueError(f"bad pallas variant {method!r}; expected pallas-ROWSxCOLS or pallas-ROWSxCOLS-wWARPS")
+        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, block=block, warps=warps))
     if method not in splat._METHODS:
         raise ValueError(f"unknown method {method!r}; choose from auto, {', '.join(splat._METHODS)}")
     chunk = 1 if method == "scatter" and jax.default_backend() == "cpu" else None
@@ -102,7 +112,7 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=256, help="image height = width")
     parser.add_argument("--ref-frames", type=int, default=2, help="frames the NumPy reference renders per N")
     parser.add_argument("--copy-mib", type=int, default=1024, help="buffer size of the bandwidth probe")
-    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter, tiles")
+    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter, tiles, pallas[-RxC[-wW]]")
     parser.add_argument("--rounds", type=int, default=1, help="alternating timing rounds per configuration")
     args = parser.parse_args(argv)
 
@@ -115,7 +125,7 @@ def main(argv=None):
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     renders = {m: renderer(m, cfg) for m in methods}
 
-    rows = []
+    rows, failed = [], {}
     for n in ns:
         ref_p, ref_f, ref_v, ref_c = random_scenes(rng, args.ref_frames, n, cfg)
         t0 = time.perf_counter()
@@ -123,6 +133,20 @@ def main(argv=None):
             render_contact_splat_reference(ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i],
                                            ref_c.fx[i], ref_c.fy[i], ref_c.cx[i], ref_c.cy[i], cfg)
         ref_fps = args.ref_frames / (time.perf_counter() - t0)
+        # Each method against the reference on the reference's frames: a fast wrong kernel is no result.
+        errors = {}
+        for m in list(methods):
+            try:
+                got = np.asarray(renders[m](jnp.asarray(ref_p), jnp.asarray(ref_f), jnp.asarray(ref_v),
+                                            jax.tree_util.tree_map(jnp.asarray, ref_c)))
+            except Exception as exc:  # a kernel that does not compile here: report it, time the others
+                print(f"  method {m} failed and is dropped: {type(exc).__name__}: {str(exc)[-400:]}", flush=True)
+                failed[m] = f"{type(exc).__name__}: {str(exc)[-2000:]}"
+                methods.remove(m)
+                continue
+            errors[m] = max(float(np.max(np.abs(got[i] - render_contact_splat_reference(
+                ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i], ref_c.fx[i], ref_c.fy[i],
+                ref_c.cx[i], ref_c.cy[i], cfg)))) for i in range(args.ref_frames))
         for batch in batches:
             p, f, v, c = random_scenes(rng, batch, n, cfg)
             p, f, v = jax.device_put(p), jax.device_put(f), jax.device_put(v)
@@ -137,25 +161,25 @@ def main(argv=None):
                 seconds = float(np.median(times[m]))
                 rows.append(dict(n=n, batch=batch, method=m, seconds=seconds, round_seconds=times[m],
                                  fps=batch / seconds, numpy_fps=ref_fps, speedup=batch / seconds / ref_fps,
-                                 floor_seconds=floor, x_floor=seconds / floor))
-                print(f"  N={n:4d} batch={batch:5d} {m:>8}: {seconds * 1e3:9.3f} ms/call "
+                                 floor_seconds=floor, x_floor=seconds / floor, max_error=errors[m]))
+                print(f"  N={n:4d} batch={batch:5d} {m:>16}: {seconds * 1e3:9.3f} ms/call "
                       f"({seconds / batch * 1e3:.3f} ms/frame)", flush=True)
 
     result = dict(
         benchmark="splat", device=str(device.device_kind), platform=device.platform, jax=jax.__version__,
         python=platform.python_version(), commit=git_commit(), image=[cfg.height, cfg.width],
-        copy_bandwidth_GBps=bandwidth / 1e9, rows=rows,
+        copy_bandwidth_GBps=bandwidth / 1e9, rows=rows, failed_methods=failed,
     )
     print(f"\ncontact splat {cfg.height}x{cfg.width} on {device.device_kind} ({device.platform}), jax "
           f"{jax.__version__}, commit {result['commit']}; copy bandwidth {bandwidth / 1e9:.1f} GB/s (read+write)")
-    header = (f"{'N':>5} {'batch':>6} {'method':>8} {'ms/call':>10} {'ms/frame':>9} {'frames/s':>12} {'numpy f/s':>10} "
-              f"{'speedup':>9} {'floor ms':>9} {'x floor':>8}")
+    header = (f"{'N':>5} {'batch':>6} {'method':>16} {'ms/call':>10} {'ms/frame':>9} {'frames/s':>12} {'numpy f/s':>10} "
+              f"{'speedup':>9} {'floor ms':>9} {'x floor':>8} {'max err':>9}")
     print(header)
     print("-" * len(header))
     for r in rows:
-        print(f"{r['n']:>5} {r['batch']:>6} {r['method']:>8} {r['seconds'] * 1e3:>10.3f} "
+        print(f"{r['n']:>5} {r['batch']:>6} {r['method']:>16} {r['seconds'] * 1e3:>10.3f} "
               f"{r['seconds'] / r['batch'] * 1e3:>9.3f} {r['fps']:>12.1f} {r['numpy_fps']:>10.2f} "
-              f"{r['speedup']:>8.0f}x {r['floor_seconds'] * 1e3:>9.3f} {r['x_floor']:>8.1f}")
+              f"{r['speedup']:>8.0f}x {r['floor_seconds'] * 1e3:>9.3f} {r['x_floor']:>8.1f} {r['max_error']:>9.1e}")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(result, fh, indent=2)

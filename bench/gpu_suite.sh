@@ -25,7 +25,10 @@ log="$out/suite.log"
 run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep -v "^[a-z_]*[0-9]* *[0-9.]* *[0-9.]* *[0-9.]*%$" | tail -"${TAIL:-10}"; }
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
 # 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2).
-want splat && TAIL=14 run timeout 120 python3 -m bench.bench_splat --methods auto,tiles --out "$out/splat.json"
+#    The Pallas/Triton kernel (one program per output block, each pixel written once) beside the
+#    scatter default, with a few block shapes and warp counts.
+want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
+  --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-16x64,pallas-32x128-w8,pallas-64x128-w8 --out "$out/splat.json"
 # 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
 #    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
 #    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal

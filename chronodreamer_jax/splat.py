@@ -531,7 +531,112 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
     return jax.lax.switch(branch, [functools.partial(render, c) for c in capacities] + [fall_back], None)
 
 
-_METHODS = {"scatter": _render_scatter, "loops": _render_loops, "tiles": _render_tiles}
+# Pixel block of one program of the pallas method: rows x flat columns of the (H, 3 W) view of the
+# image (its three channels interleaved, as the output lies in memory). Triton blocks must be powers
+# of two, and 3 W is a multiple of 128 only where W is, so the flat view (not whole pixels) is
+# blocked; 32 x 128 keeps the per-contact check loop short (49k programs at 256x256, batch 1024)
+# while a disc of r_max = 8 overlaps only ~2 blocks.
+_PALLAS_BLOCK = (32, 128)
+_PALLAS_WARPS = 4
+
+
+def _largest_power_of_two_dividing(n: int, cap: int) -> int:
+    block = 1
+    while block * 2 <= cap and n % (block * 2) == 0:
+        block *= 2
+    return block
+
+
+def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig, block=None,
+                   warps: int = _PALLAS_WARPS, interpret: bool | None = None):
+    """Renders ``B`` frames with a Pallas kernel that writes each pixel once: ``(B, H, W, 3)``.
+
+    One program per ``(frame, rows, flat columns)`` block of the output viewed as ``(B, H, 3 W)``
+    (channels interleaved, so the result is a free reshape): it walks the frame's ``N`` contacts,
+    skips (a scalar branch) those whose disc of radius ``r`` cannot reach its block, and adds the
+    others' weights ``w = exp(-4.5 dv^2 / r^2) * depth weight * exp(-4.5 du^2 / r^2)`` inside the disc
+    (as in :func:`_windows`) and colour-weighted weights into two accumulators held in registers;
+    then writes ``sum w c / max(sum w, tiny)`` once. No accumulator in memory, no zero-fill, no
+    atomics, no normalisation pass: the memory traffic is the output's write and the contacts' small
+    attribute table. Each flat element computes its own pixel's weight, so a pixel's weight is
+    evaluated three times (once per channel); the arithmetic is cheap next to the write.
+
+    Exact: the paper's sums, added in contact order (float32 round-off only). On a CPU the kernel
+    runs in Pallas' interpreter (slow; for tests). ``block`` is ``(rows, flat columns)``, powers of
+    two dividing ``H`` and ``3 W`` (default: the largest such up to :data:`_PALLAS_BLOCK`), ``warps``
+    the Triton warps per program; ``interpret`` defaults to whether the backend is the CPU.
+    """
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pl_triton
+
+    batch, n = points_BN3.shape[:2]
+    height, width = cfg.height, cfg.width
+    flat = 3 * width
+    if block is None:
+        block = (_largest_power_of_two_dividing(height, _PALLAS_BLOCK[0]),
+                 _largest_power_of_two_dividing(flat, _PALLAS_BLOCK[1]))
+    block_rows, block_cols = block
+    if height % block_rows or flat % block_cols:
+        raise ValueError(f"pallas block {block} must divide the (H, 3 W) = ({height}, {flat}) image view")
+    u, v, radius, colour, depth_weight = _contact_attributes(points_BN3, forces_BN3, valid_BN, camera, cfg)
+    # (B, 8, N): the scalars each program reads per contact, one row per attribute.
+    table = jnp.stack([u.astype(jnp.float32), v.astype(jnp.float32), radius, radius * radius, depth_weight,
+                       colour[..., 0], colour[..., 1], colour[..., 2]], axis=1)
+    flat_index = np.arange(flat)
+    pixel_col = jnp.asarray(flat_index // 3, jnp.float32)  # (3 W,) pixel column of each flat column
+    channel = jnp.asarray(flat_index % 3, jnp.int32)  # (3 W,) its channel
+
+    def kernel(table_ref, pixel_col_ref, channel_ref, out_ref):
+        row_lo = (pl.program_id(1) * block_rows).astype(jnp.float32)
+        col_start = pl.program_id(2) * block_cols
+        col_lo = (col_start // 3).astype(jnp.float32)
+        col_hi = ((col_start + block_cols - 1) // 3).astype(jnp.float32)
+        row_hi = row_lo + (block_rows - 1)
+        rows = row_lo + jnp.arange(block_rows, dtype=jnp.int32).astype(jnp.float32)  # (R,)
+        cols = pixel_col_ref[...]  # (C,)
+        chan = channel_ref[...]
+
+        def add_contact(i, sums):
+            cu, cv, r, dw = table_ref[0, i], table_ref[1, i], table_ref[2, i], table_ref[4, i]
+            reaches = ((dw > 0) & (cv + r >= row_lo) & (cv - r <= row_hi)
+                       & (cu + r >= col_lo) & (cu - r <= col_hi))
+
+            def add(sums):
+                painted, total = sums
+                r2 = table_ref[3, i]
+                paint = jnp.where(chan == 0, table_ref[5, i], jnp.where(chan == 1, table_ref[6, i], table_ref[7, i]))
+                dv = rows - cv
+                du = cols - cu
+                g_row = jnp.exp(-4.5 * dv * dv / r2) * dw
+                g_col = jnp.exp(-4.5 * du * du / r2)
+                inside = (dv * dv)[:, None] + (du * du)[None, :] <= r2
+                weight = jnp.where(inside, g_row[:, None] * g_col[None, :], 0.0)
+                return painted + weight * paint[None, :], total + weight
+
+            return jax.lax.cond(reaches, add, lambda sums: sums, sums)
+
+        zeros = jnp.zeros((block_rows, block_cols), jnp.float32)
+        painted, total = jax.lax.fori_loop(0, n, add_contact, (zeros, zeros))
+        out_ref[...] = painted / jnp.maximum(total, jnp.finfo(jnp.float32).tiny)
+
+    grid = (batch, height // block_rows, flat // block_cols)
+    image = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((batch, height, flat), jnp.float32),
+        grid=grid,
+        in_specs=[pl.BlockSpec((None, 8, n), lambda b, i, j: (b, 0, 0)),
+                  pl.BlockSpec((block_cols,), lambda b, i, j: (j,)),
+                  pl.BlockSpec((block_cols,), lambda b, i, j: (j,))],
+        out_specs=pl.BlockSpec((None, block_rows, block_cols), lambda b, i, j: (b, i, j)),
+        interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
+        # The Triton backend (newer jax picks Mosaic GPU for a call without compiler parameters).
+        compiler_params=pl_triton.CompilerParams(num_warps=warps),
+        name="render_contact_splat",
+    )(table, pixel_col, channel)
+    return image.reshape(batch, height, width, 3)
+
+
+_METHODS = {"scatter": _render_scatter, "loops": _render_loops, "tiles": _render_tiles, "pallas": _render_pallas}
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "frames_per_scatter", "method"))

@@ -92,9 +92,11 @@ def _stack_cameras(cams):
 
 
 @pytest.mark.parametrize("method, frames_per_scatter", [("scatter", None), ("scatter", 2), ("loops", None),
-                                                        ("loops", 2), ("tiles", None)])
+                                                        ("loops", 2), ("tiles", None),
+                                                        ("pallas", None)])
 def test_both_methods_match_numpy_reference_on_a_batch(method, frames_per_scatter):
-    """The CPU (loops) and GPU (scatter) methods, whichever backend runs the tests, chunked or not."""
+    """The CPU (loops) and GPU (scatter, tiles, pallas) methods, whichever backend runs the tests,
+    chunked or not (on a CPU the pallas kernel runs in Pallas' interpreter)."""
     rng = np.random.default_rng(11)
     cams = [_camera(rng) for _ in range(3)]
     scenes = [_random_scene(rng, 40, c) for c in cams]
@@ -106,7 +108,7 @@ def test_both_methods_match_numpy_reference_on_a_batch(method, frames_per_scatte
         np.testing.assert_allclose(got[i], expected, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("method", ["scatter", "loops", "tiles"])
+@pytest.mark.parametrize("method", ["scatter", "loops", "tiles", "pallas"])
 @pytest.mark.parametrize("height, width", [(7, 9), (6, 30), (30, 4)])
 def test_images_smaller_than_a_window_match_reference(method, height, width):
     """K = 2 floor(r_max) + 1 = 11 here: windows larger than the image on one or both axes."""
