@@ -29,6 +29,11 @@ wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
 #    scatter default, with a few block shapes and warp counts.
 want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
   --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-16x64,pallas-32x128-w8,pallas-64x128-w8 --out "$out/splat.json"
+# 1b. Spatial attention kernels at the paper's shapes: cuDNN flash against Pallas/Triton block sizes
+#    (not in the default PARTS: name attention).
+want attention && TAIL=30 run timeout 300 python3 -m bench.bench_attention \
+  --variants cudnn,pallas-64x64,pallas-128x64,pallas-64x32,pallas-128x128,pallas-64x64-w2,pallas-128x64-w8-s3 \
+  --out "$out/attention.json"
 # 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
 #    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
 #    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal
