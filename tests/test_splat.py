@@ -279,6 +279,29 @@ def test_vmapped_and_batched_output_equals_per_frame_output():
     np.testing.assert_allclose(np.asarray(grid[1, 0]), per_frame[0], atol=1e-6)
 
 
+def test_pallas_method_under_vmap_and_with_other_blocks_equals_its_batched_call():
+    """The Pallas kernel (in the interpreter on a CPU) vmapped over frames, and with a smaller block
+    than its default (more programs, each skipping more contacts), gives the batched call's images;
+    a block that does not divide the image view is refused."""
+    cfg = dataclasses.replace(CFG, height=16, width=32)  # few programs: the interpreter runs them one by one
+    rng = np.random.default_rng(8)
+    cams = [_camera(rng, cfg) for _ in range(3)]
+    scenes = [_random_scene(rng, 24, c, cfg) for c in cams]
+    points, forces, valid = (jnp.asarray(np.stack([s[i] for s in scenes])) for i in range(3))
+    cam = Camera(*(jnp.asarray(np.asarray(leaf), jnp.float32) for leaf in _stack_cameras(cams)))
+    points, forces = points.astype(jnp.float32), forces.astype(jnp.float32)
+    # Under jit: the interpreter's kernel run op by op is slower than its compile.
+    batched = np.asarray(jax.jit(lambda *a: splat_module._render_pallas(*a, cfg))(points, forces, valid, cam))
+    one = lambda p, f, v, c: splat_module._render_pallas(p[None], f[None], v[None], jax.tree_util.tree_map(
+        lambda x: x[None], c), cfg)[0]
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(one))(points, forces, valid, cam)), batched, atol=1e-6)
+    small = np.asarray(jax.jit(lambda *a: splat_module._render_pallas(*a, cfg, block=(4, 8)))(points, forces, valid, cam))
+    np.testing.assert_allclose(small, batched, atol=1e-6)
+    assert (batched > 0).any(axis=-1).sum() > 40
+    with pytest.raises(ValueError, match="must divide"):
+        splat_module._render_pallas(points, forces, valid, cam, cfg, block=(16, 64))
+
+
 def test_check_contacts_rejects_bad_input_with_clear_errors():
     pts, frc, ok = np.zeros((4, 3)), np.zeros((4, 3)), np.ones(4, bool)
     check_contacts(pts, frc, ok)
