@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.bench_splat import git_commit, time_call
-from chronodreamer_jax.model.transformer import padded_dot_product_attention
+from chronodreamer_jax.model.transformer import padded_dot_product_attention, pallas_dot_product_attention
 
 SHAPES = {"gen1": (8, False), "gen2": (16, False), "train": (256, True)}  # sequences, backward?
 SEQ, HEADS, HEAD_DIM = 1025, 8, 32
@@ -66,24 +66,9 @@ def attention_fn(variant: str, backward: bool, interpret: bool = False):
     if variant == "xla":
         return lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale, implementation="xla")
     if variant.startswith("pallas-"):
-        from jax.experimental.pallas.ops.gpu import attention as pallas_attention
-
         block_q, block_k, warps, stages = _pallas_variant(variant)
-        multiple = max(block_q, block_k)
-        sizes = pallas_attention.BlockSizes(block_q=block_q, block_k=block_k, block_q_dkv=32, block_kv_dkv=32,
-                                            block_q_dq=32, block_kv_dq=32)
-
-        def fn(q, k, v):
-            n, length = q.shape[:2]
-            pad = (-length) % multiple
-            padded = [jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0))) for x in (q, k, v)]
-            # The padding in a segment of its own: real queries never see padded keys.
-            segments = jnp.broadcast_to((jnp.arange(length + pad) < length).astype(jnp.int32), (n, length + pad))
-            out = pallas_attention.mha(*padded, segments, sm_scale=scale, block_sizes=sizes, num_warps=warps,
-                                       num_stages=stages, interpret=interpret)
-            return out[:, :length]
-
-        return fn
+        return lambda q, k, v: pallas_dot_product_attention(q, k, v, scale=scale, blocks=(block_q, block_k),
+                                                            warps=warps, stages=stages, interpret=interpret)
     raise ValueError(f"unknown variant {variant!r}; use cudnn, xla or pallas-BQxBK[-wW][-sS]")
 
 

@@ -28,7 +28,7 @@ wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
 #    The Pallas/Triton kernel (one program per output block, each pixel written once) beside the
 #    scatter default, with a few block shapes and warp counts.
 want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
-  --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-16x64,pallas-32x128-w8,pallas-64x128-w8 --out "$out/splat.json"
+  --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-64x128-w8 --out "$out/splat.json"
 # 1b. Spatial attention kernels at the paper's shapes: cuDNN flash against Pallas/Triton block sizes
 #    (not in the default PARTS: name attention).
 want attention && TAIL=30 run timeout 300 python3 -m bench.bench_attention \
@@ -46,6 +46,10 @@ want wm_train && TAIL=4 run wm 60 --batch-sizes 8 --variants cudnn:einsum --rema
   --skip-generate --peak-tflops 605.5 --out "$out/wm_train_lean_noremat.json"
 # 3. Generation cached/uncached (the planner's call; generate runs the spatial attention unpadded).
 want wm_generate && TAIL=5 run wm 120 --skip-train --variants auto:einsum --matmul-size 0 --out "$out/wm_generate.json"
+# 3b. The same with the Pallas/Triton spatial attention beside cuDNN's (not in the default PARTS:
+#     name wm_pallas).
+want wm_pallas && TAIL=8 run wm 220 --skip-train --variants auto:einsum,pallas:einsum --matmul-size 0 \
+  --out "$out/wm_generate_pallas.json"
 # 4. Simulation: bare mjx.step (rest and episode states) vs the recording step, batch 1024/4096 (issue 3).
 want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashlight-box --batch 1024 4096 --no-render \
   --out "$out/sim.json"

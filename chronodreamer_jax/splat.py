@@ -686,8 +686,9 @@ def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig
     * GPU and others: :func:`_render_scatter`, one windowed scatter-add over the whole batch into
       a 4-channel accumulator and one fused normalisation pass, which parallelises over all
       frames and contacts. :func:`_render_tiles` (a gather per 16x16 pixel tile, no accumulator
-      and no atomics) is the candidate to replace it there once measured on a GPU
-      (``bench/bench_splat.py --methods auto,tiles``).
+      and no atomics) lost to it on an H100. :func:`_render_pallas` (a Pallas/Triton kernel that
+      writes each pixel once from registers) is the candidate to replace it there once measured on
+      a GPU (``bench/bench_splat.py --methods auto,pallas``).
 
     Args:
       points: ``(..., N, 3)`` world contact positions (m).

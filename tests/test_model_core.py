@@ -191,6 +191,27 @@ def test_reduce_temporal_attention_has_the_same_gradients(params):
         CFG.replace(spatial_attn_impl="reduce")
 
 
+def test_pallas_spatial_attention_gives_the_same_outputs_and_gradients():
+    """``spatial_attn_impl="pallas"``'s attention (the Pallas/Triton flash attention, in Pallas'
+    interpreter on a CPU; 17 tokens padded to 32 with the padding in its own segment) against the
+    einsum attention: outputs and gradients (its Triton backward kernels). (The whole tiny model
+    with it compiles for 12 s in the interpreter: the dispatch is this same call.)"""
+    from chronodreamer_jax.model.transformer import dot_product_attention
+
+    q, k, w = (jnp.asarray(np.random.default_rng(i).normal(size=(2, 17, 2, 8)), jnp.float32) for i in range(3))
+    loss = lambda impl: lambda q, k, w: jnp.sum(jnp.sin(  # noqa: E731
+        dot_product_attention(q, k, w, scale=0.3, causal=False, impl=impl, pad_multiple=0)))
+    value_and_grad = lambda impl: jax.jit(jax.value_and_grad(loss(impl), argnums=(0, 1, 2)))(q, k, w)  # noqa: E731
+    (ref_value, ref), (got_value, got) = value_and_grad("einsum"), value_and_grad("pallas")
+    np.testing.assert_allclose(got_value, ref_value, rtol=1e-5)
+    for r, g in zip(ref, got):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="pallas"):
+        dot_product_attention(q, k, w, scale=0.3, causal=True, impl="pallas")
+    with pytest.raises(ValueError, match="pallas"):
+        CFG.replace(temporal_attn_impl="pallas")
+
+
 def test_remat_policy_is_validated():
     with pytest.raises(ValueError, match="remat_policy"):
         CFG.replace(remat_policy="everything")

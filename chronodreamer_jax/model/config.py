@@ -12,7 +12,7 @@ import math
 
 import jax.numpy as jnp
 
-_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce")
+_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 # remat_policy name -> jax.checkpoint_policies attribute.
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable"}
 
@@ -34,7 +34,9 @@ class WorldModelConfig:
     ``jax.nn.dot_product_attention`` with the cuDNN flash kernel on a GPU in bf16/fp16 and XLA
     elsewhere; "cudnn" / "xla" force that implementation; "einsum" is a plain fp32-softmax einsum
     (often the fastest for the short temporal axis, T = 16); "reduce" (temporal only) writes the
-    temporal products as fused float32 multiply-and-sum reductions.
+    temporal products as fused float32 multiply-and-sum reductions; "pallas" (spatial only) is the
+    Pallas/Triton flash attention (``transformer.pallas_dot_product_attention``; Pallas'
+    interpreter on a CPU).
     """
 
     # Architecture (paper defaults).
@@ -182,6 +184,8 @@ class WorldModelConfig:
                 bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
         if self.spatial_attn_impl == "reduce":
             bad("spatial_attn_impl='reduce' is not offered (it is for the short temporal axis)")
+        if self.temporal_attn_impl == "pallas":
+            bad("temporal_attn_impl='pallas' is not offered (it is for the long spatial axis)")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.copy_neighbours and not self.copy_prior:

@@ -79,6 +79,10 @@ def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool,
             except Exception:  # noqa: BLE001 - unsupported shape/cuDNN version: fall back to XLA
                 pass
         return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=None, **kwargs)
+    if impl == "pallas":
+        if causal:
+            raise ValueError("the pallas attention is for the bidirectional spatial attention")
+        return pallas_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, scale=scale)
     if impl == "cudnn":
         return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", multiple=pad_multiple,
                                             **kwargs)
@@ -109,6 +113,39 @@ def padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, is_cau
         query_seq_lengths=jnp.full((n,), q_len, jnp.int32), key_value_seq_lengths=jnp.full((n,), k_len, jnp.int32),
         implementation=implementation)
     return out[:, :q_len]
+
+
+# Blocks (queries, keys) of the Pallas/Triton flash attention; the sequence is padded to a multiple
+# of the larger (1025 -> 1088 at 64), each capped at the next power of two of the sequence (short
+# sequences, e.g. tests). See bench/bench_attention.py for the block sizes measured.
+PALLAS_ATTN_BLOCKS = (64, 64)
+
+
+def pallas_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, blocks=PALLAS_ATTN_BLOCKS,
+                                 warps: int | None = None, stages: int = 2, interpret: bool | None = None):
+    """Bidirectional attention through ``jax.experimental.pallas.ops.gpu.attention.mha`` (Triton).
+
+    The sequence is padded to a multiple of the blocks with the padding in a segment of its own,
+    so real queries never attend to padded keys (exact); padded query rows are cut off. Forward and
+    backward are Triton kernels (the op's custom VJP). ``interpret`` defaults to whether the
+    backend is the CPU (Pallas' interpreter: slow, for tests).
+    """
+    from jax.experimental.pallas.ops.gpu import attention as pallas_attention
+
+    n, length = q_NQHd.shape[:2]
+    cap = max(16, 1 << (length - 1).bit_length())  # Triton dots need blocks of at least 16
+    block_q, block_k = min(blocks[0], cap), min(blocks[1], cap)
+    if k_NKHd.shape[1] != length:
+        raise ValueError(f"pallas attention needs as many keys as queries, got {k_NKHd.shape[1]} and {length}")
+    pad = (-length) % max(block_q, block_k)
+    padded = [jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0))) if pad else x for x in (q_NQHd, k_NKHd, v_NKHd)]
+    segments = jnp.broadcast_to((jnp.arange(length + pad) < length).astype(jnp.int32), (n, length + pad))
+    sizes = pallas_attention.BlockSizes(block_q=block_q, block_k=block_k, block_q_dkv=32, block_kv_dkv=32,
+                                        block_q_dq=32, block_kv_dq=32)
+    out = pallas_attention.mha(*padded, segments, sm_scale=scale, block_sizes=sizes, num_warps=warps,
+                               num_stages=stages,
+                               interpret=jax.default_backend() == "cpu" if interpret is None else interpret)
+    return out[:, :length]
 
 
 def temporal_attention_reduce(q_BQPHd, k_BKPHd, v_BKPHd, *, scale: float):
