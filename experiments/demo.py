@@ -105,13 +105,12 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
                 "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}"]
 
         def data_stage():
+            # The demo data config validates every archive at the end (exit 0 only if all agree
+            # with their metadata), so the stage does not read them a second time.
             code = data_cli.main(argv)
             if code != 0:
-                raise RuntimeError(f"data generation failed (exit {code})")
-            from data_gen import validate
-
-            report = validate.validate_dataset(data_root)
-            return {"root": data_root, "ok": bool(report.ok)}
+                raise RuntimeError(f"data generation or its validation failed (exit {code})")
+            return {"root": data_root, "ok": True}
 
         _timed(summary, "data", data_stage)
     if "tokenizer" in stages:
