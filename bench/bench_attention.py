@@ -26,8 +26,6 @@ Prints a table and writes JSON (device, jax version, commit, every row).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 
 import chronodreamer_jax  # noqa: F401  (sets the CPU XLA flag before jax starts)
@@ -35,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.bench_splat import git_commit, time_call
+from bench.bench_splat import git_commit, time_call, write_result
 from chronodreamer_jax.model.transformer import padded_dot_product_attention, pallas_dot_product_attention
 
 SHAPES = {"gen1": (8, False), "gen2": (16, False), "train": (256, True)}  # sequences, backward?
@@ -119,10 +117,7 @@ def main(argv=None):
     for r in rows:
         print(f"{r['shape']:>6} {r['sequences']:>5} {'fwd+bwd' if r['backward'] else 'fwd':>8} {r['variant']:>22} "
               f"{r['seconds'] * 1e3:>9.3f} {r['tflops']:>8.1f} {r['max_error']:>9.1e}")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(result, fh, indent=2)
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
     return result
 
 

@@ -96,6 +96,14 @@ def time_call(fn, *args, min_repeats=3, min_seconds=1.0):
     return float(np.median(times))
 
 
+def write_result(path: str, result: dict) -> None:
+    """Writes a benchmark's JSON (creating its folder) and says where."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(result, fh, indent=2)
+    print(f"wrote {path}")
+
+
 def copy_bandwidth(nbytes: int) -> float:
     """Device copy bandwidth in bytes/s, counting bytes read plus bytes written."""
     x = jnp.arange(nbytes // 4, dtype=jnp.float32)
@@ -180,10 +188,7 @@ def main(argv=None):
         print(f"{r['n']:>5} {r['batch']:>6} {r['method']:>16} {r['seconds'] * 1e3:>10.3f} "
               f"{r['seconds'] / r['batch'] * 1e3:>9.3f} {r['fps']:>12.1f} {r['numpy_fps']:>10.2f} "
               f"{r['speedup']:>8.0f}x {r['floor_seconds'] * 1e3:>9.3f} {r['x_floor']:>8.1f} {r['max_error']:>9.1e}")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(result, fh, indent=2)
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
     return result
 
 
