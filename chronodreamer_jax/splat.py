@@ -541,6 +541,7 @@ _PALLAS_WARPS = 4
 
 
 def _largest_power_of_two_dividing(n: int, cap: int) -> int:
+    """The largest power of two that divides ``n`` and is at most ``cap`` (1 for odd ``n``)."""
     block = 1
     while block * 2 <= cap and n % (block * 2) == 0:
         block *= 2
