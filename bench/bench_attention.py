@@ -33,26 +33,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.bench_splat import git_commit, time_call, write_result
+from bench.bench_splat import git_commit, pallas_variant, time_call, write_result
 from chronodreamer_jax.model.transformer import padded_dot_product_attention, pallas_dot_product_attention
 
 SHAPES = {"gen1": (8, False), "gen2": (16, False), "train": (256, True)}  # sequences, backward?
 SEQ, HEADS, HEAD_DIM = 1025, 8, 32
-
-
-def _pallas_variant(name: str):
-    """``(block_q, block_k, warps, stages)`` from ``pallas-BQxBK[-wW][-sS]``."""
-    parts = name.split("-")
-    block_q, block_k = (int(x) for x in parts[1].split("x"))
-    warps, stages = None, 2
-    for p in parts[2:]:
-        if p.startswith("w"):
-            warps = int(p[1:])
-        elif p.startswith("s"):
-            stages = int(p[1:])
-        else:
-            raise ValueError(f"bad pallas variant {name!r}")
-    return block_q, block_k, warps, stages
 
 
 def attention_fn(variant: str, backward: bool, interpret: bool = False):
@@ -64,9 +49,9 @@ def attention_fn(variant: str, backward: bool, interpret: bool = False):
     if variant == "xla":
         return lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale, implementation="xla")
     if variant.startswith("pallas-"):
-        block_q, block_k, warps, stages = _pallas_variant(variant)
+        block_q, block_k, warps, stages = pallas_variant(variant)
         return lambda q, k, v: pallas_dot_product_attention(q, k, v, scale=scale, blocks=(block_q, block_k),
-                                                            warps=warps, stages=stages, interpret=interpret)
+                                                            warps=warps, stages=stages or 2, interpret=interpret)
     raise ValueError(f"unknown variant {variant!r}; use cudnn, xla or pallas-BQxBK[-wW][-sS]")
 
 

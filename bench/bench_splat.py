@@ -64,18 +64,30 @@ def random_scenes(rng, batch, n, cfg):
     return points, forces, valid, cam
 
 
+def pallas_variant(name: str):
+    """``(rows, cols, warps, stages)`` of a Pallas variant named ``pallas-RxC[-wW][-sS]``; warps
+    and stages are None where the name leaves them out (shared with ``bench.bench_attention``)."""
+    parts = name.split("-")
+    try:
+        rows, cols = (int(x) for x in parts[1].split("x"))
+        extra = {p[0]: int(p[1:]) for p in parts[2:]}
+    except (IndexError, ValueError):
+        raise ValueError(f"bad pallas variant {name!r}; expected pallas-RxC[-wW][-sS]") from None
+    if set(extra) - {"w", "s"}:
+        raise ValueError(f"bad pallas variant {name!r}; expected pallas-RxC[-wW][-sS]")
+    return rows, cols, extra.get("w"), extra.get("s")
+
+
 def renderer(method: str, cfg: SplatConfig):
     """The jitted ``(points, forces, valid, camera) -> images`` call of one method."""
     if method == "auto":
         return jax.jit(lambda p, f, v, c: render_contact_splat(p, f, v, c, cfg))
-    if method.startswith("pallas-"):  # pallas-ROWSxCOLS[-wWARPS]: a block (and warps) other than the default's
-        parts = method.split("-")
-        try:
-            block = tuple(int(x) for x in parts[1].split("x"))
-            warps = int(parts[2][1:]) if len(parts) > 2 else splat._PALLAS_WARPS
-        except (IndexError, ValueError):
-            raise ValueError(f"bad pallas variant {method!r}; expected pallas-ROWSxCOLS or pallas-ROWSxCOLS-wWARPS")
-        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, block=block, warps=warps))
+    if method.startswith("pallas-"):  # a block (and warps) other than the default's
+        rows, cols, warps, stages = pallas_variant(method)
+        if stages is not None:
+            raise ValueError(f"the splat kernel takes no pipeline stages: {method!r}")
+        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, block=(rows, cols),
+                                                               warps=warps or splat._PALLAS_WARPS))
     if method not in splat._METHODS:
         raise ValueError(f"unknown method {method!r}; choose from auto, {', '.join(splat._METHODS)}")
     chunk = 1 if method == "scatter" and jax.default_backend() == "cpu" else None
@@ -137,9 +149,9 @@ def main(argv=None):
     for n in ns:
         ref_p, ref_f, ref_v, ref_c = random_scenes(rng, args.ref_frames, n, cfg)
         t0 = time.perf_counter()
-        for i in range(args.ref_frames):
-            render_contact_splat_reference(ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i],
-                                           ref_c.fx[i], ref_c.fy[i], ref_c.cx[i], ref_c.cy[i], cfg)
+        expected = [render_contact_splat_reference(ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i],
+                                                   ref_c.fx[i], ref_c.fy[i], ref_c.cx[i], ref_c.cy[i], cfg)
+                    for i in range(args.ref_frames)]
         ref_fps = args.ref_frames / (time.perf_counter() - t0)
         # Each method against the reference on the reference's frames: a fast wrong kernel is no result.
         errors = {}
@@ -152,9 +164,7 @@ def main(argv=None):
                 failed[m] = f"{type(exc).__name__}: {str(exc)[-2000:]}"
                 methods.remove(m)
                 continue
-            errors[m] = max(float(np.max(np.abs(got[i] - render_contact_splat_reference(
-                ref_p[i], ref_f[i], ref_v[i], ref_c.position[i], ref_c.R_cw[i], ref_c.fx[i], ref_c.fy[i],
-                ref_c.cx[i], ref_c.cy[i], cfg)))) for i in range(args.ref_frames))
+            errors[m] = max(float(np.max(np.abs(got[i] - expected[i]))) for i in range(args.ref_frames))
         for batch in batches:
             p, f, v, c = random_scenes(rng, batch, n, cfg)
             p, f, v = jax.device_put(p), jax.device_put(f), jax.device_put(v)

@@ -133,10 +133,10 @@ def pallas_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, blocks
     from jax.experimental.pallas.ops.gpu import attention as pallas_attention
 
     n, length = q_NQHd.shape[:2]
-    cap = max(16, 1 << (length - 1).bit_length())  # Triton dots need blocks of at least 16
-    block_q, block_k = min(blocks[0], cap), min(blocks[1], cap)
     if k_NKHd.shape[1] != length:
         raise ValueError(f"pallas attention needs as many keys as queries, got {k_NKHd.shape[1]} and {length}")
+    cap = max(16, 1 << (length - 1).bit_length())  # Triton dots need blocks of at least 16
+    block_q, block_k = min(blocks[0], cap), min(blocks[1], cap)
     pad = (-length) % max(block_q, block_k)
     padded = [jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0))) if pad else x for x in (q_NQHd, k_NKHd, v_NKHd)]
     segments = jnp.broadcast_to((jnp.arange(length + pad) < length).astype(jnp.int32), (n, length + pad))
