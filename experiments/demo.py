@@ -26,6 +26,10 @@ from chronodreamer_jax import viz
 from chronodreamer_jax.splat import Camera, SplatConfig, camera_from_mujoco, render_contact_splat
 
 STAGES = ("splats", "data", "tokenizer", "world_model", "plan")
+# make demo simulates make data's 32 episodes per scenario at 64 frames (make data: 300), and
+# pre-trains the step prior for as many updates as make train's 4 epochs over 300-frame data.
+DEMO_FRAMES_PER_EPISODE = 64
+DEMO_STEP_PRIOR_EPOCHS = 20
 
 
 def scripted_contacts(num_frames: int, max_contacts: int = 4):
@@ -101,8 +105,10 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         import data_gen.__main__ as data_cli
 
         episodes = 4 if quick else 32  # the demo config's make data (its step prior overfits fewer)
+        # make data's episodes, at 64 frames instead of its 300: the demo's 15-minute budget.
         argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
-                "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}"]
+                "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}",
+                "--set", f"sim.frames_per_episode={DEMO_FRAMES_PER_EPISODE}"]
 
         def data_stage():
             # The demo data config validates every archive at the end (exit 0 only if all agree
@@ -134,7 +140,10 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         steps = 120 if quick else 300
 
         def world_model_stage():
-            config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}"])
+            # The step prior's 20 passes over the 64-frame data's triples (make train's config has
+            # 4 for its 4.7x as many in 300-frame episodes: the same number of prior updates).
+            config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}",
+                                                     f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"])
             result = train_mod.train(config, wm_run)
             evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"))
             print(eval_mod.results_table(evaluation))

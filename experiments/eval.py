@@ -36,7 +36,7 @@ from chronodreamer_jax import tokenizer as tok
 from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data import windows
-from chronodreamer_jax.data.windows import non_overlapping_windows, streams_from_dataset, window_batch
+from chronodreamer_jax.data.windows import evenly_spaced, non_overlapping_windows, streams_from_dataset, window_batch
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.metrics import psnr, ssim
 
@@ -113,11 +113,17 @@ def contact_event_thresholds(train_archives, decode, h: int, w: int, archives_pe
                                {k: np.concatenate(v) for k, v in flags.items()})
 
 
-def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, batch_size: int = 8,
-             maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
+def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, max_windows: int = 128,
+             batch_size: int = 8, maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
              contact_copy_margin: float | None = None) -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
-    ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own)."""
+    ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own).
+
+    Per scenario, the held-out archives' disjoint windows of ``T`` frames are sampled evenly (in
+    order, over every episode): ``max_windows`` of them for the teacher-forced metrics and
+    ``max_rollouts`` for the rollouts (the first rollout is the figure's example)."""
+    if max_rollouts < 1 or max_windows < 1:
+        raise ValueError(f"max_rollouts and max_windows must be >= 1, got {max_rollouts} and {max_windows}")
     params, cfg, config, step = load_world_model(run_dir)
     cfg = override_margins(cfg, copy_margin, contact_copy_margin)
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
@@ -142,9 +148,10 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     for scenario, archives in sorted(by_scenario.items()):
         streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
         tf_sums: dict = {}
-        windows = non_overlapping_windows(streams, cfg.T)  # (stream index, start), in order
-        if not windows:
+        all_windows = non_overlapping_windows(streams, cfg.T)  # (stream index, start), in order
+        if not all_windows:
             continue
+        windows = evenly_spaced(all_windows, max_windows)
 
         nf_sums: dict = {}
         for i in range(0, len(windows), batch_size):
@@ -179,10 +186,10 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
                        "contact_acc": tf_sums["contact_correct"] / m,
                        "contact_acc_copy_last_clean": tf_sums["contact_copy_correct"] / m,
                        "video_ce": tf_sums["video_nll"] / m, "contact_ce": tf_sums["contact_nll"] / m},
-                   "windows": len(windows)}
+                   "windows": len(windows), "windows_held_out": len(all_windows)}
 
         # Rollouts.
-        rows = windows[:max_rollouts]
+        rows = evenly_spaced(all_windows, max_rollouts)
         rows_padded = rows + [rows[-1]] * (batch_size - len(rows)) if len(rows) < batch_size else rows
         b = window_batch(streams, rows_padded, cfg.T)
         key, sub = jax.random.split(key)
@@ -288,6 +295,8 @@ def main(argv=None):
     parser.add_argument("--out", default=None)
     parser.add_argument("--max-rollouts", type=int, default=16,
                         help="held-out windows rolled out per scenario (contact F1, PSNR); fewer if fewer exist")
+    parser.add_argument("--max-windows", type=int, default=128,
+                        help="held-out windows scored teacher-forced per scenario, evenly spaced; fewer if fewer exist")
     parser.add_argument("--maskgit-steps", type=int, default=2)
     parser.add_argument("--copy-margin", type=float, default=None,
                         help="the video decision margin to evaluate at (default: the model's copy_margin)")
@@ -296,7 +305,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     out_dir = args.out or os.path.join(args.checkpoint, "eval")
     results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,
-                       maskgit_steps=args.maskgit_steps, copy_margin=args.copy_margin,
+                       max_windows=args.max_windows, maskgit_steps=args.maskgit_steps, copy_margin=args.copy_margin,
                        contact_copy_margin=args.contact_copy_margin)
     print(results_table(results))
     print(f"(model / copy-last-frame) written to {os.path.join(out_dir, 'eval.json')}")

@@ -21,8 +21,9 @@ from data_gen import generate as gen
 from data_gen import validate
 from tests.test_data_fakes import SCENARIOS, FakeBackend, fake_episode
 
-# 3 episodes per scenario in archives of 2 -> archives _00 (2 episodes) and _01 (1) per scenario.
-SMALL = ["episodes_per_scenario=3", "episodes_per_archive=2", "batch_size=1"]
+# 3 episodes per scenario in archives of 2 -> archives _00 (2 episodes) and _01 (1) per scenario;
+# 6-frame episodes (the demo config's 300 would only slow the fake simulator down).
+SMALL = ["episodes_per_scenario=3", "episodes_per_archive=2", "batch_size=1", "sim.frames_per_episode=6"]
 
 
 def _config(*overrides, backend=None):
@@ -570,3 +571,16 @@ def test_generator_compiles_later_scenarios_in_the_background(tmp_path):
         _run(tmp_path / "b", *sizes, backend=PrecompilingBackend("waterbottle-coca"), scenarios=scenarios)
     assert sorted(p.name for p in (tmp_path / "b").glob("*.zip")) == [archive_name("flashlight-box", 0),
                                                                       archive_name("flashlight-coca", 0)]
+
+
+def test_make_data_config_records_episodes_of_300_to_600_frames():
+    """Issue 3's episode length, on the real SimConfig (make demo overrides it to 64 for its budget)."""
+    from chronodreamer_jax import sim
+    from experiments import demo
+
+    config = gen.load_config("demo", [], sim)
+    cfg = gen.build_sim_config(config, sim)
+    assert 300 <= cfg.frames_per_episode <= 600 and cfg.image_size == 64
+    assert config["episodes_per_scenario"] == 32 and cfg.batch_size == config["batch_size"]
+    assert sim.SimConfig.paper().frames_per_episode in range(300, 601)
+    assert demo.DEMO_FRAMES_PER_EPISODE < cfg.frames_per_episode

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from chronodreamer_jax.data.windows import (
-    LoaderConfig, TokenDataError, TokenStream, WindowLoader, non_overlapping_windows, synthetic_streams,
-    window_batch, window_starts,
+    LoaderConfig, TokenDataError, TokenStream, WindowLoader, evenly_spaced, non_overlapping_windows,
+    synthetic_streams, window_batch, window_starts,
 )
 from experiments import train as train_mod
 
@@ -26,6 +26,19 @@ def test_non_overlapping_windows_are_disjoint_and_inside_segments():
     # Stream 0: 0-2 in segment 0, then 4-6 in segment 1, then 7-9 and 10-12 in segment 2.
     assert non_overlapping_windows(streams, 3) == [(0, 0), (0, 4), (0, 7), (0, 10), (2, 0)]
     assert non_overlapping_windows(streams, 8) == []
+
+
+def test_evenly_spaced_keeps_order_ends_and_reaches_every_part_of_the_list():
+    rows = [(s, t) for s in range(5) for t in range(0, 296, 8)]  # 5 episodes of 37 windows
+    picked = evenly_spaced(rows, 16)
+    assert len(picked) == len(set(picked)) == 16 and picked == sorted(picked)
+    assert picked[0] == rows[0] and picked[-1] == rows[-1]
+    assert {s for s, _ in picked} == set(range(5))  # the first 16 rows are episode 0's only
+    gaps = np.diff([rows.index(r) for r in picked])
+    assert gaps.min() >= 12 and gaps.max() <= 13  # (185 - 1) / 15 = 12.3
+    assert evenly_spaced(rows[:7], 16) == rows[:7] and evenly_spaced(rows, 1) == [rows[0]]
+    with pytest.raises(ValueError, match="count must be >= 1"):
+        evenly_spaced(rows, 0)
 
 
 def test_window_batch_stacks_the_windows_and_the_loader_uses_it():

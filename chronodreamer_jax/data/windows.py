@@ -105,6 +105,20 @@ def non_overlapping_windows(streams: Sequence, num_frames: int) -> list[tuple[in
     return rows
 
 
+def evenly_spaced(rows: Sequence, count: int) -> list:
+    """At most ``count`` of ``rows``, evenly spaced over the whole list and in its order (all of
+    them when there are no more than ``count``): the evaluation's sample of its windows, which
+    reaches every held-out episode where the first ``count`` windows would be one episode's start."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    rows = list(rows)
+    if len(rows) <= count:
+        return rows
+    # Distinct because the spacing (len - 1) / (count - 1) is > 1 here.
+    picks = np.round(np.linspace(0, len(rows) - 1, count)).astype(int)
+    return [rows[i] for i in picks]
+
+
 def window_batch(streams: Sequence, rows, num_frames: int) -> dict:
     """The batch dict (module docstring) of the windows ``rows`` ((stream index, start) pairs) of
     ``num_frames`` frames: int32 tokens, float32 actions and joints, stacked in ``rows`` order."""

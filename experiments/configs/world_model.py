@@ -85,7 +85,9 @@ DEMO["model"].update(preset="paper", remat=None, num_layers=4, d_model=128, num_
                      # beats copy-last; contact only reaches the copy of the last known contact.
                      copy_margin=0.5, contact_copy_margin=0.5)
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
-DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=20)
+# The step prior: 4 passes over make data's frame triples (38,400 frames in 300-frame episodes);
+# 20 passes over the former 64-frame data (8,192 frames) were about as many updates.
+DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=4)
 # No contact oversampling with the copy prior (docs/results.md, fifth session: contact F1 up in all
 # three scenarios with contact, the gate 58% -> 85% fewer collisions); it helped without the prior.
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=1.0)
