@@ -145,7 +145,8 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
             config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}",
                                                      f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"])
             result = train_mod.train(config, wm_run)
-            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"))
+            # 16 rollouts (make train's evaluation: 64) for the demo's 15-minute budget.
+            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"), max_rollouts=16)
             print(eval_mod.results_table(evaluation))
             return {"train": {k: v for k, v in result.items() if k != "losses"},
                     "final_loss": result["losses"][-1][1] if result["losses"] else None, "eval": evaluation}

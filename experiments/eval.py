@@ -113,7 +113,7 @@ def contact_event_thresholds(train_archives, decode, h: int, w: int, archives_pe
                                {k: np.concatenate(v) for k, v in flags.items()})
 
 
-def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 16, max_windows: int = 128,
+def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 64, max_windows: int = 128,
              batch_size: int = 8, maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
              contact_copy_margin: float | None = None) -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
@@ -293,8 +293,9 @@ def main(argv=None):
     parser.add_argument("--checkpoint", required=True, help="world-model training run folder")
     parser.add_argument("--tokenizer", default="runs/tokenizer_small", help="tokenizer training run folder")
     parser.add_argument("--out", default=None)
-    parser.add_argument("--max-rollouts", type=int, default=16,
-                        help="held-out windows rolled out per scenario (contact F1, PSNR); fewer if fewer exist")
+    parser.add_argument("--max-rollouts", type=int, default=64,
+                        help="held-out windows rolled out per scenario (contact F1, PSNR), evenly spaced; fewer "
+                             "if fewer exist (16 left one scenario's 64 future frames without any contact)")
     parser.add_argument("--max-windows", type=int, default=128,
                         help="held-out windows scored teacher-forced per scenario, evenly spaced; fewer if fewer exist")
     parser.add_argument("--maskgit-steps", type=int, default=2)
