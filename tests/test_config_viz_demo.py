@@ -69,3 +69,37 @@ def test_demo_splat_stage_writes_pictures_of_the_scripted_contacts(tmp_path):
     lit = summary["lit_fraction_per_frame"]
     assert lit[0] == 0.0 and max(lit) > 0.005  # nothing before the press, visible splats after it
     json.dumps(summary)
+
+
+def test_demo_keeps_its_64_frame_episodes_and_20_prior_epochs_over_make_datas_config(tmp_path, monkeypatch):
+    """make data records 300-frame episodes and make train pre-trains 4 epochs; make demo overrides both."""
+    import data_gen.__main__ as data_cli
+    from data_gen import generate as gen
+    from experiments import demo
+    from experiments import train as train_mod
+    from tests.test_data_fakes import FakeBackend
+
+    seen = {}
+
+    def fake_data_main(argv):
+        seen["data"] = gen.load_config(argv[argv.index("--config") + 1],
+                                       [argv[i + 1] for i, a in enumerate(argv) if a == "--set"], FakeBackend())
+        return 0
+
+    class Stop(Exception):
+        pass
+
+    def fake_train(config, out):
+        seen["train"] = config
+        raise Stop
+
+    monkeypatch.setattr(data_cli, "main", fake_data_main)
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    demo.run_pipeline(str(tmp_path), ["data"])
+    assert seen["data"]["sim"]["frames_per_episode"] == demo.DEMO_FRAMES_PER_EPISODE == 64
+    assert seen["data"]["episodes_per_scenario"] == 32
+    assert gen.load_config("demo", [], FakeBackend())["sim"]["frames_per_episode"] == 300
+    with pytest.raises(Stop):
+        demo.run_pipeline(str(tmp_path), ["world_model"])
+    assert seen["train"]["train"]["step_prior_epochs"] == demo.DEMO_STEP_PRIOR_EPOCHS == 20
+    assert train_mod.build_config("demo", [])["train"]["step_prior_epochs"] == 4
