@@ -41,6 +41,15 @@ def test_evenly_spaced_keeps_order_ends_and_reaches_every_part_of_the_list():
         evenly_spaced(rows, 0)
 
 
+def test_evaluation_refuses_an_empty_sample_before_reading_anything(tmp_path):
+    from experiments import eval as eval_mod
+
+    for bad in ({"max_windows": 0}, {"max_rollouts": 0}):
+        with pytest.raises(ValueError, match="max_rollouts and max_windows must be >= 1"):
+            eval_mod.evaluate(str(tmp_path / "no_run"), str(tmp_path / "no_tokenizer"), str(tmp_path / "out"), **bad)
+    assert not (tmp_path / "out").exists()
+
+
 def test_window_batch_stacks_the_windows_and_the_loader_uses_it():
     streams = synthetic_streams(2, episodes=2, frames=6, tokens_per_frame=4, vocab_size=50)
     batch = window_batch(streams, [(1, 3), (0, 0)], 3)
