@@ -50,8 +50,9 @@ def attention_fn(variant: str, backward: bool, interpret: bool = False):
         return lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale, implementation="xla")
     if variant.startswith("pallas-"):
         block_q, block_k, warps, stages = pallas_variant(variant)
+        tuned = {"stages": stages} if stages is not None else {}  # else the function's own default
         return lambda q, k, v: pallas_dot_product_attention(q, k, v, scale=scale, blocks=(block_q, block_k),
-                                                            warps=warps, stages=stages or 2, interpret=interpret)
+                                                            warps=warps, interpret=interpret, **tuned)
     raise ValueError(f"unknown variant {variant!r}; use cudnn, xla or pallas-BQxBK[-wW][-sS]")
 
 

@@ -86,8 +86,8 @@ def renderer(method: str, cfg: SplatConfig):
         rows, cols, warps, stages = pallas_variant(method)
         if stages is not None:
             raise ValueError(f"the splat kernel takes no pipeline stages: {method!r}")
-        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, block=(rows, cols),
-                                                               warps=warps or splat._PALLAS_WARPS))
+        tuned = {"warps": warps} if warps is not None else {}  # else the kernel's own default
+        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, block=(rows, cols), **tuned))
     if method not in splat._METHODS:
         raise ValueError(f"unknown method {method!r}; choose from auto, {', '.join(splat._METHODS)}")
     chunk = 1 if method == "scatter" and jax.default_backend() == "cpu" else None

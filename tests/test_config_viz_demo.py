@@ -82,8 +82,8 @@ def test_demo_keeps_its_64_frame_episodes_and_20_prior_epochs_over_make_datas_co
     seen = {}
 
     def fake_data_main(argv):
-        seen["data"] = gen.load_config(argv[argv.index("--config") + 1],
-                                       [argv[i + 1] for i, a in enumerate(argv) if a == "--set"], FakeBackend())
+        args = data_cli.build_parser().parse_args(argv)  # the CLI's own parsing of the demo's argv
+        seen["data"] = gen.load_config(args.config, args.overrides, FakeBackend())
         return 0
 
     class Stop(Exception):
