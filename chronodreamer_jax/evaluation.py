@@ -12,6 +12,9 @@
 * :func:`contact_event_scores` / :func:`best_threshold` / :func:`event_thresholds` /
   :func:`precision_recall_f1`: per-frame contact events from contact splats (red-channel mass,
   thresholded per scenario) against the simulator's arm-object contact flag.
+* :class:`ContactEventDetector` / :func:`fit_contact_event_detector` / :func:`fit_event_detectors` /
+  :func:`detect_contact_events`: the evaluation's contact-event rule, a logistic regression of the
+  splat's channel means over a grid of cells, fitted per scenario on decoded training splats.
 * :func:`first_contact_split`: per window, which future frames come before / from the first
   contact (PSNR is reported separately for the two, as the paper sees blur after contact).
 
@@ -21,6 +24,7 @@ Dimension keys: B = batch, T = frames, S = tokens per frame, K = factored vocabu
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -180,6 +184,170 @@ def event_thresholds(scores_by_group: dict, flags_by_group: dict) -> dict:
     for g in scores:
         both = flags[g].any() and not flags[g].all()
         out[g] = best_threshold(scores[g], flags[g]) if both else pooled
+    return out
+
+
+class ContactEventDetector(NamedTuple):
+    """A per-frame contact-event rule on contact splats: ``logit = w . (f - mean) / scale + bias``
+    over the :func:`contact_event_features` ``f`` of a ``grid x grid`` pooling, event where
+    ``logit > threshold``. Plain arrays (a pytree), fitted by :func:`fit_contact_event_detector`.
+
+    A constant rule (data of one class only) has zero weights and a threshold of -inf (always an
+    event) or +inf (never)."""
+
+    grid: int
+    mean: np.ndarray  # (F,) feature means of the fitting frames
+    scale: np.ndarray  # (F,) their standard deviations (floored)
+    weights: np.ndarray  # (F,)
+    bias: float
+    threshold: float
+    validation_f1: float  # F1 on the frames that chose the threshold (see the fit)
+
+
+def contact_event_features(splats, grid: int = 8) -> np.ndarray:
+    """``(..., H, W, 3)`` splats (uint8 or float in [0, 1]) -> ``(..., g * g * 3)`` float64: the mean
+    of each channel over a ``g x g`` grid of cells, ``g = min(grid, H, W)`` (cells split the rows
+    and columns as evenly as they go).
+
+    Why cells and all three channels: the mean red mass of the whole image (``contact_event_scores``)
+    mixes the arm's contacts with the objects' resting contacts on the table, which every splat
+    draws. In the ego view the arm's contacts sit near the gripper, and their force direction (the
+    green and blue channels) differs from the table's upward normal force."""
+    x = viz.to_float01(splats).astype(np.float64)
+    if x.ndim < 3 or x.shape[-1] != 3:
+        raise ValueError(f"contact_event_features wants (..., H, W, 3) splats, got shape {x.shape}")
+    if grid < 1:
+        raise ValueError(f"grid must be >= 1, got {grid}")
+    h, w = x.shape[-3:-1]
+    g = min(grid, h, w)
+    rows = np.linspace(0, h, g + 1).round().astype(int)
+    cols = np.linspace(0, w, g + 1).round().astype(int)
+    sums = np.add.reduceat(np.add.reduceat(x, rows[:-1], axis=-3), cols[:-1], axis=-2)
+    area = np.diff(rows)[:, None, None] * np.diff(cols)[None, :, None]
+    return (sums / area).reshape(x.shape[:-3] + (-1,))
+
+
+def _fit_logistic(z, y, l2: float, iterations: int = 50):
+    """Newton's method on the L2-penalised logistic loss (the bias is not penalised): ``(w, b)``."""
+    a = np.concatenate([z, np.ones((len(z), 1))], axis=1)
+    penalty = np.full(a.shape[1], l2)
+    penalty[-1] = 0.0
+    theta = np.zeros(a.shape[1])
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-np.clip(a @ theta, -50, 50)))
+        grad = a.T @ (p - y) + penalty * theta
+        hess = (a * (p * (1 - p))[:, None]).T @ a + np.diag(penalty) + 1e-9 * np.eye(a.shape[1])
+        step = np.linalg.solve(hess, grad)
+        theta -= step
+        if np.max(np.abs(step)) < 1e-8:
+            break
+    return theta[:-1], float(theta[-1])
+
+
+def contact_event_logits(detector: ContactEventDetector, splats) -> np.ndarray:
+    """``(..., H, W, 3)`` splats -> ``(...)`` the detector's logits."""
+    f = contact_event_features(splats, detector.grid)
+    if f.shape[-1] != detector.mean.shape[0]:
+        raise ValueError(f"the detector was fitted on {detector.mean.shape[0]} features, these splats give "
+                         f"{f.shape[-1]} (splats smaller than its {detector.grid}x{detector.grid} grid?)")
+    return ((f - detector.mean) / detector.scale) @ detector.weights + detector.bias
+
+
+def detect_contact_events(detector: ContactEventDetector, splats) -> np.ndarray:
+    """``(..., H, W, 3)`` splats -> ``(...)`` bool: a contact event in the frame."""
+    return contact_event_logits(detector, splats) > detector.threshold
+
+
+def fit_contact_event_detector(features, flags, episodes, *, l2: float = 10.0,
+                               validation_fraction: float = 0.25) -> ContactEventDetector:
+    """Fits a :class:`ContactEventDetector` on ``(N, F)`` features (:func:`contact_event_features`
+    of ``N`` splats: features rather than splats, so that a caller can pool them archive by
+    archive) with their ``(N,)`` contact flags; ``(N,)`` episode ids split the frames by episode
+    (the last ``validation_fraction`` of the episodes, at least one, when there are two or more):
+    the weights are fitted on the first part and the threshold placed for the best F1 on the
+    held-back part, so that it is not tuned on the frames the weights already fit. Where either
+    part has one class only, the fitting frames do both.
+
+    The defaults (a grid of 8 in the features, ``l2 = 10``) were chosen on such held-back episodes
+    of the 300-frame data's training archives (docs/results.md, sixteenth session)."""
+    f, flags, episodes = _check_fit_inputs(features, flags, episodes, "fit_contact_event_detector")
+    if not 0.0 <= validation_fraction < 1.0:
+        raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
+    if l2 <= 0:
+        raise ValueError(f"l2 must be > 0, got {l2}")
+    return _fit_detector(f, flags, _validation_rows(episodes, validation_fraction), l2)
+
+
+def _check_fit_inputs(features, flags, episodes, name: str):
+    f = np.asarray(features, np.float64)
+    flags = np.asarray(flags, np.float64).ravel() > 0
+    episodes = np.asarray(episodes).ravel()
+    if f.ndim != 2 or len(f) != flags.size or flags.size != episodes.size:
+        raise ValueError(f"{name} wants (N, F) features with N flags and N episode ids, "
+                         f"got shapes {f.shape}, {flags.shape}, {episodes.shape}")
+    grid = int(round(np.sqrt(f.shape[1] / 3)))
+    if f.shape[1] == 0 or 3 * grid * grid != f.shape[1]:
+        raise ValueError(f"{name}: {f.shape[1]} features are not contact_event_features of a g x g grid (3 g^2)")
+    if flags.size == 0:
+        raise ValueError(f"{name} needs at least one frame")
+    if not np.isfinite(f).all():
+        raise ValueError(f"{name}: the features hold NaN or inf")
+    return f, flags, episodes
+
+
+def _validation_rows(episodes, fraction: float) -> np.ndarray:
+    """``(N,)`` bool: the frames of the last ``fraction`` of the episodes (in order of appearance,
+    at least one episode, none when there is a single episode or ``fraction`` is 0)."""
+    episodes = np.asarray(episodes).ravel()
+    ids = list(dict.fromkeys(episodes.tolist()))
+    n_val = max(1, int(round(fraction * len(ids)))) if fraction > 0 and len(ids) > 1 else 0
+    return np.isin(episodes, ids[len(ids) - n_val:]) if n_val else np.zeros(episodes.size, bool)
+
+
+def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
+    grid = int(round(np.sqrt(f.shape[1] / 3)))
+    if flags.all() or not flags.any():
+        zero = np.zeros(f.shape[1])
+        return ContactEventDetector(grid, zero, np.ones_like(zero), zero, 0.0,
+                                    -np.inf if flags.all() else np.inf, 1.0)
+    two_classes = lambda rows: rows.any() and flags[rows].any() and not flags[rows].all()  # noqa: E731
+    split = two_classes(~val) and two_classes(val)
+    fit_rows = ~val if split else np.ones(flags.size, bool)
+    choose = val if split else fit_rows
+    mean = f[fit_rows].mean(0)
+    scale = np.maximum(f[fit_rows].std(0), 1e-6)
+    weights, bias = _fit_logistic((f[fit_rows] - mean) / scale, flags[fit_rows].astype(np.float64), l2)
+    logits = ((f - mean) / scale) @ weights + bias
+    threshold = best_threshold(logits[choose], flags[choose])
+    f1 = precision_recall_f1(logits[choose] > threshold, flags[choose])["f1"]
+    return ContactEventDetector(grid, mean, scale, weights, bias, threshold, f1)
+
+
+def fit_event_detectors(features_by_group: dict, flags_by_group: dict, episodes_by_group: dict, *,
+                        l2: float = 10.0, validation_fraction: float = 0.25) -> dict:
+    """Per group (scenario) a :func:`fit_contact_event_detector` of its own ``(N, F)`` features, and
+    under ``"pooled"`` one of all groups together (each group holding back its own last episodes);
+    a group whose frames are all of one class gets the pooled one (as in :func:`event_thresholds`)."""
+    if not features_by_group or not (set(features_by_group) == set(flags_by_group) == set(episodes_by_group)):
+        raise ValueError("fit_event_detectors needs the same non-empty groups of features, flags and episodes, got "
+                         f"{sorted(features_by_group)}, {sorted(flags_by_group)} and {sorted(episodes_by_group)}")
+    if not 0.0 <= validation_fraction < 1.0:
+        raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
+    if l2 <= 0:
+        raise ValueError(f"l2 must be > 0, got {l2}")
+    groups = sorted(features_by_group)
+    checked = {g: _check_fit_inputs(features_by_group[g], flags_by_group[g], episodes_by_group[g], f"group {g!r}")
+               for g in groups}
+    if len({c[0].shape[1] for c in checked.values()}) > 1:
+        raise ValueError("fit_event_detectors: the groups' features come from different grids")
+    vals = {g: _validation_rows(checked[g][2], validation_fraction) for g in groups}
+    pooled = _fit_detector(np.concatenate([checked[g][0] for g in groups]),
+                           np.concatenate([checked[g][1] for g in groups]),
+                           np.concatenate([vals[g] for g in groups]), l2)
+    out = {"pooled": pooled}
+    for g in groups:
+        f, flags, _ = checked[g]
+        out[g] = _fit_detector(f, flags, vals[g], l2) if flags.any() and not flags.all() else pooled
     return out
 
 

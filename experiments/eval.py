@@ -10,9 +10,12 @@ each number beside its copy-last-frame baseline (two of them where it matters: s
 * rollouts with ``generate`` (prompt ``T_h`` frames, ``T - T_h`` future frames, cached, greedy)
   decoded with the tokenizer: PSNR / SSIM of the future ego RGB against the simulator's frames,
   before and from the first contact; per-frame contact-event precision / recall / F1 from the
-  decoded splats (red-mass threshold fitted per scenario on its training archives' splats as the
-  tokenizer decodes them, i.e. passed through the same decoder as the predictions) against the
-  simulator's arm-object contact flag; joint-angle RMSE;
+  decoded splats (``evaluation.ContactEventDetector``: a logistic regression of the splat's
+  channel means over an 8 x 8 grid, fitted per scenario on its training archives' splats as the
+  tokenizer decodes them, i.e. passed through the same decoder as the predictions; the earlier
+  red-mass threshold beside it) against the simulator's arm-object contact flag, and the same
+  rule on the true future tokens (the most a model can get through tokenizer and rule);
+  joint-angle RMSE;
 * figures: per scenario a PNG grid (prompt, predicted RGB, true RGB, predicted and true contact
   splats) and a GIF (prediction beside the truth).
 
@@ -88,29 +91,41 @@ def override_margins(cfg, copy_margin: float | None = None, contact_copy_margin:
     return cfg.replace(**changes) if changes else cfg
 
 
-def contact_event_thresholds(train_archives, decode, h: int, w: int, archives_per_scenario: int = 4) -> dict:
-    """Red-mass thresholds of contact events, per scenario and pooled (``evaluation.event_thresholds``),
-    fitted on the first ``archives_per_scenario`` training archives of each scenario.
+def contact_event_rules(train_archives, decode, h: int, w: int, archives_per_scenario: int = 8) -> tuple[dict, dict]:
+    """The contact-event rules, fitted on the first ``archives_per_scenario`` training archives of
+    each scenario: ``(detectors, red_mass_thresholds)``, each per scenario and pooled
+    (``evaluation.fit_event_detectors``, the evaluation's rule; ``evaluation.event_thresholds``, the
+    mean red channel's, kept beside it for the earlier sessions' numbers).
 
-    They are fitted on the splats as the tokenizer decodes them: the predictions pass through the
-    same decoder, so a threshold fitted on the clean splats would fire on its reconstruction noise.
+    Both are fitted on the splats as the tokenizer decodes them: the predictions pass through the
+    same decoder, so a rule fitted on the clean splats would fire on its reconstruction noise.
     Every scenario takes part (training archives come scenario by scenario, so the first few of the
     list would be one scene's only).
     """
     if archives_per_scenario < 1:
         raise ValueError(f"archives_per_scenario must be >= 1, got {archives_per_scenario}")
-    scores, flags = {}, {}
-    for archive in train_archives:
+    scores, features, flags, episodes = {}, {}, {}, {}
+    for i, archive in enumerate(train_archives):
         if len(scores.get(archive.scenario, [])) >= archives_per_scenario:
             continue
         tokens = np.asarray(archive.tokens("contact_splat.bin"), np.int32).reshape(-1, h, w)
-        decoded = np.concatenate([np.asarray(decode(tokens[i:i + 64])) for i in range(0, len(tokens), 64)])
+        decoded = np.concatenate([np.asarray(decode(tokens[j:j + 64])) for j in range(0, len(tokens), 64)])
         scores.setdefault(archive.scenario, []).append(ev.contact_event_scores(decoded))
+        features.setdefault(archive.scenario, []).append(ev.contact_event_features(decoded))
         flags.setdefault(archive.scenario, []).append(np.asarray(archive.frames("collision")))
+        # Episode ids repeat across archives: the archive's index keeps them apart.
+        episodes.setdefault(archive.scenario, []).append(
+            np.char.add(f"{i}:", np.asarray(archive.segment_ids()).astype(str)))
     if not scores:
-        raise ValueError("no training archive to fit the contact-event threshold on")
-    return ev.event_thresholds({k: np.concatenate(v) for k, v in scores.items()},
-                               {k: np.concatenate(v) for k, v in flags.items()})
+        raise ValueError("no training archive to fit the contact-event rules on")
+    cat = lambda d: {k: np.concatenate(v) for k, v in d.items()}  # noqa: E731
+    return (ev.fit_event_detectors(cat(features), cat(flags), cat(episodes)),
+            ev.event_thresholds(cat(scores), cat(flags)))
+
+
+def detector_summary(detector: ev.ContactEventDetector) -> dict:
+    """What eval.json records of a fitted detector (not its weights)."""
+    return {"grid": detector.grid, "threshold": detector.threshold, "validation_f1": detector.validation_f1}
 
 
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 64, max_windows: int = 128,
@@ -137,8 +152,10 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     decode = jax.jit(lambda t: tok.decode(tok_params, tok_cfg, t))
     h, w = int(np.sqrt(cfg.S)), int(np.sqrt(cfg.S))
 
-    thresholds = contact_event_thresholds(train_archives, decode, h, w)
-    results = {"checkpoint_step": step, "tokenizer_step": tok_step, "contact_threshold": thresholds,
+    detectors, thresholds = contact_event_rules(train_archives, decode, h, w)
+    results = {"checkpoint_step": step, "tokenizer_step": tok_step,
+               "contact_detector": {k: detector_summary(d) for k, d in detectors.items()},
+               "contact_threshold": thresholds,
                "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
     key = jax.random.PRNGKey(seed)
@@ -227,9 +244,15 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         s_copy = np.asarray(ssim(flat(last_rgb), flat(true_rgb), window_size=win)).reshape(n, t_f)
         after = ev.first_contact_split(future_collision)
         threshold = thresholds.get(scenario, thresholds["pooled"])
-        pred_events = ev.contact_event_scores(pred_splat) > threshold
+        detector = detectors.get(scenario, detectors["pooled"])
+        pred_events = ev.detect_contact_events(detector, pred_splat)
         copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
-        copy_tok_events = np.repeat((ev.contact_event_scores(last_tok_splat) > threshold)[:, None], t_f, axis=1)
+        copy_tok_events = np.repeat(ev.detect_contact_events(detector, last_tok_splat)[:, None], t_f, axis=1)
+        # The same through the red-mass threshold, the rule of the earlier sessions.
+        true_tok_splat = np.asarray(decode(b["contact_tokens"][:n, t_h:].reshape(n * t_f, h, w)))
+        true_tok_events = ev.detect_contact_events(detector, true_tok_splat).reshape(n, t_f)
+        pred_events_red = ev.contact_event_scores(pred_splat) > threshold
+        copy_tok_events_red = np.repeat((ev.contact_event_scores(last_tok_splat) > threshold)[:, None], t_f, axis=1)
         joints_true = b["joints"][:n, t_h:]
         rmse = float(np.sqrt(np.mean((gen["joints"][:n] - joints_true) ** 2)))
         rmse_copy = float(np.sqrt(np.mean((b["joints"][:n, t_h - 1 : t_h] - joints_true) ** 2)))
@@ -243,7 +266,11 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
             "psnr_before_contact_copy_last_tokens": _summ(p_copy_tok[~after]),
             "psnr_after_contact_copy_last_tokens": _summ(p_copy_tok[after]),
             "contact_event_copy_last_tokens": ev.precision_recall_f1(copy_tok_events, future_collision),
+            "contact_event_true_tokens": ev.precision_recall_f1(true_tok_events, future_collision),
+            "contact_event_red_mass": ev.precision_recall_f1(pred_events_red, future_collision),
+            "contact_event_copy_last_tokens_red_mass": ev.precision_recall_f1(copy_tok_events_red, future_collision),
             "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy, "contact_threshold": threshold,
+            "contact_detector": detector_summary(detector),
         }
         results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout}
 
@@ -264,10 +291,11 @@ def results_table(results: dict) -> str:
     Two copies where they differ: contact accuracy against the previous frame's tokens and against
     the last history frame's (all the contact a model is given); PSNR and contact F1 against the last
     prompt frame's tokens decoded by the tokenizer (what a copying model outputs) and against the
-    raw frame and the simulator's contact flag (no tokenizer in the way)."""
+    raw frame and the simulator's contact flag (no tokenizer in the way); contact F1 also on the
+    true future tokens (the ceiling of tokenizer and rule)."""
     lines = ["| scenario | video acc (TF) | contact acc (TF): model / prev / last known | "
              "PSNR pre-contact: model / tokens / raw | PSNR post-contact: model / tokens / raw | SSIM | "
-             "contact F1: model / tokens / sim flag | joint RMSE |",
+             "contact F1: model / tokens / sim flag / true tokens | joint RMSE |",
              "|---|---|---|---|---|---|---|---|"]
     margin = results.get("copy_margin", 0.0)
     # At a copy margin the model's accuracy is its decision's; its plain argmax follows in brackets.
@@ -283,7 +311,7 @@ def results_table(results: dict) -> str:
             f"{o['psnr_after_contact_copy_last']:.2f} | "
             f"{o['ssim']:.3f} / {o['ssim_copy_last']:.3f} | "
             f"{o['contact_event']['f1']:.3f} / {o['contact_event_copy_last_tokens']['f1']:.3f} / "
-            f"{o['contact_event_copy_last']['f1']:.3f} | "
+            f"{o['contact_event_copy_last']['f1']:.3f} / {o['contact_event_true_tokens']['f1']:.3f} | "
             f"{o['joint_rmse']:.4f} / {o['joint_rmse_copy_last']:.4f} |")
     return "\n".join(lines)
 

@@ -71,6 +71,99 @@ def test_contact_event_scores_first_contact_split_and_auroc():
     assert np.isnan(ev.auroc([0.5], [True]))
 
 
+def test_contact_event_features_are_channel_means_over_grid_cells():
+    rng = np.random.default_rng(0)
+    splats = rng.integers(0, 256, (2, 10, 12, 3)).astype(np.uint8)
+    f = ev.contact_event_features(splats, grid=4)
+    assert f.shape == (2, 4 * 4 * 3)
+    rows, cols = np.linspace(0, 10, 5).round().astype(int), np.linspace(0, 12, 5).round().astype(int)
+    ref = np.zeros((2, 4, 4, 3))
+    for b in range(2):
+        for i in range(4):
+            for j in range(4):
+                ref[b, i, j] = splats[b, rows[i]:rows[i + 1], cols[j]:cols[j + 1]].mean((0, 1)) / 255.0
+    np.testing.assert_allclose(f, ref.reshape(2, -1), atol=1e-12)
+    np.testing.assert_allclose(ev.contact_event_features(splats, grid=1), splats.mean((1, 2)) / 255.0, atol=1e-12)
+    assert ev.contact_event_features(splats[:, :2, :2], grid=8).shape == (2, 2 * 2 * 3)  # grid capped at H, W
+    with pytest.raises(ValueError, match=r"\(\.\.\., H, W, 3\)"):
+        ev.contact_event_features(splats[..., :2])
+    with pytest.raises(ValueError, match="grid"):
+        ev.contact_event_features(splats, grid=0)
+
+
+def _resting_and_arm_splats(rng, n):
+    """16 x 16 splats: a resting contact of random strength in the top-left cell in every frame and,
+    in the frames with an arm contact, a weaker one in the bottom-right cell. The image's mean red
+    mass mixes the two; the cells tell them apart."""
+    flags = rng.random(n) < 0.4
+    splats = np.zeros((n, 16, 16, 3), np.float32)
+    splats[:, :4, :4, 0] = rng.uniform(0.2, 1.0, n)[:, None, None]
+    splats[flags, 12:, 12:, 0] = rng.uniform(0.2, 0.4, int(flags.sum()))[:, None, None]
+    return splats, flags
+
+
+def test_contact_event_detector_separates_arm_contacts_that_red_mass_cannot():
+    rng = np.random.default_rng(1)
+    splats, flags = _resting_and_arm_splats(rng, 400)
+    episodes = np.repeat(np.arange(8), 50)
+    det = ev.fit_contact_event_detector(ev.contact_event_features(splats, grid=4), flags, episodes)
+    assert det.grid == 4 and det.validation_f1 == 1.0
+    test_splats, test_flags = _resting_and_arm_splats(rng, 400)
+    assert ev.precision_recall_f1(ev.detect_contact_events(det, test_splats), test_flags)["f1"] > 0.97
+    red = ev.contact_event_scores(splats)
+    red_f1 = ev.precision_recall_f1(ev.contact_event_scores(test_splats) > ev.best_threshold(red, flags), test_flags)["f1"]
+    assert red_f1 < 0.8
+    with pytest.raises(ValueError, match="48 features"):
+        ev.contact_event_logits(det, test_splats[:, :2, :2])
+
+
+def test_contact_event_detector_weights_are_the_penalised_logistic_optimum_of_the_first_episodes():
+    rng = np.random.default_rng(2)
+    f = rng.normal(size=(300, 12))
+    flags = (f[:, 0] + 0.5 * rng.normal(size=300)) > 0.3
+    episodes = np.repeat(np.arange(6), 50)
+    det = ev.fit_contact_event_detector(f, flags, episodes, l2=3.0, validation_fraction=1 / 3)
+    fit = episodes < 4  # the last third of the episodes (2 of 6) places the threshold
+    np.testing.assert_allclose(det.mean, f[fit].mean(0), atol=1e-12)
+    z = (f[fit] - det.mean) / det.scale
+    p = 1 / (1 + np.exp(-(z @ det.weights + det.bias)))
+    np.testing.assert_allclose(z.T @ (p - flags[fit]) + 3.0 * det.weights, 0, atol=1e-6)
+    assert abs(np.sum(p - flags[fit])) < 1e-6  # the bias is not penalised
+    logits = ((f - det.mean) / det.scale) @ det.weights + det.bias
+    assert det.threshold == ev.best_threshold(logits[~fit], flags[~fit])
+    assert det.validation_f1 == ev.precision_recall_f1(logits[~fit] > det.threshold, flags[~fit])["f1"]
+
+
+def test_fit_event_detectors_pool_one_class_groups_and_refuse_bad_inputs():
+    rng = np.random.default_rng(3)
+    splats, flags = _resting_and_arm_splats(rng, 200)
+    f = ev.contact_event_features(splats, grid=4)
+    episodes = np.repeat(np.arange(4), 50)
+    dets = ev.fit_event_detectors({"a": f, "quiet": f[:50]}, {"a": flags, "quiet": np.zeros(50, bool)},
+                                  {"a": episodes, "quiet": episodes[:50]})
+    assert set(dets) == {"a", "quiet", "pooled"} and dets["quiet"] is dets["pooled"]
+    assert dets["a"].validation_f1 == 1.0
+    always = ev.fit_contact_event_detector(f, np.ones(200, bool), episodes)
+    never = ev.fit_contact_event_detector(f, np.zeros(200, bool), episodes)
+    assert ev.detect_contact_events(always, splats).all() and not ev.detect_contact_events(never, splats).any()
+    with pytest.raises(ValueError, match="N flags"):
+        ev.fit_contact_event_detector(f, flags[:10], episodes)
+    with pytest.raises(ValueError, match="g x g grid"):
+        ev.fit_contact_event_detector(f[:, :5], flags, episodes)
+    bad = f.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ev.fit_contact_event_detector(bad, flags, episodes)
+    with pytest.raises(ValueError, match="l2"):
+        ev.fit_contact_event_detector(f, flags, episodes, l2=0.0)
+    with pytest.raises(ValueError, match="validation_fraction"):
+        ev.fit_event_detectors({"a": f}, {"a": flags}, {"a": episodes}, validation_fraction=1.0)
+    with pytest.raises(ValueError, match="group 'a'"):
+        ev.fit_event_detectors({"a": f}, {"a": flags[:10]}, {"a": episodes})
+    with pytest.raises(ValueError, match="same non-empty groups"):
+        ev.fit_event_detectors({"a": f}, {"a": flags}, {})
+
+
 def test_last_visible_tokens_matches_a_loop():
     rng = np.random.default_rng(3)
     mask_id = 99
@@ -159,10 +252,11 @@ def test_copy_margin_spans_model_argmax_to_copy_last():
     assert rows[1]["model_right_where_used"] is None
 
 
-def test_contact_event_thresholds_take_every_scenario_of_the_training_archives():
-    """experiments.eval fits one threshold per scenario on the first archives of each scenario (the
-    training list comes scenario by scenario: its first few archives would be one scene's only)."""
-    from experiments.eval import contact_event_thresholds
+def test_contact_event_rules_take_every_scenario_of_the_training_archives():
+    """experiments.eval fits one detector and one red-mass threshold per scenario on the first
+    archives of each scenario (the training list comes scenario by scenario: its first few archives
+    would be one scene's only)."""
+    from experiments.eval import contact_event_rules
 
     class FakeArchive:
         def __init__(self, scenario, level, flags):
@@ -178,14 +272,22 @@ def test_contact_event_thresholds_take_every_scenario_of_the_training_archives()
             assert name == "collision"
             return self.flags
 
+        def segment_ids(self):
+            return np.repeat([0, 1], len(self.flags) // 2)
+
     # A token's decoded splat is uniform red at (token / 10); scene b sits 0.5 above scene a.
     decode = lambda t: np.repeat(np.asarray(t, np.float32)[..., None], 3, -1) / 10.0  # noqa: E731
     flags = [0, 1, 0, 1, 1, 0]
     archives = [FakeArchive("a", 0, flags) for _ in range(6)] + [FakeArchive("b", 5, flags) for _ in range(2)]
-    t = contact_event_thresholds(archives, decode, 1, 1, archives_per_scenario=4)
+    detectors, t = contact_event_rules(archives, decode, 1, 1, archives_per_scenario=4)
     assert [a.read for a in archives] == [1, 1, 1, 1, 0, 0, 1, 1]
     assert 0.0 <= t["a"] < 0.1 and 0.5 <= t["b"] < 0.6 and set(t) == {"a", "b", "pooled"}
+    assert set(detectors) == {"a", "b", "pooled"}
+    for scene, level in (("a", 0), ("b", 5)):
+        splats = decode(np.array([[[level]], [[level + 1]]]))
+        np.testing.assert_array_equal(ev.detect_contact_events(detectors[scene], splats), [False, True])
+        assert detectors[scene].validation_f1 == 1.0
     with pytest.raises(ValueError, match="archives_per_scenario"):
-        contact_event_thresholds(archives, decode, 1, 1, archives_per_scenario=0)
+        contact_event_rules(archives, decode, 1, 1, archives_per_scenario=0)
     with pytest.raises(ValueError, match="no training archive"):
-        contact_event_thresholds([], decode, 1, 1)
+        contact_event_rules([], decode, 1, 1)

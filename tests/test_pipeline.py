@@ -89,9 +89,13 @@ def test_train_on_token_files_then_evaluate(pipeline):
     assert roll["rollouts"] == 2 and roll["future_frames"] == 2
     assert np.isfinite(roll["ssim"]) and np.isfinite(roll["joint_rmse"])
     assert {"precision", "recall", "f1"} <= set(roll["contact_event"])
-    # The event threshold is the scenario's own, fitted on its training archive's decoded splats.
+    # The event rules are the scenario's own, fitted on its training archive's decoded splats.
     assert set(results["contact_threshold"]) == {"pooled", "flashlight-box"}
     assert roll["contact_threshold"] == results["contact_threshold"]["flashlight-box"]
+    assert roll["contact_detector"] == results["contact_detector"]["flashlight-box"]
+    for key in ("contact_event_copy_last_tokens", "contact_event_true_tokens", "contact_event_red_mass",
+                "contact_event_copy_last_tokens_red_mass"):
+        assert roll[key]["frames"] == roll["contact_event"]["frames"] == 2 * 2
     for name in ("eval.json", "flashlight-box_rollout.png", "flashlight-box_rollout.gif"):
         assert (run / "eval" / name).exists()
     assert "| flashlight-box |" in eval_mod.results_table(results)
