@@ -36,7 +36,8 @@ from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
 from chronodreamer_jax.sim.render import EpisodeRenderer
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
-from experiments.eval import _episode_frames, load_world_model, override_margins, split_archives
+from chronodreamer_jax import tokenizer as tok
+from experiments.eval import _episode_frames, contact_event_rules, load_world_model, override_margins, split_archives
 
 
 def sim_config_of(dataset, scenario: str) -> SimConfig:
@@ -53,10 +54,26 @@ def sim_config_of(dataset, scenario: str) -> SimConfig:
     return dataclasses.replace(base, **kwargs)
 
 
+def fit_judge_detector(dataset, config, models: RolloutModels, scenario: str) -> ev.ContactEventDetector:
+    """The evaluation's contact-event rule for ``scenario`` (``experiments.eval.contact_event_rules``
+    on its training archives' decoded splats; the pooled one if it has none of its own)."""
+    train, _ = split_archives(dataset, config)
+    train = [a for a in train if a.scenario == scenario] or train
+    if not train:
+        raise ValueError(f"no training archive to fit the judge's contact-event detector on for {scenario}")
+    cfg = models.wm_cfg
+    side = int(np.sqrt(cfg.S))
+    decode = jax.jit(lambda t: tok.decode(models.tok_params, models.tok_cfg, t))
+    detectors, _ = contact_event_rules(train, decode, side, side)
+    return detectors.get(scenario, detectors["pooled"])
+
+
 def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float, max_windows: int = 32,
-                            seed: int = 0, scenario: str | None = None) -> tuple[ContactJudge, dict]:
+                            seed: int = 0, scenario: str | None = None,
+                            detector: ev.ContactEventDetector | None = None) -> tuple[ContactJudge, dict]:
     """Threshold of the contact judge from predicted splats of held-out windows (their recorded
-    actions) against "the arm touches an object in the future frames".
+    actions) against "the arm touches an object in the future frames"; with ``detector`` the
+    judge scores by it (``judges.contact_scores``).
 
     With ``scenario``, only that scenario's held-out archives (all of them if it has none): every
     splat draws the resting contacts too, whose red mass differs by scene (the beams of
@@ -81,14 +98,15 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
                                   jnp.asarray(stream.joints[t : t + t_h]), jnp.asarray(stream.actions[t : t + t_h]),
                                   jnp.asarray(stream.actions[t + t_h : t + cfg.T])[None],
                                   jnp.asarray(stream.contact[t : t + t_h], jnp.int32))
-            scores.append(float(contact_scores(np.asarray(splat))[0]))
+            scores.append(float(contact_scores(np.asarray(splat), detector)[0]))
             labels.append(bool(collided))
     scores, labels = np.asarray(scores), np.asarray(labels)
     if (~labels).sum() == 0:
-        judge = ContactJudge(threshold=float(np.max(scores)))
+        judge = ContactJudge(threshold=float(np.max(scores)), detector=detector)
     else:
-        judge = ContactJudge.calibrate(scores, labels, fpr)
+        judge = ContactJudge.calibrate(scores, labels, fpr, detector=detector)
     info = {"windows": len(scores), "positives": int(labels.sum()), "threshold": judge.threshold,
+            "score": "red_mass" if detector is None else "detector",
             "auroc": ev.auroc(scores, labels), "target_fpr": fpr,
             "scenarios": sorted({a.scenario for a in held})}
     return judge, info
@@ -133,7 +151,8 @@ def run(args) -> dict:
     unknown = sorted(set(scenarios) - set(SCENARIOS))
     if unknown:
         raise ValueError(f"unknown scenarios {unknown}; known: {SCENARIOS}")
-    results = {"checkpoint_step": step, "judge": args.judge, "planner": dataclasses.asdict(planner_cfg),
+    results = {"checkpoint_step": step, "judge": args.judge, "judge_score": args.judge_score,
+               "planner": dataclasses.asdict(planner_cfg),
                "copy_margin": wm_cfg.copy_margin, "contact_copy_margin": wm_cfg.contact_copy_margin,
                "scenarios": {}}
     if args.judge == "vlm":
@@ -153,8 +172,10 @@ def run(args) -> dict:
         sim = sim_functions(scenario, sim_cfg, t_f, args.candidates)
         calib = None
         if args.judge == "contact":  # calibrated on this scenario's held-out windows
+            detector = fit_judge_detector(dataset, config, models, scenario) if args.judge_score == "detector" else None
             judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
-                                                   max_windows=args.calibration_windows, scenario=scenario)
+                                                   max_windows=args.calibration_windows, scenario=scenario,
+                                                   detector=detector)
             print(f"{scenario} contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out "
                   f"windows of {', '.join(calib['scenarios'])} (AUROC {calib['auroc']:.3f})", flush=True)
         scenario_judge = OracleJudge(sim) if args.judge == "oracle" else judge
@@ -213,6 +234,9 @@ def parse_args(argv=None):
     parser.add_argument("--judge", default="contact", help="contact | vlm | oracle")
     parser.add_argument("--judge-url", default=None)
     parser.add_argument("--judge-model", default=None)
+    parser.add_argument("--judge-score", default="red_mass", choices=("red_mass", "detector"),
+                        help="contact judge: score candidates by the red mass of their predicted splats or by the "
+                             "evaluation's contact-event detector fitted on the scenario's training splats")
     parser.add_argument("--fpr", type=float, default=0.2, help="contact judge: target false-positive rate")
     parser.add_argument("--calibration-windows", type=int, default=32,
                         help="contact judge: held-out windows its threshold is calibrated on (at most)")

@@ -157,6 +157,33 @@ def test_contact_judge_scores_red_mass_and_calibrates_to_a_false_positive_rate()
         ContactJudge.calibrate([1.0], [True])
 
 
+def test_contact_judge_with_a_detector_scores_mean_event_probability():
+    from chronodreamer_jax import evaluation as ev
+
+    # A detector of the bottom-right cell of 2 x 2: resting contacts in the top-left cell do not count.
+    rng = np.random.default_rng(1)
+    flags = rng.random(200) < 0.5
+    frames = np.zeros((200, 4, 4, 3), np.float32)
+    frames[:, :2, :2, 0] = rng.uniform(0.3, 1.0, 200)[:, None, None]
+    frames[flags, 2:, 2:, 0] = 0.3
+    det = ev.fit_contact_event_detector(ev.contact_event_features(frames, grid=2), flags, np.repeat(np.arange(4), 50))
+    splat = np.zeros((3, 2, 4, 4, 3), np.float32)
+    splat[:, :, :2, :2, 0] = 0.9  # every candidate: a strong resting contact
+    splat[1, :, 2:, 2:, 0] = 0.3  # candidate 1: the arm's contact in both frames, candidate 2 in one
+    splat[2, 0, 2:, 2:, 0] = 0.3
+    p = 1 / (1 + np.exp(-ev.contact_event_logits(det, splat)))
+    scores = contact_scores(splat, det)
+    np.testing.assert_allclose(scores, p.mean(1))
+    assert scores[0] < 0.2 and scores[1] > 0.8 and scores[2] == pytest.approx((scores[0] + scores[1]) / 2)
+    judge = ContactJudge.calibrate(scores[:1], [False], false_positive_rate=0.0, detector=det)
+    assert judge.detector is det
+    cands = _candidates(3)
+    cands.pred_splat = splat
+    verdict = judge(cands)
+    assert verdict.unsafe.tolist() == [False, True, True]
+    np.testing.assert_allclose(verdict.score, scores)
+
+
 def _counting_rollout():
     calls = {"traces": 0}
 

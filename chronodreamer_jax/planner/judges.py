@@ -29,7 +29,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from chronodreamer_jax import viz
-from chronodreamer_jax.evaluation import contact_event_scores
+from chronodreamer_jax.evaluation import ContactEventDetector, contact_event_logits, contact_event_scores
 from chronodreamer_jax.planner.prompt import LLM_PROMPT_TEMPLATE
 
 log = logging.getLogger(__name__)
@@ -87,38 +87,49 @@ class Judge(Protocol):
     def __call__(self, candidates: Candidates) -> Verdict: ...
 
 
-def contact_scores(pred_splat) -> np.ndarray:
-    """``(N, T_f, H, W, 3)`` -> ``(N,)``: the red-channel mass of the predicted contact splats.
+def contact_scores(pred_splat, detector: ContactEventDetector | None = None) -> np.ndarray:
+    """``(N, T_f, H, W, 3)`` -> ``(N,)`` collision scores of the predicted contact splats, in [0, 1].
 
-    Red is the clipped force magnitude, so its sum over the image is roughly "how much force over
-    how much area"; the score is its mean over the future frames, per pixel (in ``[0, 1]``).
+    Without a detector: the red-channel mass, the mean over the future frames and pixels of the
+    red channel. Red is the clipped force magnitude, so its sum over the image is roughly "how much
+    force over how much area".
+    With an :class:`~chronodreamer_jax.evaluation.ContactEventDetector` (the evaluation's rule,
+    fitted on the scenario's training splats): the mean over the future frames of its event
+    probability ``sigmoid(logit)``. Unlike the red mass it tells the arm's contacts from the
+    objects' resting contacts on the table, which every splat draws.
     """
-    return contact_event_scores(pred_splat).mean(axis=1)
+    if detector is None:
+        return contact_event_scores(pred_splat).mean(axis=1)
+    logits = contact_event_logits(detector, pred_splat)
+    return (1.0 / (1.0 + np.exp(-np.clip(logits, -50, 50)))).mean(axis=1)
 
 
 @dataclasses.dataclass
 class ContactJudge:
-    """Rejects a candidate whose predicted contact-splat red mass exceeds ``threshold``.
+    """Rejects a candidate whose collision score of its predicted contact splats exceeds ``threshold``.
 
-    Rule: ``score = mean over future frames and pixels of the red channel`` (see
-    :func:`contact_scores`); unsafe iff ``score > threshold``. The threshold comes from
-    :meth:`calibrate` on held-out candidates with known outcomes: the ``(1 - fpr)``-quantile of the
-    scores of the safe ones, so that about ``fpr`` of safe candidates are rejected.
+    Rule: ``score`` = :func:`contact_scores` (the red mass, or with ``detector`` the mean event
+    probability of the evaluation's contact-event rule); unsafe iff ``score > threshold``. The
+    threshold comes from :meth:`calibrate` on held-out candidates with known outcomes: the
+    ``(1 - fpr)``-quantile of the scores of the safe ones, so that about ``fpr`` of safe candidates
+    are rejected.
     """
 
     threshold: float = 1e-3
+    detector: ContactEventDetector | None = None
 
     def __call__(self, candidates: Candidates) -> Verdict:
-        scores = contact_scores(candidates.pred_splat)
+        scores = contact_scores(candidates.pred_splat, self.detector)
         return Verdict(unsafe=scores > self.threshold, score=scores,
                        details=[{"score": float(s)} for s in scores])
 
     @classmethod
-    def calibrate(cls, scores, collided, false_positive_rate: float = 0.1) -> "ContactJudge":
+    def calibrate(cls, scores, collided, false_positive_rate: float = 0.1,
+                  detector: ContactEventDetector | None = None) -> "ContactJudge":
         """A judge whose threshold rejects ``false_positive_rate`` of the non-colliding candidates.
 
         Args:
-          scores: ``(M,)`` :func:`contact_scores` of held-out candidates.
+          scores: ``(M,)`` :func:`contact_scores` of held-out candidates (with the same ``detector``).
           collided: ``(M,)`` bool ground truth (the simulator's arm-object contact).
         """
         scores = np.asarray(scores, np.float64)
@@ -130,7 +141,7 @@ class ContactJudge:
         negatives = scores[~collided]
         if negatives.size == 0:
             raise ValueError("calibrate needs at least one non-colliding candidate")
-        return cls(threshold=float(np.quantile(negatives, 1.0 - false_positive_rate)))
+        return cls(threshold=float(np.quantile(negatives, 1.0 - false_positive_rate)), detector=detector)
 
 
 # --------------------------------------------------------------------------------------------
