@@ -130,15 +130,20 @@ def detector_summary(detector: ev.ContactEventDetector) -> dict:
 
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 64, max_windows: int = 128,
              batch_size: int = 8, maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
-             contact_copy_margin: float | None = None) -> dict:
+             contact_copy_margin: float | None = None, split: str = "held_out") -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
     ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own).
+    ``split="train"`` scores its training archives instead, to choose a decoding rule such as a
+    margin without looking at the held-out ones (the contact-event rules are fitted on the first
+    training archives either way).
 
     Per scenario, the held-out archives' disjoint windows of ``T`` frames are sampled evenly (in
     order, over every episode): ``max_windows`` of them for the teacher-forced metrics and
     ``max_rollouts`` for the rollouts (the first rollout is the figure's example)."""
     if max_rollouts < 1 or max_windows < 1:
         raise ValueError(f"max_rollouts and max_windows must be >= 1, got {max_rollouts} and {max_windows}")
+    if split not in ("held_out", "train"):
+        raise ValueError(f"split must be 'held_out' or 'train', got {split!r}")
     params, cfg, config, step = load_world_model(run_dir)
     cfg = override_margins(cfg, copy_margin, contact_copy_margin)
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
@@ -156,11 +161,12 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     results = {"checkpoint_step": step, "tokenizer_step": tok_step,
                "contact_detector": {k: detector_summary(d) for k, d in detectors.items()},
                "contact_threshold": thresholds,
-               "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "scenarios": {}}
+               "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "split": split,
+               "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
     key = jax.random.PRNGKey(seed)
     by_scenario = {}
-    for archive in held_archives:
+    for archive in held_archives if split == "held_out" else train_archives:
         by_scenario.setdefault(archive.scenario, []).append(archive)
     for scenario, archives in sorted(by_scenario.items()):
         streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
@@ -272,7 +278,8 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
             "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy, "contact_threshold": threshold,
             "contact_detector": detector_summary(detector),
         }
-        results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout}
+        results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout,
+                                          "archives": [a.path.name for a in archives]}
 
         grid = [list(prompt_rgb[0]), list(pred_rgb[0]), list(true_rgb[0]), list(pred_splat[0]), list(true_splat[0])]
         viz.save_png(os.path.join(out_dir, f"{scenario}_rollout.png"), viz.image_grid(grid))
@@ -327,6 +334,9 @@ def main(argv=None):
     parser.add_argument("--max-windows", type=int, default=128,
                         help="held-out windows scored teacher-forced per scenario, evenly spaced; fewer if fewer exist")
     parser.add_argument("--maskgit-steps", type=int, default=2)
+    parser.add_argument("--split", default="held_out", choices=("held_out", "train"),
+                        help="the archives to score: held-out (default) or training ones (to choose a decoding "
+                             "rule, e.g. a margin, without the held-out archives)")
     parser.add_argument("--copy-margin", type=float, default=None,
                         help="the video decision margin to evaluate at (default: the model's copy_margin)")
     parser.add_argument("--contact-copy-margin", type=float, default=None,
@@ -335,7 +345,7 @@ def main(argv=None):
     out_dir = args.out or os.path.join(args.checkpoint, "eval")
     results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,
                        max_windows=args.max_windows, maskgit_steps=args.maskgit_steps, copy_margin=args.copy_margin,
-                       contact_copy_margin=args.contact_copy_margin)
+                       contact_copy_margin=args.contact_copy_margin, split=args.split)
     print(results_table(results))
     print(f"(model / copy-last-frame) written to {os.path.join(out_dir, 'eval.json')}")
     return results

@@ -100,6 +100,15 @@ def test_train_on_token_files_then_evaluate(pipeline):
         assert (run / "eval" / name).exists()
     assert "| flashlight-box |" in eval_mod.results_table(results)
     json.loads((run / "eval" / "eval.json").read_text())
+    # The training archives' split, for choosing a decoding rule without the held-out archives.
+    on_train = eval_mod.evaluate(str(run), str(tok_run), str(run / "eval_train"), max_rollouts=2, batch_size=2,
+                                 split="train")
+    assert results["split"] == "held_out" and on_train["split"] == "train"
+    assert on_train["contact_detector"] == results["contact_detector"]  # fitted on the training archives either way
+    assert r["archives"] == ["flashlight_box_01.zip"]
+    assert on_train["scenarios"]["flashlight-box"]["archives"] == ["flashlight_box_00.zip"]
+    with pytest.raises(ValueError, match="split"):
+        eval_mod.evaluate(str(run), str(tok_run), str(run / "eval_bad"), split="test")
 
     from experiments import copy_margin
     margins = copy_margin.main(["--checkpoint", str(run), "--margins", "0", "100", "--out", str(run / "margin.json")])
