@@ -13,7 +13,7 @@
   :func:`precision_recall_f1`: per-frame contact events from contact splats (red-channel mass,
   thresholded per scenario) against the simulator's arm-object contact flag.
 * :class:`ContactEventDetector` / :func:`fit_contact_event_detector` / :func:`fit_event_detectors` /
-  :func:`detect_contact_events`: the evaluation's contact-event rule, a logistic regression of the
+  :func:`detect_contact_events` / :func:`contact_event_probabilities`: the evaluation's contact-event rule, a logistic regression of the
   splat's channel means over a grid of cells, fitted per scenario on decoded training splats.
 * :func:`first_contact_split`: per window, which future frames come before / from the first
   contact (PSNR is reported separately for the two, as the paper sees blur after contact).
@@ -227,6 +227,10 @@ def contact_event_features(splats, grid: int = 8) -> np.ndarray:
     return (sums / area).reshape(x.shape[:-3] + (-1,))
 
 
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -50, 50)))
+
+
 def _fit_logistic(z, y, l2: float, iterations: int = 50):
     """Newton's method on the L2-penalised logistic loss (the bias is not penalised): ``(w, b)``."""
     a = np.concatenate([z, np.ones((len(z), 1))], axis=1)
@@ -234,7 +238,7 @@ def _fit_logistic(z, y, l2: float, iterations: int = 50):
     penalty[-1] = 0.0
     theta = np.zeros(a.shape[1])
     for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-np.clip(a @ theta, -50, 50)))
+        p = _sigmoid(a @ theta)
         grad = a.T @ (p - y) + penalty * theta
         hess = (a * (p * (1 - p))[:, None]).T @ a + np.diag(penalty) + 1e-9 * np.eye(a.shape[1])
         step = np.linalg.solve(hess, grad)
@@ -251,6 +255,11 @@ def contact_event_logits(detector: ContactEventDetector, splats) -> np.ndarray:
         raise ValueError(f"the detector was fitted on {detector.mean.shape[0]} features, these splats give "
                          f"{f.shape[-1]} (splats smaller than its {detector.grid}x{detector.grid} grid?)")
     return ((f - detector.mean) / detector.scale) @ detector.weights + detector.bias
+
+
+def contact_event_probabilities(detector: ContactEventDetector, splats) -> np.ndarray:
+    """``(..., H, W, 3)`` splats -> ``(...)`` the detector's event probabilities ``sigmoid(logit)``."""
+    return _sigmoid(contact_event_logits(detector, splats))
 
 
 def detect_contact_events(detector: ContactEventDetector, splats) -> np.ndarray:
@@ -270,12 +279,21 @@ def fit_contact_event_detector(features, flags, episodes, *, l2: float = 10.0,
 
     The defaults (a grid of 8 in the features, ``l2 = 10``) were chosen on such held-back episodes
     of the 300-frame data's training archives (docs/results.md, sixteenth session)."""
+    _check_fit_options(l2, validation_fraction)
     f, flags, episodes = _check_fit_inputs(features, flags, episodes, "fit_contact_event_detector")
+    return _fit_detector(f, flags, _validation_rows(episodes, validation_fraction), l2)
+
+
+def _check_fit_options(l2: float, validation_fraction: float) -> None:
     if not 0.0 <= validation_fraction < 1.0:
         raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
     if l2 <= 0:
         raise ValueError(f"l2 must be > 0, got {l2}")
-    return _fit_detector(f, flags, _validation_rows(episodes, validation_fraction), l2)
+
+
+def _grid_of(num_features: int) -> int:
+    """The ``g`` of :func:`contact_event_features` that gives ``num_features = 3 g^2``."""
+    return int(round(np.sqrt(num_features / 3)))
 
 
 def _check_fit_inputs(features, flags, episodes, name: str):
@@ -285,7 +303,7 @@ def _check_fit_inputs(features, flags, episodes, name: str):
     if f.ndim != 2 or len(f) != flags.size or flags.size != episodes.size:
         raise ValueError(f"{name} wants (N, F) features with N flags and N episode ids, "
                          f"got shapes {f.shape}, {flags.shape}, {episodes.shape}")
-    grid = int(round(np.sqrt(f.shape[1] / 3)))
+    grid = _grid_of(f.shape[1])
     if f.shape[1] == 0 or 3 * grid * grid != f.shape[1]:
         raise ValueError(f"{name}: {f.shape[1]} features are not contact_event_features of a g x g grid (3 g^2)")
     if flags.size == 0:
@@ -305,7 +323,7 @@ def _validation_rows(episodes, fraction: float) -> np.ndarray:
 
 
 def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
-    grid = int(round(np.sqrt(f.shape[1] / 3)))
+    grid = _grid_of(f.shape[1])
     if flags.all() or not flags.any():
         zero = np.zeros(f.shape[1])
         return ContactEventDetector(grid, zero, np.ones_like(zero), zero, 0.0,
@@ -331,10 +349,7 @@ def fit_event_detectors(features_by_group: dict, flags_by_group: dict, episodes_
     if not features_by_group or not (set(features_by_group) == set(flags_by_group) == set(episodes_by_group)):
         raise ValueError("fit_event_detectors needs the same non-empty groups of features, flags and episodes, got "
                          f"{sorted(features_by_group)}, {sorted(flags_by_group)} and {sorted(episodes_by_group)}")
-    if not 0.0 <= validation_fraction < 1.0:
-        raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction}")
-    if l2 <= 0:
-        raise ValueError(f"l2 must be > 0, got {l2}")
+    _check_fit_options(l2, validation_fraction)
     groups = sorted(features_by_group)
     checked = {g: _check_fit_inputs(features_by_group[g], flags_by_group[g], episodes_by_group[g], f"group {g!r}")
                for g in groups}

@@ -254,9 +254,10 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         pred_events = ev.detect_contact_events(detector, pred_splat)
         copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
         copy_tok_events = np.repeat(ev.detect_contact_events(detector, last_tok_splat)[:, None], t_f, axis=1)
-        # The same through the red-mass threshold, the rule of the earlier sessions.
+        # The rule on the true future tokens: the most a model can get through tokenizer and rule.
         true_tok_splat = np.asarray(decode(b["contact_tokens"][:n, t_h:].reshape(n * t_f, h, w)))
         true_tok_events = ev.detect_contact_events(detector, true_tok_splat).reshape(n, t_f)
+        # The same through the red-mass threshold, the rule of the earlier sessions.
         pred_events_red = ev.contact_event_scores(pred_splat) > threshold
         copy_tok_events_red = np.repeat((ev.contact_event_scores(last_tok_splat) > threshold)[:, None], t_f, axis=1)
         joints_true = b["joints"][:n, t_h:]

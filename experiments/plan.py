@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax import evaluation as ev
+from chronodreamer_jax import tokenizer as tok
 from chronodreamer_jax import viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
@@ -36,7 +37,6 @@ from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
 from chronodreamer_jax.sim.render import EpisodeRenderer
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
-from chronodreamer_jax import tokenizer as tok
 from experiments.eval import _episode_frames, contact_event_rules, load_world_model, override_margins, split_archives
 
 
@@ -58,9 +58,7 @@ def fit_judge_detector(dataset, config, models: RolloutModels, scenario: str) ->
     """The evaluation's contact-event rule for ``scenario`` (``experiments.eval.contact_event_rules``
     on its training archives' decoded splats; the pooled one if it has none of its own)."""
     train, _ = split_archives(dataset, config)
-    train = [a for a in train if a.scenario == scenario] or train
-    if not train:
-        raise ValueError(f"no training archive to fit the judge's contact-event detector on for {scenario}")
+    train = [a for a in train if a.scenario == scenario] or train  # contact_event_rules refuses none
     cfg = models.wm_cfg
     side = int(np.sqrt(cfg.S))
     decode = jax.jit(lambda t: tok.decode(models.tok_params, models.tok_cfg, t))

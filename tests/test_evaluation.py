@@ -113,6 +113,8 @@ def test_contact_event_detector_separates_arm_contacts_that_red_mass_cannot():
     red = ev.contact_event_scores(splats)
     red_f1 = ev.precision_recall_f1(ev.contact_event_scores(test_splats) > ev.best_threshold(red, flags), test_flags)["f1"]
     assert red_f1 < 0.8
+    logits = ev.contact_event_logits(det, test_splats)
+    np.testing.assert_allclose(ev.contact_event_probabilities(det, test_splats), 1 / (1 + np.exp(-logits)))
     with pytest.raises(ValueError, match="48 features"):
         ev.contact_event_logits(det, test_splats[:, :2, :2])
 

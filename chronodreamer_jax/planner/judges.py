@@ -29,7 +29,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from chronodreamer_jax import viz
-from chronodreamer_jax.evaluation import ContactEventDetector, contact_event_logits, contact_event_scores
+from chronodreamer_jax.evaluation import ContactEventDetector, contact_event_probabilities, contact_event_scores
 from chronodreamer_jax.planner.prompt import LLM_PROMPT_TEMPLATE
 
 log = logging.getLogger(__name__)
@@ -100,8 +100,7 @@ def contact_scores(pred_splat, detector: ContactEventDetector | None = None) -> 
     """
     if detector is None:
         return contact_event_scores(pred_splat).mean(axis=1)
-    logits = contact_event_logits(detector, pred_splat)
-    return (1.0 / (1.0 + np.exp(-np.clip(logits, -50, 50)))).mean(axis=1)
+    return contact_event_probabilities(detector, pred_splat).mean(axis=1)
 
 
 @dataclasses.dataclass
