@@ -231,8 +231,9 @@ def _sigmoid(x):
     return 1.0 / (1.0 + np.exp(-np.clip(x, -50, 50)))
 
 
-def _fit_logistic(z, y, l2: float, iterations: int = 50):
-    """Newton's method on the L2-penalised logistic loss (the bias is not penalised): ``(w, b)``."""
+def fit_logistic(z, y, l2: float, iterations: int = 50):
+    """Newton's method on the L2-penalised logistic loss of ``(N, D)`` features ``z`` (standardise
+    them first) and ``(N,)`` 0/1 targets ``y`` (the bias is not penalised): ``(w (D,), b)``."""
     a = np.concatenate([z, np.ones((len(z), 1))], axis=1)
     penalty = np.full(a.shape[1], l2)
     penalty[-1] = 0.0
@@ -281,7 +282,7 @@ def fit_contact_event_detector(features, flags, episodes, *, l2: float = 10.0,
     of the 300-frame data's training archives (docs/results.md, sixteenth session)."""
     _check_fit_options(l2, validation_fraction)
     f, flags, episodes = _check_fit_inputs(features, flags, episodes, "fit_contact_event_detector")
-    return _fit_detector(f, flags, _validation_rows(episodes, validation_fraction), l2)
+    return _fit_detector(f, flags, validation_rows(episodes, validation_fraction), l2)
 
 
 def _check_fit_options(l2: float, validation_fraction: float) -> None:
@@ -313,7 +314,7 @@ def _check_fit_inputs(features, flags, episodes, name: str):
     return f, flags, episodes
 
 
-def _validation_rows(episodes, fraction: float) -> np.ndarray:
+def validation_rows(episodes, fraction: float) -> np.ndarray:
     """``(N,)`` bool: the frames of the last ``fraction`` of the episodes (in order of appearance,
     at least one episode, none when there is a single episode or ``fraction`` is 0)."""
     episodes = np.asarray(episodes).ravel()
@@ -334,7 +335,7 @@ def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
     choose = val if split else fit_rows
     mean = f[fit_rows].mean(0)
     scale = np.maximum(f[fit_rows].std(0), 1e-6)
-    weights, bias = _fit_logistic((f[fit_rows] - mean) / scale, flags[fit_rows].astype(np.float64), l2)
+    weights, bias = fit_logistic((f[fit_rows] - mean) / scale, flags[fit_rows].astype(np.float64), l2)
     logits = ((f - mean) / scale) @ weights + bias
     threshold = best_threshold(logits[choose], flags[choose])
     f1 = precision_recall_f1(logits[choose] > threshold, flags[choose])["f1"]
@@ -355,7 +356,7 @@ def fit_event_detectors(features_by_group: dict, flags_by_group: dict, episodes_
                for g in groups}
     if len({c[0].shape[1] for c in checked.values()}) > 1:
         raise ValueError("fit_event_detectors: the groups' features come from different grids")
-    vals = {g: _validation_rows(checked[g][2], validation_fraction) for g in groups}
+    vals = {g: validation_rows(checked[g][2], validation_fraction) for g in groups}
     pooled = _fit_detector(np.concatenate([checked[g][0] for g in groups]),
                            np.concatenate([checked[g][1] for g in groups]),
                            np.concatenate([vals[g] for g in groups]), l2)
