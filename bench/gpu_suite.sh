@@ -50,6 +50,12 @@ want wm_generate && TAIL=5 run wm 120 --skip-train --variants auto:einsum --matm
 #     name wm_pallas).
 want wm_pallas && TAIL=8 run wm 220 --skip-train --variants auto:einsum,pallas:einsum --matmul-size 0 \
   --out "$out/wm_generate_pallas.json"
+# 3c. Cached generate with the while loops of the frame and MaskGIT scans inside CUDA graphs
+#     (command buffers with WHILE and CONDITIONAL added to XLA's default kinds): the profile of the
+#     eleventh session counted ~13,000 kernels per call, so launches may be a good part of its
+#     200 ms (not in the default PARTS: name wm_cmdbuf).
+want wm_cmdbuf && XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
+  TAIL=5 run wm 110 --skip-train --variants auto:einsum --matmul-size 0 --out "$out/wm_generate_cmdbuf.json"
 # 4. Simulation: bare mjx.step (rest and episode states) vs the recording step, batch 1024/4096 (issue 3).
 want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashlight-box --batch 1024 4096 --no-render \
   --out "$out/sim.json"
