@@ -91,31 +91,37 @@ def override_margins(cfg, copy_margin: float | None = None, contact_copy_margin:
     return cfg.replace(**changes) if changes else cfg
 
 
-def contact_event_rules(train_archives, decode, h: int, w: int, archives_per_scenario: int = 8) -> tuple[dict, dict]:
-    """The contact-event rules, fitted on the first ``archives_per_scenario`` training archives of
-    each scenario: ``(detectors, red_mass_thresholds)``, each per scenario and pooled
+def contact_event_rules(train_archives, decode, h: int, w: int, archives_per_scenario: int = 8,
+                        frame_stride: int = 2) -> tuple[dict, dict]:
+    """The contact-event rules, fitted on every ``frame_stride``-th frame of the first
+    ``archives_per_scenario`` training archives of each scenario: ``(detectors,
+    red_mass_thresholds)``, each per scenario and pooled
     (``evaluation.fit_event_detectors``, the evaluation's rule; ``evaluation.event_thresholds``, the
     mean red channel's, kept beside it for the earlier sessions' numbers).
 
     Both are fitted on the splats as the tokenizer decodes them: the predictions pass through the
     same decoder, so a rule fitted on the clean splats would fire on its reconstruction noise.
     Every scenario takes part (training archives come scenario by scenario, so the first few of the
-    list would be one scene's only).
+    list would be one scene's only). Every other frame by default: neighbours 50 ms apart are
+    nearly the same splat, and decoding was 77 s of a 3.5-minute evaluation on the 2-core CPU; on
+    the 300-frame data the held-out F1 of the true tokens was the same (mean 0.760 against 0.760,
+    ``docs/results.md``, seventeenth session).
     """
-    if archives_per_scenario < 1:
-        raise ValueError(f"archives_per_scenario must be >= 1, got {archives_per_scenario}")
+    if archives_per_scenario < 1 or frame_stride < 1:
+        raise ValueError(f"archives_per_scenario and frame_stride must be >= 1, got {archives_per_scenario} "
+                         f"and {frame_stride}")
     scores, features, flags, episodes = {}, {}, {}, {}
     for i, archive in enumerate(train_archives):
         if len(scores.get(archive.scenario, [])) >= archives_per_scenario:
             continue
-        tokens = np.asarray(archive.tokens("contact_splat.bin"), np.int32).reshape(-1, h, w)
+        tokens = np.asarray(archive.tokens("contact_splat.bin"), np.int32).reshape(-1, h, w)[::frame_stride]
         decoded = np.concatenate([np.asarray(decode(tokens[j:j + 64])) for j in range(0, len(tokens), 64)])
         scores.setdefault(archive.scenario, []).append(ev.contact_event_scores(decoded))
         features.setdefault(archive.scenario, []).append(ev.contact_event_features(decoded))
-        flags.setdefault(archive.scenario, []).append(np.asarray(archive.frames("collision")))
+        flags.setdefault(archive.scenario, []).append(np.asarray(archive.frames("collision"))[::frame_stride])
         # Episode ids repeat across archives: the archive's index keeps them apart.
         episodes.setdefault(archive.scenario, []).append(
-            np.char.add(f"{i}:", np.asarray(archive.segment_ids()).astype(str)))
+            np.char.add(f"{i}:", np.asarray(archive.segment_ids())[::frame_stride].astype(str)))
     if not scores:
         raise ValueError("no training archive to fit the contact-event rules on")
     cat = lambda d: {k: np.concatenate(v) for k, v in d.items()}  # noqa: E731

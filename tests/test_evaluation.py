@@ -281,8 +281,11 @@ def test_contact_event_rules_take_every_scenario_of_the_training_archives():
     decode = lambda t: np.repeat(np.asarray(t, np.float32)[..., None], 3, -1) / 10.0  # noqa: E731
     flags = [0, 1, 0, 1, 1, 0]
     archives = [FakeArchive("a", 0, flags) for _ in range(6)] + [FakeArchive("b", 5, flags) for _ in range(2)]
-    detectors, t = contact_event_rules(archives, decode, 1, 1, archives_per_scenario=4)
+    decoded = []
+    counting = lambda t: decoded.append(len(t)) or decode(t)  # noqa: E731
+    detectors, t = contact_event_rules(archives, counting, 1, 1, archives_per_scenario=4)
     assert [a.read for a in archives] == [1, 1, 1, 1, 0, 0, 1, 1]
+    assert decoded == [3] * 6  # every other frame of the six read archives
     assert 0.0 <= t["a"] < 0.1 and 0.5 <= t["b"] < 0.6 and set(t) == {"a", "b", "pooled"}
     assert set(detectors) == {"a", "b", "pooled"}
     for scene, level in (("a", 0), ("b", 5)):
@@ -291,5 +294,12 @@ def test_contact_event_rules_take_every_scenario_of_the_training_archives():
         assert detectors[scene].validation_f1 == 1.0
     with pytest.raises(ValueError, match="archives_per_scenario"):
         contact_event_rules(archives, decode, 1, 1, archives_per_scenario=0)
+    with pytest.raises(ValueError, match="frame_stride"):
+        contact_event_rules(archives, decode, 1, 1, frame_stride=0)
+    # Every frame (frame_stride=1) fits the same rule on this data.
+    every, t_every = contact_event_rules(archives, decode, 1, 1, archives_per_scenario=4, frame_stride=1)
+    for scene, level in (("a", 0), ("b", 5)):
+        splats = decode(np.array([[[level]], [[level + 1]]]))
+        np.testing.assert_array_equal(ev.detect_contact_events(every[scene], splats), [False, True])
     with pytest.raises(ValueError, match="no training archive"):
         contact_event_rules([], decode, 1, 1)
