@@ -255,7 +255,7 @@ def contact_event_logits(detector: ContactEventDetector, splats) -> np.ndarray:
     if f.shape[-1] != detector.mean.shape[0]:
         raise ValueError(f"the detector was fitted on {detector.mean.shape[0]} features, these splats give "
                          f"{f.shape[-1]} (splats smaller than its {detector.grid}x{detector.grid} grid?)")
-    return ((f - detector.mean) / detector.scale) @ detector.weights + detector.bias
+    return standardised_logits(f, detector.mean, detector.scale, detector.weights, detector.bias)
 
 
 def contact_event_probabilities(detector: ContactEventDetector, splats) -> np.ndarray:
@@ -323,12 +323,12 @@ def validation_rows(episodes, fraction: float) -> np.ndarray:
     return np.isin(episodes, ids[len(ids) - n_val:]) if n_val else np.zeros(episodes.size, bool)
 
 
-def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
-    grid = _grid_of(f.shape[1])
-    if flags.all() or not flags.any():
-        zero = np.zeros(f.shape[1])
-        return ContactEventDetector(grid, zero, np.ones_like(zero), zero, 0.0,
-                                    -np.inf if flags.all() else np.inf, 1.0)
+def fit_thresholded_logistic(f, flags, val, l2: float):
+    """A logistic regression of ``(N, F)`` features on ``(N,)`` bool flags, standardised by the
+    fitting rows: weights on the rows outside ``(N,)`` bool ``val``, threshold for the best F1 on
+    ``val``; where either part has one class only, all rows do both. Returns ``(mean, scale,
+    weights, bias, threshold, f1 on the threshold's rows)``; score new rows with
+    :func:`standardised_logits`."""
     two_classes = lambda rows: rows.any() and flags[rows].any() and not flags[rows].all()  # noqa: E731
     split = two_classes(~val) and two_classes(val)
     fit_rows = ~val if split else np.ones(flags.size, bool)
@@ -336,10 +336,24 @@ def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
     mean = f[fit_rows].mean(0)
     scale = np.maximum(f[fit_rows].std(0), 1e-6)
     weights, bias = fit_logistic((f[fit_rows] - mean) / scale, flags[fit_rows].astype(np.float64), l2)
-    logits = ((f - mean) / scale) @ weights + bias
+    logits = standardised_logits(f, mean, scale, weights, bias)
     threshold = best_threshold(logits[choose], flags[choose])
     f1 = precision_recall_f1(logits[choose] > threshold, flags[choose])["f1"]
-    return ContactEventDetector(grid, mean, scale, weights, bias, threshold, f1)
+    return mean, scale, weights, bias, threshold, f1
+
+
+def standardised_logits(f, mean, scale, weights, bias) -> np.ndarray:
+    """``(..., F)`` features -> ``(...)`` logits ``w . (f - mean) / scale + bias``."""
+    return ((f - mean) / scale) @ weights + bias
+
+
+def _fit_detector(f, flags, val, l2: float) -> ContactEventDetector:
+    grid = _grid_of(f.shape[1])
+    if flags.all() or not flags.any():
+        zero = np.zeros(f.shape[1])
+        return ContactEventDetector(grid, zero, np.ones_like(zero), zero, 0.0,
+                                    -np.inf if flags.all() else np.inf, 1.0)
+    return ContactEventDetector(grid, *fit_thresholded_logistic(f, flags, val, l2))
 
 
 def fit_event_detectors(features_by_group: dict, flags_by_group: dict, episodes_by_group: dict, *,

@@ -16,7 +16,7 @@ future frame ``t0 + k``, the features (:func:`contact_state_features`) are
 * the executed actions from ``t0`` to ``t0 + k`` summed, the action at ``t0 + k``, that sum times
   the last flag, and ``k / horizon``.
 
-A logistic regression (``evaluation.fit_logistic``: Newton, L2) is fitted per scenario on the
+A logistic regression (``evaluation.fit_thresholded_logistic``: Newton, L2) is fitted per scenario on the
 training archives (``split_archives``, as the trainers split), its threshold placed for the best F1
 on the last quarter of the training episodes, and it is scored on the held-out archives against
 copying the last history frame's flag. It is a probe, not a world model: where it cannot beat the
@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from chronodreamer_jax import evaluation as ev
+from chronodreamer_jax.data.windows import window_starts
 
 FIELDS = ("collision", "q", "qdot", "action", "cam_pos", "contact_pos", "contact_valid")
 # Nearest-contact distances are capped (metres) so that a frame without any contact reads as far.
@@ -80,10 +81,7 @@ def contact_state_features(flags_F, q_FJ, qdot_FJ, actions_FA, cam_pos_F3, conta
     mean_cp = (cp * valid[..., None]).sum(1) / np.maximum(valid.sum(1, keepdims=True), 1) - cam
     cum_actions = np.concatenate([np.zeros((1, arrays["actions"].shape[1])), np.cumsum(arrays["actions"], 0)])
 
-    span = history + horizon
-    starts = np.arange(F - span + 1)
-    inside = np.array([(seg[s:s + span] == seg[s]).all() for s in starts], bool)
-    t0s = starts[inside] + history
+    t0s = window_starts(seg, history + horizon) + history
     rows, targets, last, window = [], [], [], []
     for t0 in t0s:
         past = slice(t0 - history, t0)
@@ -110,22 +108,16 @@ def fit_probe(features, flags, episodes, *, l2: float = 1.0, validation_fraction
     if x.ndim != 2 or len(x) != y.size or y.size != np.asarray(episodes).size or y.size == 0:
         raise ValueError(f"fit_probe wants (N, D) features with N flags and N episode ids, got {x.shape}, "
                          f"{y.shape}, {np.shape(episodes)}")
-    val = ev.validation_rows(episodes, validation_fraction)
-    two = lambda rows: rows.any() and y[rows].any() and not y[rows].all()  # noqa: E731
-    split = two(~val) and two(val)
-    fit_rows = ~val if split else np.ones(y.size, bool)
-    choose = val if split else fit_rows
-    mean, scale = x[fit_rows].mean(0), np.maximum(x[fit_rows].std(0), 1e-6)
-    weights, bias = ev.fit_logistic((x[fit_rows] - mean) / scale, y[fit_rows].astype(np.float64), l2)
-    logits = ((x - mean) / scale) @ weights + bias
-    return {"mean": mean, "scale": scale, "weights": weights, "bias": bias,
-            "threshold": ev.best_threshold(logits[choose], y[choose])}
+    mean, scale, weights, bias, threshold, _ = ev.fit_thresholded_logistic(
+        x, y, ev.validation_rows(episodes, validation_fraction), l2)
+    return {"mean": mean, "scale": scale, "weights": weights, "bias": bias, "threshold": threshold}
 
 
 def probe_predict(probe: dict, features) -> np.ndarray:
     """``(N, D)`` features -> ``(N,)`` bool predicted flags."""
-    x = np.asarray(features, np.float64)
-    return ((x - probe["mean"]) / probe["scale"]) @ probe["weights"] + probe["bias"] > probe["threshold"]
+    logits = ev.standardised_logits(np.asarray(features, np.float64), probe["mean"], probe["scale"],
+                                    probe["weights"], probe["bias"])
+    return logits > probe["threshold"]
 
 
 def _archive_features(archive, history: int, horizon: int):
