@@ -26,10 +26,13 @@ from chronodreamer_jax import viz
 from chronodreamer_jax.splat import Camera, SplatConfig, camera_from_mujoco, render_contact_splat
 
 STAGES = ("splats", "data", "tokenizer", "world_model", "plan")
-# make demo simulates make data's 32 episodes per scenario at 64 frames (make data: 300), and
-# pre-trains the step prior for as many updates as make train's 4 epochs over 300-frame data.
-DEMO_FRAMES_PER_EPISODE = 64
+# make demo simulates make data's 32 episodes per scenario at 48 frames (make data: 300), and
+# pre-trains the step prior for 20 passes over their frame triples. 48 frames, the tokenizer's
+# 400 steps and the evaluation's 64 windows are what fits the 15-minute budget on 2 cores
+# (64 frames and 500 steps took 15-19 minutes, docs/benchmarks.md, eighteenth session).
+DEMO_FRAMES_PER_EPISODE = 48
 DEMO_STEP_PRIOR_EPOCHS = 20
+DEMO_TOKENIZER_STEPS = 400
 
 
 def scripted_contacts(num_frames: int, max_contacts: int = 4):
@@ -105,7 +108,7 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         import data_gen.__main__ as data_cli
 
         episodes = 4 if quick else 32  # the demo config's make data (its step prior overfits fewer)
-        # make data's episodes, at 64 frames instead of its 300: the demo's 15-minute budget.
+        # make data's episodes, at 48 frames instead of its 300: the demo's 15-minute budget.
         argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
                 "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}",
                 "--set", f"sim.frames_per_episode={DEMO_FRAMES_PER_EPISODE}"]
@@ -122,7 +125,7 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
     if "tokenizer" in stages:
         from experiments import eval_tokenizer, make_tokens, train_tokenizer
 
-        steps = 200 if quick else 500
+        steps = 200 if quick else DEMO_TOKENIZER_STEPS
 
         def tokenizer_stage():
             args = train_tokenizer.parse_args(["--config", "small", "--out", tok_run, "--set", "data.source=dataset",
@@ -140,13 +143,15 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         steps = 120 if quick else 300
 
         def world_model_stage():
-            # The step prior's 20 passes over the 64-frame data's triples (make train's config has
-            # 4 for its 4.7x as many in 300-frame episodes: the same number of prior updates).
+            # The step prior's 20 passes over the 48-frame data's triples (make train's config has
+            # 4 for its 6.5x as many in 300-frame episodes).
             config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}",
                                                      f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"])
             result = train_mod.train(config, wm_run)
-            # 16 rollouts (make train's evaluation: 64) for the demo's 15-minute budget.
-            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"), max_rollouts=16)
+            # 16 rollouts and 64 teacher-forced windows per scenario (make train's evaluation: 64
+            # and 128) for the demo's 15-minute budget.
+            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"), max_rollouts=16,
+                                           max_windows=64)
             print(eval_mod.results_table(evaluation))
             return {"train": {k: v for k, v in result.items() if k != "losses"},
                     "final_loss": result["losses"][-1][1] if result["losses"] else None, "eval": evaluation}

@@ -96,7 +96,7 @@ def test_demo_keeps_its_64_frame_episodes_and_20_prior_epochs_over_make_datas_co
     monkeypatch.setattr(data_cli, "main", fake_data_main)
     monkeypatch.setattr(train_mod, "train", fake_train)
     demo.run_pipeline(str(tmp_path), ["data"])
-    assert seen["data"]["sim"]["frames_per_episode"] == demo.DEMO_FRAMES_PER_EPISODE == 64
+    assert seen["data"]["sim"]["frames_per_episode"] == demo.DEMO_FRAMES_PER_EPISODE == 48
     assert seen["data"]["episodes_per_scenario"] == 32
     assert gen.load_config("demo", [], FakeBackend())["sim"]["frames_per_episode"] == 300
     with pytest.raises(Stop):

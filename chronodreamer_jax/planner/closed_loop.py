@@ -70,6 +70,18 @@ def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.Episo
     return carry._replace(d=d, target=target, q_target=q_target), record
 
 
+# Tiling a state to the batch and taking row 0 back, as one jit each: op by op, every leaf of
+# mjx.Data (~130 shapes) compiled its own broadcast or slice, ~4 s on the 2-core CPU per scenario.
+@functools.partial(jax.jit, static_argnums=1)
+def _tile_tree(tree, batch: int):
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), tree)
+
+
+@jax.jit
+def _first_row(tree):
+    return jax.tree_util.tree_map(lambda x: x[0], tree)
+
+
 @dataclasses.dataclass
 class SimFunctions:
     """The jitted simulator pieces of one scenario, compiled once and reused by every seed.
@@ -89,7 +101,7 @@ class SimFunctions:
     splat_fn: object  # (mjx.Data, contacts) -> (H, W, 3) uint8 ego contact splat of one environment
 
     def _tile(self, tree):
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (self.batch,) + jnp.shape(x)), tree)
+        return _tile_tree(tree, self.batch)
 
     def init(self, raw_key):
         params, carry = self.init_fn(raw_key)
@@ -99,8 +111,7 @@ class SimFunctions:
 
     def _step_one(self, params, carry, command):
         carries, recs = self.step_batch(params, self._tile(carry), jnp.broadcast_to(command, (self.batch, 3)))
-        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
-        return first(carries), first(recs)
+        return _first_row((carries, recs))
 
     def step(self, params, carry, command):
         """The real environment: one frame with ``command`` -> ``(carry, StepRecord)``."""

@@ -87,7 +87,10 @@ DEMO["model"].update(preset="paper", remat=None, num_layers=4, d_model=128, num_
 DEMO["optim"].update(lr=3e-3, warmup_steps=50, weight_decay=0.01)
 # The step prior: 4 passes over make data's frame triples (38,400 frames in 300-frame episodes);
 # 20 passes over the former 64-frame data (8,192 frames) were about as many updates.
-DEMO["train"].update(steps=600, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=4)
+# 400 steps (was 600): make train took 9-12 minutes with 600 on the 2-core CPU, and the 600-step
+# run's checkpoint at step 400 already beat copy-last on teacher-forced video accuracy in every
+# scenario by as much as its last one (docs/results.md, eighteenth session).
+DEMO["train"].update(steps=400, batch_size=8, log_every=20, ckpt_every=200, step_prior_epochs=4)
 # No contact oversampling with the copy prior (docs/results.md, fifth session: contact F1 up in all
 # three scenarios with contact, the gate 58% -> 85% fewer collisions); it helped without the prior.
 DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=1.0)
