@@ -10,7 +10,7 @@ import pytest
 from mujoco import mjx
 
 from chronodreamer_jax.sim import SCENARIOS, SimConfig, scenes
-from chronodreamer_jax.sim.episode import make_scene, sim_jit
+from chronodreamer_jax.sim.episode import make_scene, physics_substeps, sim_jit
 
 CFG = SimConfig.demo()
 
@@ -54,3 +54,27 @@ def test_unknown_scenario_raises():
         scenes.build_scene("box-only", max_contacts=8, timestep=0.002)
     with pytest.raises(ValueError):
         scenes.build_scene("flashlight-box", max_contacts=0, timestep=0.002)
+
+
+def test_physics_substeps_equals_mjx_steps_then_forward():
+    """The recording step's one-loop physics is mjx.step x n then mjx.forward, to float rounding."""
+    scene = make_scene("flashlight-box", CFG)
+    m = scene.mjx_model
+    qpos = np.array(scene.mj_model.qpos0)
+    qpos[:4] = scenes.Q_REST
+    # The arm commanded away from rest, objects resting on the table: contacts and motion.
+    d = mjx.make_data(m).replace(qpos=jnp.asarray(qpos), ctrl=jnp.asarray(scenes.Q_REST, jnp.float32) + 0.3)
+
+    def both(d):
+        reference = mjx.forward(m, jax.lax.fori_loop(0, 3, lambda _, x: mjx.step(m, x), d))
+        return reference, physics_substeps(m, d, 3)
+
+    reference, merged = sim_jit(CFG.replace(compile_opt_level=0))(both)(d)
+    assert float(jnp.abs(merged.qpos - d.qpos).max()) > 1e-6  # it moved
+    for name in ("qpos", "qvel", "qacc", "xpos", "site_xpos"):
+        np.testing.assert_allclose(np.asarray(getattr(merged, name)), np.asarray(getattr(reference, name)),
+                                   rtol=1e-5, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(np.asarray(merged._impl.efc_force), np.asarray(reference._impl.efc_force),
+                               rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="substeps"):
+        physics_substeps(m, d, -1)

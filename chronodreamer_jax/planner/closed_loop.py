@@ -60,9 +60,7 @@ def command_step(scene: ep.Scene, cfg: SimConfig, m: mjx.Model, params: ep.Episo
     ou = _ou_params(cfg, params)
     target = update_target(carry.target, command, ou)
     q_target, _ = solve_ik(target, carry.q_target, cfg.ik_iterations, cfg.ik_damping, cfg.ik_nullspace_gain)
-    d = carry.d.replace(ctrl=q_target)
-    d = jax.lax.fori_loop(0, cfg.substeps_per_frame, lambda _, dd: mjx.step(m, dd), d)
-    d = mjx.forward(m, d)
+    d = ep.physics_substeps(m, carry.d.replace(ctrl=q_target), cfg.substeps_per_frame)
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts, cfg.slip_speed,
                            cfg.separating_speed)
     finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))

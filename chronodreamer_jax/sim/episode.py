@@ -4,7 +4,7 @@ One frame (:func:`frame_step`, the "recording step"): the OU joystick updates th
 target, damped-least-squares IK turns it into joint targets for the position actuators,
 ``substeps_per_frame`` ``mjx.step`` calls advance the physics, one ``mjx.forward`` makes every
 derived quantity (contacts, constraint forces, camera pose, velocities) consistent with the
-recorded ``qpos``, and the frame's record is extracted: arm state, action, target, contacts,
+recorded ``qpos`` (both in one loop, :func:`physics_substeps`), and the frame's record is extracted: arm state, action, target, contacts,
 collision flag, ego camera and its contact splat, plus a finiteness check of the whole state.
 ``lax.scan`` runs the frames of a segment; ``vmap`` runs a batch of episodes. RGB images are
 rendered afterwards from the recorded ``qpos`` with ``mujoco.Renderer``.
@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import forward as mjx_forward  # the integrators mjx.step applies after forward
+from mujoco.mjx._src.types import IntegratorType
 
 from chronodreamer_jax import splat as splat_lib
 from chronodreamer_jax.sim import scenes
@@ -242,6 +244,35 @@ def ego_contact_splat(scene: Scene, cfg: SimConfig, d: mjx.Data, con, cam=None) 
     return splat_lib.splat_to_uint8(image)
 
 
+_INTEGRATORS = {IntegratorType.EULER: mjx_forward.euler, IntegratorType.IMPLICITFAST: mjx_forward.implicit}
+
+
+def physics_substeps(m: mjx.Model, d: mjx.Data, substeps: int) -> mjx.Data:
+    """``substeps`` ``mjx.step`` calls, then one ``mjx.forward``: the state after the substeps with
+    every derived quantity (contacts, constraint forces, sites, velocities) consistent with it.
+
+    Written as ``substeps + 1`` passes of one loop body (``forward``, then the integrator on all
+    passes but the last) rather than a loop of ``mjx.step`` followed by ``mjx.forward``, so that
+    the program holds one copy of ``forward`` instead of two: on the 2-core CPU that halves the
+    recording step's XLA compile (flashlight-box 31.1 -> 15.9 s, HLO 2.6 -> 1.7 MB). The order
+    of operations is mjx.step's; results agree with it to float rounding (XLA fuses the two
+    programs differently), not bit for bit.
+    """
+    substeps = int(substeps)
+    if substeps < 0:
+        raise ValueError(f"substeps must be >= 0, got {substeps}")
+    integrate = _INTEGRATORS.get(m.opt.integrator)
+    if integrate is None:
+        raise NotImplementedError(f"physics_substeps supports the Euler and implicitfast integrators, "
+                                  f"not {m.opt.integrator!r}")
+
+    def body(i, dd):
+        dd = mjx.forward(m, dd)
+        return jax.lax.cond(i < substeps, lambda x: integrate(m, x), lambda x: x, dd)
+
+    return jax.lax.fori_loop(0, substeps + 1, body, d)
+
+
 def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams, carry: FrameCarry,
                key: jax.Array, hold: jax.Array | bool = False):
     """The recording step of one frame: ``(carry, key) -> (carry, record)``.
@@ -258,9 +289,7 @@ def frame_step(scene: Scene, cfg: SimConfig, m: mjx.Model, params: EpisodeParams
     command = jnp.where(hold, 0.0, command)
     target = jnp.where(hold, carry.target, target)
     q_target = jnp.where(hold, carry.q_target, q_target)
-    d = carry.d.replace(ctrl=q_target)
-    d = jax.lax.fori_loop(0, cfg.substeps_per_frame, lambda _, dd: mjx.step(m, dd), d)
-    d = mjx.forward(m, d)
+    d = physics_substeps(m, carry.d.replace(ctrl=q_target), cfg.substeps_per_frame)
     con = extract_contacts(m, d, scene.geom_is_arm, scene.geom_is_object, cfg.max_contacts,
                            cfg.slip_speed, cfg.separating_speed)
     cam = ego_camera(scene, cfg, d)
