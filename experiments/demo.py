@@ -28,8 +28,9 @@ from chronodreamer_jax.splat import Camera, SplatConfig, camera_from_mujoco, ren
 STAGES = ("splats", "data", "tokenizer", "world_model", "plan")
 # make demo simulates make data's 32 episodes per scenario at 48 frames (make data: 300), and
 # pre-trains the step prior for 20 passes over their frame triples. 48 frames, the tokenizer's
-# 400 steps and the evaluation's 64 windows are what fits the 15-minute budget on 2 cores
-# (64 frames and 500 steps took 15-19 minutes, docs/benchmarks.md, eighteenth session).
+# 400 steps and the evaluation's 64 windows are cuts toward the 15-minute budget on 2 cores: with
+# 64 frames and 500 steps the demo took 15-20 minutes, with these 16 min 40 s at 6110fbf
+# (docs/results.md, eighteenth session).
 DEMO_FRAMES_PER_EPISODE = 48
 DEMO_STEP_PRIOR_EPOCHS = 20
 DEMO_TOKENIZER_STEPS = 400

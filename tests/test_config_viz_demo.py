@@ -71,7 +71,7 @@ def test_demo_splat_stage_writes_pictures_of_the_scripted_contacts(tmp_path):
     json.dumps(summary)
 
 
-def test_demo_keeps_its_64_frame_episodes_and_20_prior_epochs_over_make_datas_config(tmp_path, monkeypatch):
+def test_demo_keeps_its_48_frame_episodes_and_20_prior_epochs_over_make_datas_config(tmp_path, monkeypatch):
     """make data records 300-frame episodes and make train pre-trains 4 epochs; make demo overrides both."""
     import data_gen.__main__ as data_cli
     from data_gen import generate as gen

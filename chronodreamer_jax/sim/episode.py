@@ -4,8 +4,9 @@ One frame (:func:`frame_step`, the "recording step"): the OU joystick updates th
 target, damped-least-squares IK turns it into joint targets for the position actuators,
 ``substeps_per_frame`` ``mjx.step`` calls advance the physics, one ``mjx.forward`` makes every
 derived quantity (contacts, constraint forces, camera pose, velocities) consistent with the
-recorded ``qpos`` (both in one loop, :func:`physics_substeps`), and the frame's record is extracted: arm state, action, target, contacts,
-collision flag, ego camera and its contact splat, plus a finiteness check of the whole state.
+recorded ``qpos`` (both in one loop, :func:`physics_substeps`), and the frame's record is
+extracted: arm state, action, target, contacts, collision flag, ego camera and its contact splat,
+plus a finiteness check of the whole state.
 ``lax.scan`` runs the frames of a segment; ``vmap`` runs a batch of episodes. RGB images are
 rendered afterwards from the recorded ``qpos`` with ``mujoco.Renderer``.
 """
