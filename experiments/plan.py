@@ -66,38 +66,50 @@ def fit_judge_detector(dataset, config, models: RolloutModels, scenario: str) ->
     return detectors.get(scenario, detectors["pooled"])
 
 
-def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float, max_windows: int = 32,
-                            seed: int = 0, scenario: str | None = None,
-                            detector: ev.ContactEventDetector | None = None) -> tuple[ContactJudge, dict]:
+def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float,
+                            max_windows: int = 32, seed: int = 0, scenario: str | None = None,
+                            detector: ev.ContactEventDetector | None = None,
+                            chunk: int = 8) -> tuple[ContactJudge, dict]:
     """Threshold of the contact judge from predicted splats of held-out windows (their recorded
     actions) against "the arm touches an object in the future frames"; with ``detector`` the
-    judge scores by it (``judges.contact_scores``).
+    judge scores by it (``judges.contact_scores``). ``rollout`` is ``make_rollout``'s, given
+    ``chunk`` windows at a time as one history per candidate (the last chunk padded with copies of
+    its last window): with ``chunk`` = the planner's candidates, the planner's own compile.
 
     With ``scenario``, only that scenario's held-out archives (all of them if it has none): every
     splat draws the resting contacts too, whose red mass differs by scene (the beams of
     fea-flashlight stand on the table all the time), so a threshold fitted over all scenes sits
     above the contacts of the others."""
+    if chunk < 1:
+        raise ValueError(f"calibrate_contact_judge: chunk must be >= 1, got {chunk}")
     cfg = models.wm_cfg
-    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
+    t_h = cfg.num_history_frames
     _, held = split_archives(dataset, config)
     held = held or dataset.archives
     if scenario is not None:
         held = [a for a in held if a.scenario == scenario] or held
-    scores, labels = [], []
-    key = jax.random.PRNGKey(seed)
+    video, joints, hist_actions, future_actions, contact, labels = [], [], [], [], [], []
     for archive in held:
         stream = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, [archive])[0]
         starts = window_starts(stream.segment_ids, cfg.T)[:: max(1, cfg.T // 2)]
         for t in starts[: max(1, max_windows // len(held))]:
-            key, sub = jax.random.split(key)
             frames = np.arange(t, t + cfg.T)
-            collided = _episode_frames(archive, "collision", frames)[t_h:].any()
-            _, splat, _ = rollout(sub, jnp.asarray(stream.video[t : t + t_h], jnp.int32),
-                                  jnp.asarray(stream.joints[t : t + t_h]), jnp.asarray(stream.actions[t : t + t_h]),
-                                  jnp.asarray(stream.actions[t + t_h : t + cfg.T])[None],
-                                  jnp.asarray(stream.contact[t : t + t_h], jnp.int32))
-            scores.append(float(contact_scores(np.asarray(splat), detector)[0]))
-            labels.append(bool(collided))
+            labels.append(bool(_episode_frames(archive, "collision", frames)[t_h:].any()))
+            video.append(stream.video[t : t + t_h])
+            joints.append(stream.joints[t : t + t_h])
+            hist_actions.append(stream.actions[t : t + t_h])
+            future_actions.append(stream.actions[t + t_h : t + cfg.T])
+            contact.append(stream.contact[t : t + t_h])
+    arrays = [np.asarray(video, np.int32), np.asarray(joints, np.float32), np.asarray(hist_actions, np.float32),
+              np.asarray(future_actions, np.float32), np.asarray(contact, np.int32)]
+    key = jax.random.PRNGKey(seed)
+    scores = []
+    for lo in range(0, len(labels), chunk):
+        key, sub = jax.random.split(key)
+        take = np.minimum(np.arange(lo, lo + chunk), len(labels) - 1)  # pads with the last window
+        v, q, a, cand, c = (x[take] for x in arrays)
+        _, splat, _ = rollout(sub, v, q, a, cand, c if cfg.contact_input else None)
+        scores.extend(float(x) for x in contact_scores(np.asarray(splat)[: min(chunk, len(labels) - lo)], detector))
     scores, labels = np.asarray(scores), np.asarray(labels)
     if (~labels).sum() == 0:
         judge = ContactJudge(threshold=float(np.max(scores)), detector=detector)
@@ -106,7 +118,8 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
     info = {"windows": len(scores), "positives": int(labels.sum()), "threshold": judge.threshold,
             "score": "red_mass" if detector is None else "detector",
             "auroc": ev.auroc(scores, labels), "target_fpr": fpr,
-            "scenarios": sorted({a.scenario for a in held})}
+            "scenarios": sorted({a.scenario for a in held}),
+            "scores": [round(float(x), 6) for x in scores], "labels": [bool(x) for x in labels]}
     return judge, info
 
 
@@ -159,10 +172,12 @@ def run(args) -> dict:
         raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
 
     def rollout_factory(rgb_hist, q_hist, a_hist, splat_hist):
-        tokens = encode_history(jnp.asarray(rgb_hist))
+        # One history per candidate, as the calibration's windows come: the same compiled rollout.
+        per_candidate = lambda x: jnp.broadcast_to(x, (args.candidates,) + x.shape)  # noqa: E731
+        tokens = per_candidate(encode_history(jnp.asarray(rgb_hist)))
         # The history's contact splats are tokenized only for a model that reads them.
-        contact = encode_history(jnp.asarray(splat_hist)) if wm_cfg.contact_input else None
-        joints, actions = jnp.asarray(q_hist, jnp.float32), jnp.asarray(a_hist, jnp.float32)
+        contact = per_candidate(encode_history(jnp.asarray(splat_hist))) if wm_cfg.contact_input else None
+        joints, actions = (per_candidate(jnp.asarray(x, jnp.float32)) for x in (q_hist, a_hist))
         return lambda key, cands: rollout(key, tokens, joints, actions, cands, contact)[:2]
 
     for scenario in scenarios:
@@ -173,7 +188,7 @@ def run(args) -> dict:
             detector = fit_judge_detector(dataset, config, models, scenario) if args.judge_score == "detector" else None
             judge, calib = calibrate_contact_judge(dataset, config, models, rollout, args.fpr,
                                                    max_windows=args.calibration_windows, scenario=scenario,
-                                                   detector=detector)
+                                                   detector=detector, chunk=args.candidates)
             print(f"{scenario} contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out "
                   f"windows of {', '.join(calib['scenarios'])} (AUROC {calib['auroc']:.3f})", flush=True)
         scenario_judge = OracleJudge(sim) if args.judge == "oracle" else judge
@@ -236,7 +251,11 @@ def parse_args(argv=None):
                         help="contact judge: score candidates by the red mass of their predicted splats or by the "
                              "evaluation's contact-event detector fitted on the scenario's training splats")
     parser.add_argument("--fpr", type=float, default=0.2, help="contact judge: target false-positive rate")
-    parser.add_argument("--calibration-windows", type=int, default=32,
+    # 96 (was 32): the demo's flashlight-box holds out 84 windows; its threshold from all of them
+    # halved the gated run's retreats and kept 90% of the progress, against 41% from 32 windows
+    # (docs/results.md, nineteenth session). The windows go 8 at a time through the planner's
+    # compiled rollout, so the 84 cost about 6 s.
+    parser.add_argument("--calibration-windows", type=int, default=96,
                         help="contact judge: held-out windows its threshold is calibrated on (at most)")
     parser.add_argument("--episodes", type=int, default=2, help="seeds per scenario")
     parser.add_argument("--seed", type=int, default=0)

@@ -184,21 +184,34 @@ def test_contact_judge_is_calibrated_on_the_planned_scenarios_held_out_windows(t
     dataset = open_dataset(data)
     config = _wm_config(data)  # every 2nd archive of each scenario held out
     models = SimpleNamespace(wm_cfg=wm.WorldModelConfig.tiny().replace(S=4))
-    seen = []
+    chunks = []
 
     def rollout(key, video, joints, actions, candidates, contact):
-        seen.append(np.asarray(video))
-        red = np.full((1, 2, 16, 16, 1), float(np.asarray(video).mean()) / 255.0, np.float32)
+        # A chunk of 3 windows as 3 candidates, each with its own history (N, T_h, ...).
+        video = np.asarray(video)
+        assert video.shape[0] == joints.shape[0] == actions.shape[0] == candidates.shape[0] == 3
+        assert video.ndim == 3 and candidates.ndim == 3
+        chunks.append(video)
+        red = np.broadcast_to(video.mean(axis=(1, 2))[:, None, None, None, None] / 255.0,
+                              (3, 2, 16, 16, 1)).astype(np.float32)
         return None, np.concatenate([red, np.zeros_like(red), np.zeros_like(red)], -1), None
 
     held = {a.scenario: a for a in dataset.archives if str(a.path).endswith("_01.zip")}
     for scenario, expected in (("waterbottle-coca", ["waterbottle-coca"]), ("flashlight-box", ["flashlight-box"]),
                                ("fea-flashlight", ["flashlight-box", "waterbottle-coca"]),
                                (None, ["flashlight-box", "waterbottle-coca"])):
-        seen.clear()
+        chunks.clear()
         judge, info = plan.calibrate_contact_judge(dataset, config, models, rollout, 0.2, max_windows=4,
-                                                   scenario=scenario)
-        assert info["scenarios"] == expected and info["windows"] == len(seen) > 0
+                                                   scenario=scenario, chunk=3)
+        # Chunks of 3, the last padded with copies of its last window, whose scores are dropped.
+        assert len(chunks) == -(-info["windows"] // 3) and info["windows"] > 0
+        seen = [w for c in chunks for w in c][: info["windows"]]
+        for c in chunks:
+            pad = 3 * len(chunks) - info["windows"] if c is chunks[-1] else 0
+            assert all((c[-1] == c[-1 - k]).all() for k in range(pad + 1))
+        # Each window's score is its own (the fake's red mass is its prompt's mean), in order.
+        assert np.allclose(info["scores"], [w.mean() / 255.0 for w in seen], atol=1e-6)
+        assert len(info["labels"]) == info["windows"] and info["scenarios"] == expected
         # Each window's prompt is the held-out archive's own tokens.
         prompts = {s: np.asarray(held[s].tokens("video.bin")).reshape(-1, 4) for s in expected}
         for prompt in seen:

@@ -240,7 +240,7 @@ def test_candidate_sampling_shapes_clipping_and_nominal(sampler):
 def test_plan_cli_calibration_windows_is_validated_and_passed():
     from experiments import plan
 
-    assert plan.parse_args([]).calibration_windows == 32
+    assert plan.parse_args([]).calibration_windows == 96
     assert plan.parse_args(["--calibration-windows", "128"]).calibration_windows == 128
     with pytest.raises(SystemExit):
         plan.parse_args(["--calibration-windows", "0"])

@@ -58,3 +58,31 @@ def test_rollout_of_a_contact_input_model_reads_the_history_contact_tokens():
     b = rollout(*args, (contact + 7) % 256)
     assert a[1].shape == (2, 3, 32, 32, 3)
     assert not np.allclose(np.asarray(a[1]), np.asarray(b[1]))  # the predicted splats follow the contact input
+
+
+def test_rollout_with_one_history_per_candidate_matches_shared_histories():
+    """Per-candidate histories (N, T_h, ...) give each candidate the rollout of its own history
+    (the judge's calibration: N dataset windows in the planner's compiled call), and a broadcast
+    shared history is the same compile for every later call."""
+    import pytest
+
+    models = _models()
+    # Greedy unmasking: with the random order a row's draw depends on its place in the batch.
+    rollout, encode_history = make_rollout(models, num_frames=3, unmask_mode="greedy")
+    rng = np.random.default_rng(2)
+    hists = [encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)) for _ in range(3)]
+    joints = [jnp.asarray(rng.normal(size=(2, 4)), jnp.float32) for _ in range(3)]
+    past = [jnp.asarray(rng.uniform(-1, 1, (2, 3)), jnp.float32) for _ in range(3)]
+    cands = jnp.asarray(rng.uniform(-1, 1, (3, 3, 3)), jnp.float32)
+    key = jax.random.PRNGKey(4)
+    rgb, splat, q = rollout(key, jnp.stack(hists), jnp.stack(joints), jnp.stack(past), cands)
+    for i in range(3):  # temperature 0 and greedy: a candidate's rollout is its own history's
+        alone = rollout(key, hists[i], joints[i], past[i], cands[i : i + 1])
+        np.testing.assert_allclose(np.asarray(rgb[i]), np.asarray(alone[0][0]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(q[i]), np.asarray(alone[2][0]), atol=1e-5)
+    before = rollout._cache_size()
+    shared = [jnp.broadcast_to(x[0], (3,) + x[0].shape) for x in (hists, joints, past)]
+    rollout(key, *shared, cands)
+    assert rollout._cache_size() == before
+    with pytest.raises(ValueError, match="per-candidate history_tokens"):
+        rollout(key, jnp.stack(hists[:2]), jnp.stack(joints[:2]), jnp.stack(past[:2]), cands)

@@ -39,7 +39,11 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     candidates (N,T_f,A), history_contact_tokens (T_h,S) = None) -> (pred_rgb (N,T_f,H,W,3), pred_splat
     (N,T_f,H,W,3), pred_joints (N,T_f,J))`` with images in ``[0, 1]``, plus ``encode_history(frames
     (T_h,H,W,3) uint8) -> (T_h,S)`` (RGB frames or contact splats: one tokenizer serves both).
-    ``history_contact_tokens`` is needed, and read, only when the world model has ``contact_input``."""
+    ``history_contact_tokens`` is needed, and read, only when the world model has ``contact_input``.
+
+    The history arrays may instead carry the candidates' axis, ``(N,T_h,...)``: one history per
+    candidate. The planner passes its one history broadcast to N and the judge's calibration N
+    different dataset windows, so both are one compile (the shapes are what jit keys on)."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
@@ -53,7 +57,10 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
             raise ValueError("the world model has contact_input=True: rollout needs history_contact_tokens "
                              "(the tokenized contact splats of the history frames)")
         n = candidates_NFA.shape[0]
-        t_h = history_tokens_HS.shape[0]
+        t_h = history_tokens_HS.shape[-2]
+        if history_tokens_HS.ndim == 3 and history_tokens_HS.shape[0] != n:
+            raise ValueError(f"rollout: per-candidate history_tokens {history_tokens_HS.shape} for {n} candidates")
+        # Shared (T_h, ...) or per-candidate (N, T_h, ...) histories; broadcast_to checks the shapes.
         actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
                                    candidates_NFA], axis=1)
         out = wm.generate(models.wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
