@@ -27,13 +27,16 @@ from chronodreamer_jax.splat import Camera, SplatConfig, camera_from_mujoco, ren
 
 STAGES = ("splats", "data", "tokenizer", "world_model", "plan")
 # make demo simulates make data's 32 episodes per scenario at 48 frames (make data: 300), and
-# pre-trains the step prior for 20 passes over their frame triples. 48 frames, the tokenizer's
-# 400 steps and the evaluation's 64 windows are cuts toward the 15-minute budget on 2 cores: with
-# 64 frames and 500 steps the demo took 15-20 minutes, with these 16 min 40 s at 6110fbf
-# (docs/results.md, eighteenth session).
+# pre-trains the step prior for 12 passes over their frame triples. 48 frames, the tokenizer's
+# 300 steps, the step prior's 12 passes and the evaluation's 8 rollouts and 64 windows are cuts
+# toward the 15-minute budget on 2 cores: with 64 frames and 500 tokenizer steps the demo took
+# 15-20 minutes; with 48 frames, 400 steps, 20 passes and 16 rollouts 16 min 40 s at 6110fbf
+# (docs/results.md, eighteenth and nineteenth sessions). The tokenizer's training PSNR is flat
+# from about step 240 (19.6 dB at 320, 19.0 at 400 in that run).
 DEMO_FRAMES_PER_EPISODE = 48
-DEMO_STEP_PRIOR_EPOCHS = 20
-DEMO_TOKENIZER_STEPS = 400
+DEMO_STEP_PRIOR_EPOCHS = 12
+DEMO_TOKENIZER_STEPS = 300
+DEMO_EVAL_ROLLOUTS = 8
 
 
 def scripted_contacts(num_frames: int, max_contacts: int = 4):
@@ -144,14 +147,15 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         steps = 120 if quick else 300
 
         def world_model_stage():
-            # The step prior's 20 passes over the 48-frame data's triples (make train's config has
+            # The step prior's 12 passes over the 48-frame data's triples (make train's config has
             # 4 for its 6.5x as many in 300-frame episodes).
             config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}",
                                                      f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"])
             result = train_mod.train(config, wm_run)
-            # 16 rollouts and 64 teacher-forced windows per scenario (make train's evaluation: 64
+            # 8 rollouts and 64 teacher-forced windows per scenario (make train's evaluation: 64
             # and 128) for the demo's 15-minute budget.
-            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"), max_rollouts=16,
+            evaluation = eval_mod.evaluate(wm_run, tok_run, os.path.join(wm_run, "eval"),
+                                           max_rollouts=DEMO_EVAL_ROLLOUTS,
                                            max_windows=64)
             print(eval_mod.results_table(evaluation))
             return {"train": {k: v for k, v in result.items() if k != "losses"},

@@ -71,7 +71,7 @@ def test_demo_splat_stage_writes_pictures_of_the_scripted_contacts(tmp_path):
     json.dumps(summary)
 
 
-def test_demo_keeps_its_48_frame_episodes_and_20_prior_epochs_over_make_datas_config(tmp_path, monkeypatch):
+def test_demo_keeps_its_48_frame_episodes_and_12_prior_epochs_over_make_datas_config(tmp_path, monkeypatch):
     """make data records 300-frame episodes and make train pre-trains 4 epochs; make demo overrides both."""
     import data_gen.__main__ as data_cli
     from data_gen import generate as gen
@@ -101,5 +101,5 @@ def test_demo_keeps_its_48_frame_episodes_and_20_prior_epochs_over_make_datas_co
     assert gen.load_config("demo", [], FakeBackend())["sim"]["frames_per_episode"] == 300
     with pytest.raises(Stop):
         demo.run_pipeline(str(tmp_path), ["world_model"])
-    assert seen["train"]["train"]["step_prior_epochs"] == demo.DEMO_STEP_PRIOR_EPOCHS == 20
+    assert seen["train"]["train"]["step_prior_epochs"] == demo.DEMO_STEP_PRIOR_EPOCHS == 12
     assert train_mod.build_config("demo", [])["train"]["step_prior_epochs"] == 4
