@@ -133,20 +133,41 @@ def judge_metrics(judged: list) -> dict:
 
 
 def plot_results(results: dict, path: str) -> str:
-    """A bar chart (collision rate, gate off vs on, per scenario) drawn with numpy into a PNG."""
+    """A labelled PNG of the closed loop, one row per scenario: collision rate and progress as
+    bars with gate off (red) and on (green) and their values, beside the retreats per episode,
+    the judge's precision / recall against the oracle and the planning step's latency."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    font, small = ImageFont.load_default(size=13), ImageFont.load_default(size=11)
     scenarios = list(results["scenarios"])
-    height, bar_w, gap = 120, 18, 14
-    width = max(1, len(scenarios)) * (2 * bar_w + gap) + gap
-    img = np.full((height + 10, width, 3), 255, np.uint8)
-    for i, s in enumerate(scenarios):
-        r = results["scenarios"][s]
-        for j, (gate, colour) in enumerate((("off", (200, 60, 60)), ("on", (60, 140, 60)))):
-            rate = r[f"collision_rate_gate_{gate}"]
-            h = int(round(rate * height))
-            x = gap + i * (2 * bar_w + gap) + j * bar_w
-            img[height - h : height, x : x + bar_w - 2] = colour
-        img[height : height + 2, gap + i * (2 * bar_w + gap) : gap + i * (2 * bar_w + gap) + 2 * bar_w] = 0
-    return viz.save_png(path, np.repeat(np.repeat(img, 2, 0), 2, 1))
+    rows = [results["scenarios"][s] for s in scenarios]
+    progress_max = max([r[f"progress_m_gate_{g}"] for r in rows for g in ("off", "on")
+                        if np.isfinite(r[f"progress_m_gate_{g}"])] + [1e-9])
+    columns = (("collision rate (fraction of frames)", "collision_rate_gate_{}", 1.0),
+               ("progress (m the tool travelled)", "progress_m_gate_{}", progress_max))
+    label_w, bar_len, bar_h, row_h, col_w = 170, 200, 14, 78, 290
+    img = Image.new("RGB", (label_w + len(columns) * col_w + 10, 34 + row_h * max(1, len(rows))), "white")
+    draw = ImageDraw.Draw(img)
+    draw.text((10, 8), f"closed loop, gate off vs on: {results['judge']} judge", fill="black", font=font)
+    for i, (scenario, r) in enumerate(zip(scenarios, rows)):
+        y0 = 34 + i * row_h
+        judge = r["judge_vs_oracle"]
+        draw.text((10, y0 + 2), scenario, fill="black", font=font)
+        for k, line in enumerate((f"{r['retreats_per_episode']:.1f} retreats / episode",
+                                  f"judge P / R {judge['precision']:.2f} / {judge['recall']:.2f}",
+                                  f"{r['plan_latency_ms_median']:.0f} ms / planning step")):
+            draw.text((10, y0 + 20 + 15 * k), line, fill=(70, 70, 70), font=small)
+        for c, (title, key, scale) in enumerate(columns):
+            x0 = label_w + c * col_w
+            draw.text((x0, y0 + 2), title, fill="black", font=small)
+            for k, (gate, colour) in enumerate((("off", (200, 60, 60)), ("on", (60, 140, 60)))):
+                value = r[key.format(gate)]
+                length = int(round(bar_len * min(1.0, value / scale))) if np.isfinite(value) else 0
+                y = y0 + 20 + k * (bar_h + 6)
+                draw.text((x0, y), gate, fill="black", font=small)
+                draw.rectangle([x0 + 26, y, x0 + 26 + max(length, 1), y + bar_h], fill=colour)
+                draw.text((x0 + 32 + length, y), f"{value:.3f}", fill="black", font=small)
+    return viz.save_png(path, np.asarray(img))
 
 
 def run(args) -> dict:

@@ -259,3 +259,34 @@ def test_plan_and_eval_margin_overrides():
     assert override_margins(cfg, contact_copy_margin=0.25).copy_margin == 1.0
     with pytest.raises(ValueError, match="copy_margin must be a finite number >= 0"):
         override_margins(cfg, copy_margin=-1)
+
+
+def test_plan_plot_has_one_labelled_row_per_scenario_with_bars_in_proportion(tmp_path):
+    from PIL import Image
+
+    from experiments import plan
+
+    def row(off, on, prog_off, prog_on):
+        return {"collision_rate_gate_off": off, "collision_rate_gate_on": on, "progress_m_gate_off": prog_off,
+                "progress_m_gate_on": prog_on, "retreats_per_episode": 2.0, "plan_latency_ms_median": 431.0,
+                "judge_vs_oracle": {"precision": 0.73, "recall": 0.84}}
+
+    results = {"judge": "contact", "scenarios": {"flashlight-box": row(0.95, 0.05, 0.152, 0.076)}}
+    one = np.asarray(Image.open(plan.plot_results(results, str(tmp_path / "one.png"))))
+    results["scenarios"]["waterbottle-coca"] = row(0.5, float("nan"), 0.1, 0.1)  # a NaN draws no bar
+    two = np.asarray(Image.open(plan.plot_results(results, str(tmp_path / "two.png"))))
+    assert two.shape[1] == one.shape[1] and two.shape[0] > one.shape[0]
+
+    def bar_lengths(img, colour):  # lengths of the runs of the bar colour, left to right on each row
+        match = (img == np.asarray(colour, np.uint8)).all(-1)
+        runs = set()
+        for m in match:
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], m.astype(np.int8), [0]])))
+            runs.add(tuple(int(b - a) for a, b in zip(edges[::2], edges[1::2])))
+        return max(runs, key=len)  # a row through both bars of the gate: (collision, progress)
+
+    (red_collision, red_progress), (green_collision, green_progress) = (
+        bar_lengths(one, (200, 60, 60)), bar_lengths(one, (60, 140, 60)))
+    # Collision rates on one scale (0.95, 0.05); progress relative to the longest (0.152, 0.076).
+    assert abs(green_collision / red_collision - 0.05 / 0.95) < 0.02
+    assert abs(green_progress / red_progress - 0.5) < 0.02 and abs(red_collision / red_progress - 0.95) < 0.02
