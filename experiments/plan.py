@@ -67,9 +67,9 @@ def fit_judge_detector(dataset, config, models: RolloutModels, scenario: str) ->
 
 
 def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr: float,
-                            max_windows: int = 32, seed: int = 0, scenario: str | None = None,
+                            max_windows: int = 96, seed: int = 0, scenario: str | None = None,
                             detector: ev.ContactEventDetector | None = None,
-                            chunk: int = 8) -> tuple[ContactJudge, dict]:
+                            chunk: int = PlannerConfig.num_candidates) -> tuple[ContactJudge, dict]:
     """Threshold of the contact judge from predicted splats of held-out windows (their recorded
     actions) against "the arm touches an object in the future frames"; with ``detector`` the
     judge scores by it (``judges.contact_scores``). ``rollout`` is ``make_rollout``'s, given
@@ -165,7 +165,8 @@ def plot_results(results: dict, path: str) -> str:
                 length = int(round(bar_len * min(1.0, value / scale))) if np.isfinite(value) else 0
                 y = y0 + 20 + k * (bar_h + 6)
                 draw.text((x0, y), gate, fill="black", font=small)
-                draw.rectangle([x0 + 26, y, x0 + 26 + max(length, 1), y + bar_h], fill=colour)
+                if np.isfinite(value):  # a NaN (no episodes) draws its value only
+                    draw.rectangle([x0 + 26, y, x0 + 26 + max(length, 1), y + bar_h], fill=colour)
                 draw.text((x0 + 32 + length, y), f"{value:.3f}", fill="black", font=small)
     return viz.save_png(path, np.asarray(img))
 

@@ -290,3 +290,7 @@ def test_plan_plot_has_one_labelled_row_per_scenario_with_bars_in_proportion(tmp
     # Collision rates on one scale (0.95, 0.05); progress relative to the longest (0.152, 0.076).
     assert abs(green_collision / red_collision - 0.05 / 0.95) < 0.02
     assert abs(green_progress / red_progress - 0.5) < 0.02 and abs(red_collision / red_progress - 0.95) < 0.02
+    # The second row's NaN gate-on collision rate draws one green bar fewer than the first row's two.
+    green_rows = {tuple(r) for r in (two == np.asarray((60, 140, 60), np.uint8)).all(-1).astype(np.int8)}
+    green_bars = [len(np.flatnonzero(np.diff(np.concatenate([[0], r, [0]])))) // 2 for r in green_rows]
+    assert sorted(set(green_bars)) == [0, 1, 2]
