@@ -15,6 +15,9 @@ peak memory in use so far in the process (batch sizes run in ascending order).
 
 Generation = ``generate`` of ``--gen-prompts`` prompts of ``--prompt-frames`` frames, ``--future-frames``
 new frames, ``--maskgit-steps`` steps, temperature 0, greedy unmasking: ms per call, cached and not.
+``--shared-prompt`` makes it the planner's call (one prompt for all rows, different future
+actions) and times the cached call twice: prefilling every row (``shared_prompt=False``) and the
+default ``shared_prompt="auto"``, which finds the rows equal and prefills one.
 
 Variants ``spatial:temporal`` pick the attention back ends (``auto`` = cuDNN flash on a GPU in bf16,
 ``xla``, ``cudnn``, ``einsum``); ``--scan-layers 0`` unrolls the 24 layers, ``--remat 1`` remats blocks.
@@ -235,18 +238,30 @@ def bench_train(cfg: WorldModelConfig, batch: int, warmup: int, repeats: int, pe
 
 
 def bench_generate(cfg: WorldModelConfig, prompts: int, prompt_frames: int, future_frames: int, steps: int,
-                   cached: bool, warmup: int, repeats: int) -> dict:
+                   cached: bool, warmup: int, repeats: int, shared_prompt=None) -> dict:
+    """``shared_prompt`` None: distinct random prompts; False / "auto": one prompt in every row,
+    passed to ``generate`` with that ``shared_prompt``."""
     row = {"kind": "generate", "cached": cached, "prompts": prompts, "prompt_frames": prompt_frames,
            "future_frames": future_frames, "maskgit_steps": steps}
+    if shared_prompt is not None:
+        row["prefill"] = "once (auto)" if shared_prompt == "auto" else "every row"
     try:
         params = init(jax.random.key(0), cfg)
         rng = np.random.default_rng(0)
-        video = jnp.asarray(rng.integers(0, cfg.vocab_size, (prompts, prompt_frames, cfg.S)), jnp.int32)
-        joints = jnp.asarray(rng.normal(size=(prompts, prompt_frames, cfg.num_joints)), jnp.float32)
-        actions = jnp.asarray(rng.normal(size=(prompts, prompt_frames + future_frames, cfg.action_dim)), jnp.float32)
+        rows = 1 if shared_prompt is not None else prompts
+        video = jnp.asarray(rng.integers(0, cfg.vocab_size, (rows, prompt_frames, cfg.S)), jnp.int32)
+        joints = jnp.asarray(rng.normal(size=(rows, prompt_frames, cfg.num_joints)), jnp.float32)
+        actions = rng.normal(size=(prompts, prompt_frames + future_frames, cfg.action_dim)).astype(np.float32)
+        if shared_prompt is not None:  # the planner's candidates: one history, their own futures
+            video, joints = (jnp.broadcast_to(x, (prompts,) + x.shape[1:]) for x in (video, joints))
+            actions[:, :prompt_frames] = actions[:1, :prompt_frames]
+        actions = jnp.asarray(actions)
         kw = dict(num_frames=future_frames, maskgit_steps=steps, temperature=0.0, unmask_mode="greedy", cached=cached)
+        if shared_prompt is not None and cached:
+            kw["shared_prompt"] = shared_prompt
         if getattr(cfg, "contact_input", False):  # (getattr: a --baseline-rev older than the option)
-            kw["prompt_contact"] = jnp.asarray(rng.integers(0, cfg.vocab_size, video.shape), jnp.int32)
+            kw["prompt_contact"] = jnp.broadcast_to(jnp.asarray(rng.integers(0, cfg.vocab_size, (rows,) + video.shape[1:]),
+                                                                jnp.int32), video.shape)
         call = lambda: generate(params, cfg, video, joints, actions, jax.random.key(3), **kw)  # noqa: E731
         t0 = time.perf_counter()
         out = jax.block_until_ready(call())
@@ -328,25 +343,32 @@ def main(args) -> dict:
             Th = args.prompt_frames or cfg.num_history_frames
             Tf = args.future_frames or (cfg.T - Th)
             prompts = args.gen_prompts or (2 if tiny else 8)
-            for cached in (False, True):
-                row = bench_generate(cfg, prompts, Th, Tf, args.maskgit_steps, cached, warmup, repeats)
+            runs = [(False, None), (True, None)] if not args.shared_prompt else \
+                [(False, False), (True, False), (True, "auto")]
+            for cached, shared in runs:
+                row = bench_generate(cfg, prompts, Th, Tf, args.maskgit_steps, cached, warmup, repeats,
+                                     shared_prompt=shared)
                 row["variant"] = variant
                 result["generate"].append(row)
-                print(f"  generate cached={cached}: {row.get('ms', '-')} ms/call, {row['status']}", flush=True)
+                prefill = "" if shared is None else " prefill " + row["prefill"]
+                print(f"  generate cached={cached}{prefill}: {row.get('ms', '-')} ms/call, {row['status']}", flush=True)
 
     for variant in args.variants.split(","):
-        gens = {r["cached"]: r for r in result["generate"] if r["status"] == "ok" and r["variant"] == variant}
-        if True in gens and False in gens:
-            agree = float(np.mean(gens[True]["_tokens"] == gens[False]["_tokens"]))
-            gens[True]["speedup_vs_uncached"] = round(gens[False]["ms"] / gens[True]["ms"], 2)
-            gens[True]["token_agreement_vs_uncached"] = round(agree, 4)
-            print(f"[{variant}] cached speed-up: {gens[False]['ms'] / gens[True]['ms']:.1f}x; token agreement with "
-                  f"uncached: {agree:.2%} (exact in fp32; bf16 rounding differs between the two paths)")
+        ok = [r for r in result["generate"] if r["status"] == "ok" and r["variant"] == variant]
+        uncached = next((r for r in ok if not r["cached"]), None)
+        for r in (r for r in ok if r["cached"] and uncached is not None):
+            agree = float(np.mean(r["_tokens"] == uncached["_tokens"]))
+            r["speedup_vs_uncached"] = round(uncached["ms"] / r["ms"], 2)
+            r["token_agreement_vs_uncached"] = round(agree, 4)
+            print(f"[{variant}{', prefill ' + r['prefill'] if 'prefill' in r else ''}] cached speed-up: "
+                  f"{uncached['ms'] / r['ms']:.1f}x; token agreement with uncached: {agree:.2%} (exact in fp32; "
+                  "bf16 rounding differs between the two paths)")
     print("\nTraining step (forward + backward + AdamW):")
     print_table(result["train"], ["variant", "remat", "batch", "ms", "tokens_per_s", "mfu", "model_tflops",
                                   "peak_gib", "temp_gib", "compile_s", "status"])
     print("\nGeneration (greedy unmasking, temperature 0; ms per generate call):")
-    print_table(result["generate"], ["variant", "cached", "prompts", "prompt_frames", "future_frames",
+    print_table(result["generate"], ["variant", "cached"] + (["prefill"] if args.shared_prompt else []) +
+                ["prompts", "prompt_frames", "future_frames",
                                      "maskgit_steps", "ms", "ms_per_model_call", "speedup_vs_uncached", "compile_s", "status"])
     for r in result["generate"]:
         r.pop("_tokens", None)
@@ -393,6 +415,8 @@ def parse_args(argv=None):
     p.add_argument("--prompt-frames", type=int, default=None, help="default T_h of the config (8)")
     p.add_argument("--future-frames", type=int, default=None, help="default T - T_h (8)")
     p.add_argument("--maskgit-steps", type=int, default=2)
+    p.add_argument("--shared-prompt", action="store_true",
+                   help="one prompt for all rows (the planner's call); cached timed prefilling every row and once")
     p.add_argument("--skip-train", action="store_true")
     p.add_argument("--skip-generate", action="store_true")
     p.add_argument("--compile-cache", default=None, help="persistent jax compilation cache directory")

@@ -24,16 +24,25 @@ install_wheels
 log="$out/suite.log"
 run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep -v "^[a-z_]*[0-9]* *[0-9.]* *[0-9.]* *[0-9.]*%$" | tail -"${TAIL:-10}"; }
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
+# 0. The planner's generate call (one history, 8 candidates): the cached call prefilling every row
+#    against the default, which finds the rows equal and prefills one (issue 7; not in the default
+#    PARTS: name wm_shared). First: the newest change.
+want wm_shared && TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul-size 0 --shared-prompt \
+  --out "$out/wm_generate_shared.json"
+# 0b. The whole planning step without the judge (that generate plus the paper tokenizer decoding
+#     64 RGB and 64 contact frames): issue 7's <= 100 ms (name rollout).
+want rollout && TAIL=30 run timeout 150 python3 -m bench.profile_gpu --parts rollout --out "$out"
+# 3c. Cached generate with the while loops of the frame and MaskGIT scans inside CUDA graphs
+#     (command buffers with WHILE and CONDITIONAL added to XLA's default kinds): the profile of the
+#     eleventh session counted ~13,000 kernels per call, so launches may be a good part of its
+#     200 ms (not in the default PARTS: name wm_cmdbuf). The planner's call (--shared-prompt).
+want wm_cmdbuf && XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
+  TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul-size 0 --shared-prompt --out "$out/wm_generate_cmdbuf.json"
 # 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2).
 #    The Pallas/Triton kernel (one program per output block, each pixel written once) beside the
 #    scatter default, with a few block shapes and warp counts.
 want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
   --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-64x128-w8 --out "$out/splat.json"
-# 1b. Spatial attention kernels at the paper's shapes: cuDNN flash against Pallas/Triton block sizes
-#    (not in the default PARTS: name attention).
-want attention && TAIL=30 run timeout 300 python3 -m bench.bench_attention \
-  --variants cudnn,pallas-64x64,pallas-128x64,pallas-64x32,pallas-128x128,pallas-64x64-w2,pallas-128x64-w8-s3 \
-  --out "$out/attention.json"
 # 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
 #    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
 #    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal
@@ -50,12 +59,11 @@ want wm_generate && TAIL=5 run wm 120 --skip-train --variants auto:einsum --matm
 #     name wm_pallas).
 want wm_pallas && TAIL=8 run wm 220 --skip-train --variants auto:einsum,pallas:einsum --matmul-size 0 \
   --out "$out/wm_generate_pallas.json"
-# 3c. Cached generate with the while loops of the frame and MaskGIT scans inside CUDA graphs
-#     (command buffers with WHILE and CONDITIONAL added to XLA's default kinds): the profile of the
-#     eleventh session counted ~13,000 kernels per call, so launches may be a good part of its
-#     200 ms (not in the default PARTS: name wm_cmdbuf).
-want wm_cmdbuf && XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
-  TAIL=5 run wm 110 --skip-train --variants auto:einsum --matmul-size 0 --out "$out/wm_generate_cmdbuf.json"
+# 1b. Spatial attention kernels at the paper's shapes: cuDNN flash against Pallas/Triton block sizes
+#    (not in the default PARTS: name attention).
+want attention && TAIL=30 run timeout 300 python3 -m bench.bench_attention \
+  --variants cudnn,pallas-64x64,pallas-128x64,pallas-64x32,pallas-128x128,pallas-64x64-w2,pallas-128x64-w8-s3 \
+  --out "$out/attention.json"
 # 4. Simulation: bare mjx.step (rest and episode states) vs the recording step, batch 1024/4096 (issue 3).
 want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashlight-box --batch 1024 4096 --no-render \
   --out "$out/sim.json"

@@ -221,3 +221,54 @@ def test_cached_attention_formulations_agree(C):
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="impl"):
         cached_temporal_attention(q, k, v, kc, vc, 0, scale=0.4, impl="flash")
+
+
+def test_rows_equal_against_numpy():
+    from chronodreamer_jax.model.generate import rows_equal
+    rng = np.random.default_rng(0)
+    a = np.broadcast_to(rng.integers(0, 9, (1, 3, 4)), (5, 3, 4)).copy()
+    b = np.broadcast_to(rng.normal(size=(1, 2)), (5, 2)).copy()
+    assert bool(rows_equal(a, b, None))
+    for arr in (a, b):  # one element of one row of either array breaks it; without that row it holds
+        arr[3].flat[1] += 1
+        assert not bool(rows_equal(a, b))
+        assert bool(rows_equal(np.delete(a, 3, 0), np.delete(b, 3, 0)))
+        arr[3].flat[1] -= 1
+    assert bool(rows_equal(a[:1], b[:1]))  # one row is always "shared"
+
+
+@pytest.mark.parametrize("Th", [1, 2])
+def test_shared_prompt_prefills_one_row_and_matches_per_row_prefill(params, Th):
+    """The planner's case: one prompt for all rows, different future actions. ``auto`` and ``True``
+    give per-row prefill's tokens and logits; ``auto`` with differing rows prefills every row; and
+    ``True`` really prefills row 0 only (under jit, unchecked, a different row 1 gets row 0's prompt)."""
+    Tf = CFG.T - Th
+    v, j, a = _prompt(CFG, B=3, Th=Th, Tf=Tf, seed=4)
+    v[:], j[:], a[:, :Th] = v[:1], j[:1], a[:1, :Th]  # one history; the future actions differ
+    kw = dict(num_frames=Tf, maskgit_steps=2, temperature=0.0, unmask_mode="greedy", return_logits=True)
+    ref = generate(params, CFG, v, j, a, jax.random.key(3), shared_prompt=False, **kw)
+    for mode in ("auto", True):
+        out = generate(params, CFG, v, j, a, jax.random.key(3), shared_prompt=mode, **kw)
+        np.testing.assert_array_equal(np.asarray(out["video_tokens"]), np.asarray(ref["video_tokens"]))
+        np.testing.assert_allclose(np.asarray(out["video_logits"]), np.asarray(ref["video_logits"]), atol=1e-5)
+    assert not np.array_equal(np.asarray(ref["video_tokens"][0]), np.asarray(ref["video_tokens"][1]))
+    if Th == 1:
+        return  # no prefill: nothing more to tell apart
+    v2 = v.copy()
+    v2[1, 0] = (v2[1, 0] + 1) % CFG.vocab_size  # row 1's first prompt frame differs (prefilled frame)
+    auto = generate(params, CFG, v2, j, a, jax.random.key(3), shared_prompt="auto", **kw)
+    per_row = generate(params, CFG, v2, j, a, jax.random.key(3), shared_prompt=False, **kw)
+    np.testing.assert_allclose(np.asarray(auto["video_logits"]), np.asarray(per_row["video_logits"]), atol=1e-5)
+    assert not np.allclose(np.asarray(per_row["video_logits"][1]), np.asarray(ref["video_logits"][1]), atol=1e-3)
+    from chronodreamer_jax.model.generate import _generate
+    forced = _generate(params, jnp.asarray(v2), jnp.asarray(j), jnp.asarray(a), jax.random.key(3), None, cfg=CFG,
+                       cached=True, shared_prompt=True, **kw)
+    np.testing.assert_allclose(np.asarray(forced["video_logits"][1]), np.asarray(ref["video_logits"][1]), atol=1e-5)
+
+
+def test_shared_prompt_true_checks_the_rows(params):
+    v, j, a = _prompt(CFG, B=2, Th=2, Tf=2)
+    with pytest.raises(ValueError, match="shared_prompt=True but prompt_video differs between rows"):
+        generate(params, CFG, v, j, a, jax.random.key(0), num_frames=2, shared_prompt=True)
+    with pytest.raises(ValueError, match="shared_prompt must be"):
+        generate(params, CFG, v, j, a, jax.random.key(0), num_frames=2, shared_prompt="yes")

@@ -14,7 +14,8 @@ taken at the step that unmasks it; joints come from the frame's control token at
 ``cached=False`` recomputes the whole (Th + Tf)-frame sequence at every step. ``cached=True``
 keeps each layer's temporal keys/values of finished frames: spatial attention stays inside a frame
 and temporal attention is causal, so a finished frame's activations never change. The prompt
-frames but the last are run once (prefill); then, per future frame t, one 2-frame pass runs frame
+frames but the last are run once (prefill; with ``shared_prompt``, for one batch row only and its
+keys/values broadcast to all B, since the planner's N candidates share their history); then, per future frame t, one 2-frame pass runs frame
 t-1 with its final tokens (filling the cache) together with the all-masked frame t (step 0's
 logits), and steps 1..N-1 run frame t alone: N frame-passes per frame instead of N full sequences.
 """
@@ -158,15 +159,21 @@ def cast_matmul_params(params, dtype):
     return out
 
 
+def rows_equal(*arrays_B):
+    """A scalar bool: every array (leading axis B; ``None`` entries skipped) has B identical rows."""
+    arrays_B = [a for a in arrays_B if a is not None]
+    return jnp.all(jnp.stack([jnp.all(a == a[:1]) for a in arrays_B]))
+
+
 def _frame_outputs(outputs):
     """Heads output of a single-frame slice (B, 1, ...) -> per-frame (B, S, K, V), (B, S, K, V), (B, J)."""
     return outputs["video_logits"][:, 0], outputs["contact_logits"][:, 0], outputs["joints"][:, 0]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_frames", "maskgit_steps", "temperature",
-                                             "unmask_mode", "cached", "return_logits"))
+                                             "unmask_mode", "cached", "return_logits", "shared_prompt"))
 def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, prompt_contact_BHS, *, cfg,
-              num_frames, maskgit_steps, temperature, unmask_mode, cached, return_logits):
+              num_frames, maskgit_steps, temperature, unmask_mode, cached, return_logits, shared_prompt=False):
     B, Th, S = prompt_video_BHS.shape
     T_total = Th + num_frames
     params = cast_matmul_params(params, cfg.compute_dtype)
@@ -209,9 +216,20 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     else:
         cache = tr.init_cache(cfg, B, T_total)
         if Th > 1:  # prefill: the prompt frames but the last, which the first frame step commits
-            _, kv = tr.decode_chunk(params, cfg, cache, prompt_video_BHS[:, :-1], actions_BTA[:, :Th - 1],
-                                    joints_BTJ[:, :Th - 1], 0, history_frames=Th, with_heads=False,
-                                    contact_tokens_BCS=maybe(lambda c: c[:, :Th - 1], contact_BTS))
+            # A shared prompt is prefilled for one row and its keys/values broadcast: the prefill is
+            # Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the planner's paper call).
+            def prefill(rows):
+                _, kv = tr.decode_chunk(params, cfg, tr.init_cache(cfg, rows, T_total), prompt_video_BHS[:rows, :-1],
+                                        actions_BTA[:rows, :Th - 1], joints_BTJ[:rows, :Th - 1], 0,
+                                        history_frames=Th, with_heads=False,
+                                        contact_tokens_BCS=maybe(lambda c: c[:rows, :Th - 1], contact_BTS))
+                return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:1] + (B,) + a.shape[2:]), kv)
+
+            if shared_prompt == "auto" and B > 1:  # decided on device: one compile serves both cases
+                same = rows_equal(prompt_video_BHS, prompt_joints_BHJ, actions_BTA[:, :Th], prompt_contact_BHS)
+                kv = jax.lax.cond(same, lambda: prefill(1), lambda: prefill(B))
+            else:
+                kv = prefill(1 if shared_prompt is True else B)
             cache = tr.write_cache(cache, kv, 0)
 
         masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
@@ -269,7 +287,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
 
 def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
              maskgit_steps: int = 2, temperature: float = 0.0, unmask_mode: str = "random",
-             cached: bool = True, return_logits: bool = False, prompt_contact=None):
+             cached: bool = True, return_logits: bool = False, prompt_contact=None, shared_prompt="auto"):
     """Generates ``num_frames`` future frames after a prompt (jit-compiled; vmappable).
 
     Args:
@@ -283,6 +301,12 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
       return_logits: also return the factored logits of each token at its unmasking step.
       prompt_contact: (B, Th, S) contact token ids of the prompt frames; needed (only) with
         ``cfg.contact_input``.
+      shared_prompt: whether every row has the same prompt (tokens, joints, contact and the prompt
+        frames' actions; the future actions may differ), as the planner's candidates do; the cached
+        prefill of the prompt then runs for one row, not B. ``"auto"`` (default) compares the rows
+        on device and takes either path (one compile, with both prefills); ``True`` asserts it
+        (checked when the inputs are concrete; under jit a differing row would get row 0's
+        prompt); ``False`` always prefills every row.
 
     Returns:
       {"video_tokens": (B,Tf,S) int32, "contact_tokens": (B,Tf,S) int32, "joints": (B,Tf,J) fp32}
@@ -318,6 +342,25 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
         contact = jnp.asarray(prompt_contact)
     else:
         contact = None
+    if shared_prompt not in (True, False, "auto"):
+        raise ValueError(f"shared_prompt must be True, False or 'auto', got {shared_prompt!r}")
+    if shared_prompt is True:
+        _check_shared_prompt(prompt_video, prompt_joints, actions, contact, Th)
     return _generate(params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key,
                      contact, cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
-                     unmask_mode=unmask_mode, cached=cached, return_logits=return_logits)
+                     unmask_mode=unmask_mode, cached=cached, return_logits=return_logits,
+                     shared_prompt=shared_prompt)
+
+
+def _check_shared_prompt(prompt_video, prompt_joints, actions, contact, Th):
+    """Raises if concrete prompt inputs differ between rows (traced ones cannot be checked)."""
+    named = {"prompt_video": prompt_video, "prompt_joints": prompt_joints,
+             "actions[:, :Th]": None if actions is None else actions[:, :Th], "prompt_contact": contact}
+    for name, a in named.items():
+        a = None if a is None else tr._concrete(a)
+        if a is None:
+            continue
+        if not (a == a[:1]).all():
+            rows = np.nonzero((a != a[:1]).reshape(a.shape[0], -1).any(1))[0]
+            raise ValueError(f"shared_prompt=True but {name} differs between rows (row 0 vs rows "
+                             f"{rows[:5].tolist()}); pass shared_prompt=False for per-row prompts")

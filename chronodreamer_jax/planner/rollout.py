@@ -43,7 +43,8 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
 
     The history arrays may instead carry the candidates' axis, ``(N,T_h,...)``: one history per
     candidate. The planner passes its one history broadcast to N and the judge's calibration N
-    different dataset windows, so both are one compile (the shapes are what jit keys on)."""
+    different dataset windows, so both are one compile (the shapes are what jit keys on); the
+    world model finds the planner's rows equal on device and runs their prompt frames once."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
@@ -68,7 +69,8 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
                           num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
                           unmask_mode=unmask_mode, cached=True,
                           prompt_contact=jnp.broadcast_to(history_contact_tokens_HS, (n, t_h, cfg.S))
-                          if cfg.contact_input else None)  # a contact-blind model reads none
+                          if cfg.contact_input else None,  # a contact-blind model reads none
+                          shared_prompt="auto")  # the planner's one history is prefilled once, not N times
         flat = n * num_frames
         rgb = tok.decode(models.tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side))
         splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
