@@ -61,3 +61,24 @@ def test_bench_scaling_on_forced_host_devices(tmp_path):
     assert result["rows"][0]["scaling_efficiency"] == 1.0
     assert result["loss_check"]["max_abs_diff"] < 1e-4
     assert result["restore"]["on_cpu_max_abs_diff"] == 0.0 and result["restore"]["on_one_device_max_abs_diff"] == 0.0
+
+
+def test_bench_generate_with_a_shared_prompt_times_both_prefills():
+    """bench_world_model's planner case: one prompt in every row, the cached call prefilling every
+    row and once; both give the uncached call's tokens (fp32 tiny config)."""
+    import numpy as np
+
+    from bench.bench_world_model import bench_generate
+    from chronodreamer_jax.model import WorldModelConfig
+
+    cfg = WorldModelConfig.tiny()
+    rows = [bench_generate(cfg, 3, 2, 2, 2, cached, 0, 1, shared_prompt=shared)
+            for cached, shared in ((False, False), (True, False), (True, "auto"))]
+    assert [r["status"] for r in rows] == ["ok"] * 3, [r["status"] for r in rows]
+    assert [r["prefill"] for r in rows] == ["every row", "every row", "once (auto)"]
+    assert all(r["ms"] > 0 for r in rows)
+    for r in rows[1:]:
+        np.testing.assert_array_equal(r["_tokens"], rows[0]["_tokens"])
+    assert not np.array_equal(rows[0]["_tokens"][0], rows[0]["_tokens"][1])  # the rows' futures differ
+    distinct = bench_generate(cfg, 3, 2, 2, 2, True, 0, 1)
+    assert "prefill" not in distinct and distinct["status"] == "ok"
