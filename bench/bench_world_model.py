@@ -356,7 +356,7 @@ def main(args) -> dict:
     for variant in args.variants.split(","):
         ok = [r for r in result["generate"] if r["status"] == "ok" and r["variant"] == variant]
         uncached = next((r for r in ok if not r["cached"]), None)
-        for r in (r for r in ok if r["cached"] and uncached is not None):
+        for r in [r for r in ok if r["cached"]] if uncached is not None else []:
             agree = float(np.mean(r["_tokens"] == uncached["_tokens"]))
             r["speedup_vs_uncached"] = round(uncached["ms"] / r["ms"], 2)
             r["token_agreement_vs_uncached"] = round(agree, 4)

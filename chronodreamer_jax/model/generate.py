@@ -15,9 +15,10 @@ taken at the step that unmasks it; joints come from the frame's control token at
 keeps each layer's temporal keys/values of finished frames: spatial attention stays inside a frame
 and temporal attention is causal, so a finished frame's activations never change. The prompt
 frames but the last are run once (prefill; with ``shared_prompt``, for one batch row only and its
-keys/values broadcast to all B, since the planner's N candidates share their history); then, per future frame t, one 2-frame pass runs frame
-t-1 with its final tokens (filling the cache) together with the all-masked frame t (step 0's
-logits), and steps 1..N-1 run frame t alone: N frame-passes per frame instead of N full sequences.
+keys/values broadcast to all B, since the planner's N candidates share their history); then, per
+future frame t, one 2-frame pass runs frame t-1 with its final tokens (filling the cache) together
+with the all-masked frame t (step 0's logits), and steps 1..N-1 run frame t alone: N frame-passes
+per frame instead of N full sequences.
 """
 
 from __future__ import annotations
@@ -219,7 +220,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # A shared prompt is prefilled for one row and its keys/values broadcast: the prefill is
             # Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the planner's paper call).
             def prefill(rows):
-                _, kv = tr.decode_chunk(params, cfg, tr.init_cache(cfg, rows, T_total), prompt_video_BHS[:rows, :-1],
+                _, kv = tr.decode_chunk(params, cfg, cache if rows == B else tr.init_cache(cfg, rows, T_total),
+                                        prompt_video_BHS[:rows, :-1],
                                         actions_BTA[:rows, :Th - 1], joints_BTJ[:rows, :Th - 1], 0,
                                         history_frames=Th, with_heads=False,
                                         contact_tokens_BCS=maybe(lambda c: c[:rows, :Th - 1], contact_BTS))
