@@ -116,14 +116,18 @@ def part_rollout(smoke: bool = False) -> list:
     wm_cfg, tok_cfg = ((WorldModelConfig.tiny().replace(T=16), tok.TokenizerConfig.small()) if smoke
                        else (WorldModelConfig.paper(), tok.TokenizerConfig.paper()))
     models = RolloutModels(init(jax.random.key(0), wm_cfg), wm_cfg, tok.init(jax.random.key(1), tok_cfg), tok_cfg)
-    rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy")
     rng = np.random.default_rng(0)
     hist = jnp.asarray(rng.integers(0, wm_cfg.vocab_size, (8, wm_cfg.S)), jnp.int32)
     joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
     acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
     cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
-    call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
-    return [profile_call("planner rollout: 8 candidates x 8 frames x 2 steps + decode, paper models", call)]
+    profiles = []
+    # Both decoded (the VLM judge's call), then the splats only (the contact and oracle judges').
+    for decode_rgb, what in ((True, "decode RGB + splats"), (False, "decode splats only")):
+        rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb)
+        call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
+        profiles.append(profile_call(f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, paper models", call))
+    return profiles
 
 
 def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:

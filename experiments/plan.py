@@ -178,7 +178,10 @@ def run(args) -> dict:
     models = RolloutModels(params, wm_cfg, tok_params, tok_cfg)
     t_h, t_f = wm_cfg.num_history_frames, wm_cfg.T - wm_cfg.num_history_frames
     planner_cfg = PlannerConfig(num_candidates=args.candidates, horizon=t_f, sampler=args.sampler)
-    rollout, encode_history = make_rollout(models, num_frames=t_f, maskgit_steps=args.maskgit_steps)
+    # Only the VLM judge looks at the predicted RGB; the contact judge (and its calibration) and the
+    # oracle read the splats, so their rollouts leave the video tokens undecoded.
+    rollout, encode_history = make_rollout(models, num_frames=t_f, maskgit_steps=args.maskgit_steps,
+                                           decode_rgb=args.judge == "vlm")
     dataset = open_dataset(config["data"]["root"])
     scenarios = [s for s in args.scenarios.split(",") if s] or list(dataset.scenarios)
     unknown = sorted(set(scenarios) - set(SCENARIOS))

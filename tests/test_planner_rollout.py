@@ -86,3 +86,43 @@ def test_rollout_with_one_history_per_candidate_matches_shared_histories():
     assert rollout._cache_size() == before
     with pytest.raises(ValueError, match="per-candidate history_tokens"):
         rollout(key, jnp.stack(hists[:2]), jnp.stack(joints[:2]), jnp.stack(past[:2]), cands)
+
+
+def test_rollout_without_rgb_gives_the_same_splats_and_a_judge_that_needs_rgb_refuses_it():
+    """``decode_rgb=False`` (the contact and oracle judges) returns ``pred_rgb = None`` and the
+    very splats and joints of the full call; plan_step hands the None on, the contact judge scores
+    it like the full call, and the VLM judge names what is missing."""
+    import pytest
+
+    from chronodreamer_jax.planner import Candidates, ContactJudge, PlannerConfig, VLMJudge, judge_needs_rgb, plan_step
+    from chronodreamer_jax.planner.closed_loop import OracleJudge
+
+    models = _models()
+    full, encode_history = make_rollout(models, num_frames=3, unmask_mode="greedy")
+    lean, _ = make_rollout(models, num_frames=3, unmask_mode="greedy", decode_rgb=False)
+    rng = np.random.default_rng(3)
+    hist = encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8))
+    args = (jax.random.PRNGKey(5), hist, jnp.asarray(rng.normal(size=(2, 4)), jnp.float32),
+            jnp.asarray(rng.uniform(-1, 1, (2, 3)), jnp.float32), jnp.asarray(rng.uniform(-1, 1, (4, 3, 3)), jnp.float32))
+    rgb, splat, q = full(*args)
+    none, splat_lean, q_lean = lean(*args)
+    assert none is None and rgb.shape == splat_lean.shape == (4, 3, 32, 32, 3)
+    np.testing.assert_array_equal(np.asarray(splat_lean), np.asarray(splat))
+    np.testing.assert_array_equal(np.asarray(q_lean), np.asarray(q))
+
+    history_rgb = np.zeros((2, 32, 32, 3), np.uint8)
+    judge = ContactJudge(threshold=float(np.median(np.asarray(splat)[..., 0].mean(axis=(1, 2, 3)))))
+    cfg = PlannerConfig(num_candidates=4, horizon=3)
+    nominal = np.zeros((3, 3), np.float32)
+    by_full = plan_step(jax.random.PRNGKey(6), nominal, lambda k, c: full(k, *args[1:4], c)[:2], judge, history_rgb, cfg)
+    by_lean = plan_step(jax.random.PRNGKey(6), nominal, lambda k, c: lean(k, *args[1:4], c)[:2], judge, history_rgb, cfg)
+    np.testing.assert_array_equal(by_lean.verdicts[0].score, by_full.verdicts[0].score)
+    assert (by_lean.retreat, by_lean.chosen) == (by_full.retreat, by_full.chosen)
+
+    assert not judge_needs_rgb(judge) and not judge_needs_rgb(OracleJudge(sim=None))
+    assert judge_needs_rgb(VLMJudge(url="http://127.0.0.1:9", model="m"))
+    assert judge_needs_rgb(lambda candidates: None)  # a judge that does not say gets the RGB
+    with pytest.raises(ValueError, match="decode_rgb=True"):
+        VLMJudge(url="http://127.0.0.1:9", model="m")(Candidates(history_rgb, None, np.asarray(splat)))
+    with pytest.raises(ValueError, match=r"pred_rgb \(or None\)"):
+        Candidates(history_rgb, np.zeros((4, 3, 32, 32)), np.asarray(splat))

@@ -171,6 +171,7 @@ class OracleJudge:
 
     sim: SimFunctions
     state: tuple | None = None
+    needs_rgb = False  # it replays the actions, it looks at no prediction
 
     def __call__(self, candidates: Candidates) -> Verdict:
         if self.state is None or candidates.actions is None:

@@ -41,7 +41,8 @@ class Candidates:
 
     Attributes:
       history_rgb: ``(T_h, H, W, 3)`` uint8 ego frames the prediction was prompted with.
-      pred_rgb: ``(N, T_f, H, W, 3)`` predicted ego RGB, float in ``[0, 1]`` or uint8.
+      pred_rgb: ``(N, T_f, H, W, 3)`` predicted ego RGB, float in ``[0, 1]`` or uint8; or None when
+        the rollout did not decode it (for a judge whose ``needs_rgb`` is False).
       pred_splat: ``(N, T_f, H, W, 3)`` predicted contact splats, float in ``[0, 1]`` or uint8.
       actions: ``(N, T_f, 3)`` the candidates' commands (for judges that need them, e.g. the oracle).
     """
@@ -52,20 +53,21 @@ class Candidates:
     actions: np.ndarray | None = None
 
     def __post_init__(self):
-        n = len(self.pred_rgb)
-        if np.ndim(self.history_rgb) != 4 or np.ndim(self.pred_rgb) != 5 or np.ndim(self.pred_splat) != 5:
+        n = len(self.pred_splat)
+        rgb_ok = self.pred_rgb is None or np.ndim(self.pred_rgb) == 5
+        if np.ndim(self.history_rgb) != 4 or not rgb_ok or np.ndim(self.pred_splat) != 5:
             raise ValueError(
-                "Candidates need history_rgb (T_h,H,W,3), pred_rgb and pred_splat (N,T_f,H,W,3); got "
+                "Candidates need history_rgb (T_h,H,W,3), pred_rgb (or None) and pred_splat (N,T_f,H,W,3); got "
                 f"{np.shape(self.history_rgb)}, {np.shape(self.pred_rgb)}, {np.shape(self.pred_splat)}"
             )
-        if np.shape(self.pred_splat)[:2] != np.shape(self.pred_rgb)[:2]:
+        if self.pred_rgb is not None and np.shape(self.pred_splat)[:2] != np.shape(self.pred_rgb)[:2]:
             raise ValueError(f"pred_splat {np.shape(self.pred_splat)} and pred_rgb {np.shape(self.pred_rgb)} differ in (N, T_f)")
         if self.actions is not None and len(self.actions) != n:
             raise ValueError(f"actions has {len(self.actions)} candidates, predictions have {n}")
 
     @property
     def num(self) -> int:
-        return len(self.pred_rgb)
+        return len(self.pred_splat)
 
 
 @dataclasses.dataclass
@@ -85,6 +87,13 @@ class Verdict:
 
 class Judge(Protocol):
     def __call__(self, candidates: Candidates) -> Verdict: ...
+
+
+def judge_needs_rgb(judge) -> bool:
+    """Whether ``judge`` looks at the predicted RGB (its ``needs_rgb``; True for a judge that does not
+    say, so that an unknown judge always gets it). A rollout for one that does not can skip
+    decoding the predicted video tokens (``make_rollout(..., decode_rgb=False)``)."""
+    return bool(getattr(judge, "needs_rgb", True))
 
 
 def contact_scores(pred_splat, detector: ContactEventDetector | None = None) -> np.ndarray:
@@ -116,6 +125,7 @@ class ContactJudge:
 
     threshold: float = 1e-3
     detector: ContactEventDetector | None = None
+    needs_rgb = False  # it reads the predicted contact splats only
 
     def __call__(self, candidates: Candidates) -> Verdict:
         scores = contact_scores(candidates.pred_splat, self.detector)
@@ -262,6 +272,7 @@ class VLMJudge:
     on_invalid: str = "unsafe"
     unsafe_confidence: float = 0.0
     max_tokens: int = 300
+    needs_rgb = True  # the second image of the paper's prompt is the predicted RGB
 
     def __post_init__(self):
         if self.on_invalid not in ("unsafe", "safe"):
@@ -321,6 +332,8 @@ class VLMJudge:
         return {"ok": False, "unsafe": self.on_invalid == "unsafe", "score": 0.5, "error": error, "raw": raw}
 
     def __call__(self, candidates: Candidates) -> Verdict:
+        if candidates.pred_rgb is None:
+            raise ValueError("VLMJudge needs the predicted RGB: build the rollout with make_rollout(..., decode_rgb=True)")
         details = [self.judge_one(candidates.history_rgb, candidates.pred_rgb[i], candidates.pred_splat[i])
                    for i in range(candidates.num)]
         return Verdict(unsafe=np.array([d["unsafe"] for d in details], bool),
@@ -333,6 +346,7 @@ class ScriptedJudge:
 
     verdicts: Sequence[Sequence[bool]]
     calls: int = 0
+    needs_rgb = False
 
     def __call__(self, candidates: Candidates) -> Verdict:
         unsafe = np.asarray(self.verdicts[min(self.calls, len(self.verdicts) - 1)], bool)

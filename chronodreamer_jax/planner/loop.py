@@ -117,7 +117,8 @@ def plan_step(key, nominal_TA, rollout: RolloutFn, judge: Judge, history_rgb, cf
       key: PRNG key.
       nominal_TA: ``(T_f, A)`` the nominal command sequence (e.g. the joystick's).
       rollout: ``rollout(key, candidates (N, T_f, A)) -> (pred_rgb, pred_splat)`` of shapes
-        ``(N, T_f, H, W, 3)``: the world model's prediction, one compiled call per attempt.
+        ``(N, T_f, H, W, 3)``: the world model's prediction, one compiled call per attempt
+        (``pred_rgb`` may be None for a judge that does not read it).
       judge: a :class:`~chronodreamer_jax.planner.judges.Judge`.
       history_rgb: ``(T_h, H, W, 3)`` uint8, the frames the rollout was prompted with.
       cfg: :class:`PlannerConfig`.
@@ -133,8 +134,8 @@ def plan_step(key, nominal_TA, rollout: RolloutFn, judge: Judge, history_rgb, cf
         pred_rgb, pred_splat = jax.block_until_ready(rollout(k_roll, cands))
         t1 = time.perf_counter()
         cands_np = np.asarray(cands)
-        verdict: Verdict = judge(Candidates(np.asarray(history_rgb), np.asarray(pred_rgb), np.asarray(pred_splat),
-                                            cands_np))
+        verdict: Verdict = judge(Candidates(np.asarray(history_rgb), None if pred_rgb is None else np.asarray(pred_rgb),
+                                            np.asarray(pred_splat), cands_np))
         timing["rollout"] += t1 - t0
         timing["judge"] += time.perf_counter() - t1
         verdicts.append(verdict)

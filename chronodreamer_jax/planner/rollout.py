@@ -34,7 +34,7 @@ class RolloutModels:
 
 
 def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int = 2, temperature: float = 0.0,
-                 unmask_mode: str = "random"):
+                 unmask_mode: str = "random", decode_rgb: bool = True):
     """A jitted ``rollout(key, history_tokens (T_h,S), history_joints (T_h,J), history_actions (T_h,A),
     candidates (N,T_f,A), history_contact_tokens (T_h,S) = None) -> (pred_rgb (N,T_f,H,W,3), pred_splat
     (N,T_f,H,W,3), pred_joints (N,T_f,J))`` with images in ``[0, 1]``, plus ``encode_history(frames
@@ -44,7 +44,11 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     The history arrays may instead carry the candidates' axis, ``(N,T_h,...)``: one history per
     candidate. The planner passes its one history broadcast to N and the judge's calibration N
     different dataset windows, so both are one compile (the shapes are what jit keys on); the
-    world model finds the planner's rows equal on device and runs their prompt frames once."""
+    world model finds the planner's rows equal on device and runs their prompt frames once.
+
+    ``decode_rgb=False`` leaves the predicted video tokens undecoded and returns ``pred_rgb = None``:
+    the contact and oracle judges never look at the predicted RGB, and its decoding is half of the
+    tokenizer's share of the call (the VLM judge needs it: see ``judge_needs_rgb``)."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
@@ -72,10 +76,13 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
                           if cfg.contact_input else None,  # a contact-blind model reads none
                           shared_prompt="auto")  # the planner's one history is prefilled once, not N times
         flat = n * num_frames
-        rgb = tok.decode(models.tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side))
         splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
-        shape = (n, num_frames) + rgb.shape[1:]
-        return rgb.reshape(shape), splat.reshape(shape), out["joints"]
+        shape = (n, num_frames) + splat.shape[1:]
+        rgb = None
+        if decode_rgb:
+            rgb = tok.decode(models.tok_params, models.tok_cfg,
+                             out["video_tokens"].reshape(flat, side, side)).reshape(shape)
+        return rgb, splat.reshape(shape), out["joints"]
 
     @jax.jit
     def encode_history(frames_HHW3):
