@@ -108,10 +108,12 @@ def part_generate(scan_layers: bool, smoke: bool = False) -> list:
 def part_rollout(smoke: bool = False) -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
     frames x 2 MaskGIT steps, cached generate plus tokenizer decoding of the 64 RGB and 64 contact
-    frames, paper world model and paper tokenizer (random weights: the speed does not depend on them)."""
+    frames; the contact judge's call decoding the splats only; and that one compiled with the
+    loops in CUDA graphs. Paper world model and paper tokenizer (random weights: the speed does
+    not depend on them)."""
     from chronodreamer_jax import tokenizer as tok
     from chronodreamer_jax.model import WorldModelConfig, init
-    from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
+    from chronodreamer_jax.planner.rollout import GPU_COMMAND_BUFFERS, RolloutModels, make_rollout
 
     wm_cfg, tok_cfg = ((WorldModelConfig.tiny().replace(T=16), tok.TokenizerConfig.small()) if smoke
                        else (WorldModelConfig.paper(), tok.TokenizerConfig.paper()))
@@ -121,12 +123,28 @@ def part_rollout(smoke: bool = False) -> list:
     joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
     acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
     cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
-    profiles = []
-    # Both decoded (the VLM judge's call), then the splats only (the contact and oracle judges').
-    for decode_rgb, what in ((True, "decode RGB + splats"), (False, "decode splats only")):
-        rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb)
+    profiles, splats = [], []
+    # Both decoded (the VLM judge's call), then the splats only (the contact and oracle judges'),
+    # then that with the loops in CUDA graphs (GPU_COMMAND_BUFFERS, for this compile only).
+    variants = ((True, None, "decode RGB + splats"), (False, None, "decode splats only"),
+                (False, GPU_COMMAND_BUFFERS, "decode splats only, command buffers"))
+    for decode_rgb, options, what in variants:
+        label = f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, paper models"
+        rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb,
+                                  compiler_options=options)
         call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
-        profiles.append(profile_call(f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, paper models", call))
+        try:
+            profiles.append(profile_call(label, call))
+        except Exception as exc:  # noqa: BLE001 - a variant that fails to compile must not cost the others
+            print(f"\n== {label}: failed: {type(exc).__name__}: {str(exc)[:300]}")
+            profiles.append({"label": label, "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
+            continue
+        if not decode_rgb:
+            splats.append(np.asarray(call()[1]))
+    if len(splats) == 2:  # the same program either way: the graphs change launches, not results
+        diff = float(np.max(np.abs(splats[0] - splats[1])))
+        print(f"command buffers vs not: max |splat difference| {diff:.3g}")
+        profiles[-1]["max_abs_splat_difference"] = diff
     return profiles
 
 

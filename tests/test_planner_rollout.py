@@ -126,3 +126,23 @@ def test_rollout_without_rgb_gives_the_same_splats_and_a_judge_that_needs_rgb_re
         VLMJudge(url="http://127.0.0.1:9", model="m")(Candidates(history_rgb, None, np.asarray(splat)))
     with pytest.raises(ValueError, match=r"pred_rgb \(or None\)"):
         Candidates(history_rgb, np.zeros((4, 3, 32, 32)), np.asarray(splat))
+
+
+def test_rollout_compiler_options_reach_its_compile():
+    """``compiler_options`` are the rollout's own XLA options: the GPU command-buffer set compiles
+    on the CPU (which ignores it) to the same splats, and a misspelt option names itself."""
+    import pytest
+
+    from chronodreamer_jax.planner.rollout import GPU_COMMAND_BUFFERS
+
+    models = _models()
+    plain, encode_history = make_rollout(models, num_frames=2, unmask_mode="greedy", decode_rgb=False)
+    graphs, _ = make_rollout(models, num_frames=2, unmask_mode="greedy", decode_rgb=False,
+                             compiler_options=GPU_COMMAND_BUFFERS)
+    rng = np.random.default_rng(4)
+    args = (jax.random.PRNGKey(1), encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)),
+            jnp.zeros((2, 4)), jnp.zeros((2, 3)), jnp.asarray(rng.uniform(-1, 1, (2, 2, 3)), jnp.float32))
+    np.testing.assert_array_equal(np.asarray(graphs(*args)[1]), np.asarray(plain(*args)[1]))
+    bad, _ = make_rollout(models, num_frames=2, compiler_options={"xla_gpu_enable_command_bufer": "FUSION"})
+    with pytest.raises(Exception, match="xla_gpu_enable_command_bufer"):
+        bad(*args)

@@ -12,12 +12,21 @@ J = joints, A = action dimension, H, W = image size.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 
 from chronodreamer_jax import model as wm
 from chronodreamer_jax import tokenizer as tok
+
+# XLA options that put the rollout's frame and MaskGIT loops (while loops and conditionals
+# included) into CUDA graphs: a planner-sized paper-config call launches ~13,000 small kernels
+# (eleventh session's profile). GPU options only: the CPU compiler accepts and ignores them.
+GPU_COMMAND_BUFFERS = {
+    "xla_gpu_enable_command_buffer": "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE",
+    "xla_gpu_graph_min_graph_size": 1,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +43,7 @@ class RolloutModels:
 
 
 def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int = 2, temperature: float = 0.0,
-                 unmask_mode: str = "random", decode_rgb: bool = True):
+                 unmask_mode: str = "random", decode_rgb: bool = True, compiler_options: dict | None = None):
     """A jitted ``rollout(key, history_tokens (T_h,S), history_joints (T_h,J), history_actions (T_h,A),
     candidates (N,T_f,A), history_contact_tokens (T_h,S) = None) -> (pred_rgb (N,T_f,H,W,3), pred_splat
     (N,T_f,H,W,3), pred_joints (N,T_f,J))`` with images in ``[0, 1]``, plus ``encode_history(frames
@@ -48,13 +57,15 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
 
     ``decode_rgb=False`` leaves the predicted video tokens undecoded and returns ``pred_rgb = None``:
     the contact and oracle judges never look at the predicted RGB, and its decoding is half of the
-    tokenizer's share of the call (the VLM judge needs it: see ``judge_needs_rgb``)."""
+    tokenizer's share of the call (the VLM judge needs it: see ``judge_needs_rgb``).
+    ``compiler_options``: XLA options for the rollout's compile only (``jax.jit``'s), e.g.
+    :data:`GPU_COMMAND_BUFFERS`; an unknown option or value raises at the first call."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=compiler_options)
     def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
                 history_contact_tokens_HS=None):
         # (None or not is part of the jit signature: this check runs while tracing.)
