@@ -32,7 +32,7 @@ want wm_shared && TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul
 # 0b. The whole planning step without the judge (that generate plus the paper tokenizer decoding
 #     64 RGB and 64 contact frames, then the contact judge's call decoding the 64 contact frames
 #     only): issue 7's <= 100 ms (name rollout).
-want rollout && TAIL=40 run timeout 240 python3 -m bench.profile_gpu --parts rollout --out "$out"
+want rollout && TAIL=40 run timeout 300 python3 -m bench.profile_gpu --parts rollout --out "$out"
 # 3c. Cached generate with the while loops of the frame and MaskGIT scans inside CUDA graphs
 #     (command buffers with WHILE and CONDITIONAL added to XLA's default kinds): the profile of the
 #     eleventh session counted ~13,000 kernels per call, so launches may be a good part of its
