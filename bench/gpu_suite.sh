@@ -72,6 +72,8 @@ want sim && TAIL=4 run timeout 140 python3 -m bench.bench_sim --scenarios flashl
 want profile && TAIL=70 run timeout 170 python3 -m bench.profile_gpu --parts rollout,generate,train --out "$out"
 # 6. The training loop (experiments.train: data loading, logging, a checkpoint) vs the bare step
 #    of wm_train at the same batch (issue 6: within 10%); synthetic tokens, no dataset needed.
+#    The paper training config has lean activations (since the twenty-first session):
+#    compare with wm_train_lean.json's einsum row.
 if want train_loop; then
   TAIL=6 run timeout 150 python3 -m experiments.train --config paper --set data.source=synthetic \
     --set train.steps=60 --set train.log_every=10 --set train.ckpt_every=30 --out /tmp/train_loop

@@ -12,6 +12,7 @@ from chronodreamer_jax.data.windows import (
     LoaderConfig, TokenDataError, TokenStream, WindowLoader, evenly_spaced, non_overlapping_windows,
     synthetic_streams, window_batch, window_starts,
 )
+from chronodreamer_jax import model as wm
 from experiments import train as train_mod
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -189,6 +190,15 @@ def test_step_prior_pretraining_runs_before_the_first_step_and_resumes_exactly(t
     bad = _tiny_config(steps=1, step_prior_epochs=1)
     with pytest.raises(ValueError, match="step_prior_epochs needs a model with model.step_prior"):
         train_mod.train(bad, str(tmp_path / "bad"), progress=False)
+
+
+def test_paper_training_config_uses_lean_activations_and_the_cpu_configs_do_not():
+    # The custom-VJP LayerNorm/GELU: faster on an H100 at the paper config, slower on the 2-core CPU.
+    paper = train_mod.build_model_config(train_mod.build_config("paper"))
+    assert paper.lean_activations and paper.remat and paper == wm.WorldModelConfig.paper(remat=True, lean_activations=True)
+    for name in ("demo", "tiny"):
+        assert not train_mod.build_model_config(train_mod.build_config(name)).lean_activations
+    assert not train_mod.build_model_config(train_mod.build_config("paper", ["model.lean_activations=false"])).lean_activations
 
 
 def test_unknown_override_is_an_error():

@@ -46,7 +46,10 @@ PAPER = {
     # activations at batch 4 and 104 GiB at batch 8; with it, 9.4 GiB at batch 16, and the step is
     # faster per token (an H100: 303k tokens/s at batch 4 without, 421k at batch 16 with;
     # docs/benchmarks.md, sixth session).
-    "model": {"preset": "paper", **_MODEL_FIELDS_NONE, "remat": True},
+    # The LayerNorms and GELU through custom VJPs that keep only their inputs (the same functions
+    # and gradients): an H100, batch 16 with remat, 421k -> 459k tokens/s and 9.4 -> 8.3 GiB
+    # (docs/benchmarks.md, eleventh session).
+    "model": {"preset": "paper", **_MODEL_FIELDS_NONE, "remat": True, "lean_activations": True},
     "optim": {"lr": 3e-4, "warmup_steps": 500, "min_lr_ratio": 0.1, "weight_decay": 0.05, "b1": 0.9,
               "b2": 0.95, "grad_clip": 1.0},
     "train": {"steps": 20000, "batch_size": 16, "seed": 0, "log_every": 50, "ckpt_every": 1000,
@@ -58,7 +61,8 @@ PAPER = {
 
 # The demo: a small model on the demo dataset (64x64 frames -> 8x8 tokens), minutes on a CPU.
 DEMO = copy.deepcopy(PAPER)
-DEMO["model"].update(preset="paper", remat=None, num_layers=4, d_model=128, num_heads=4, d_ff=512, T=8, S=64,
+DEMO["model"].update(preset="paper", remat=None, lean_activations=None,  # (10% slower on the 2-core CPU)
+                     num_layers=4, d_model=128, num_heads=4, d_ff=512, T=8, S=64,
                      num_history_frames=4, dtype="float32",
                      # Copy-friendly initialisation for a 600-step CPU budget (docs/results.md, third
                      # session): a tied video head, identity temporal value/output projections,
@@ -97,7 +101,7 @@ DEMO["data"].update(prefetch=2, holdout_every=4, contact_oversample=1.0)
 
 # Synthetic tokens with the tiny model: seconds on a CPU (tests, smoke runs).
 TINY = copy.deepcopy(PAPER)
-TINY["model"].update(preset="tiny", remat=None)
+TINY["model"].update(preset="tiny", remat=None, lean_activations=None)
 TINY["optim"].update(lr=3e-3, warmup_steps=5, weight_decay=0.0)
 TINY["train"].update(steps=30, batch_size=8, log_every=5, ckpt_every=10)
 TINY["data"].update(source="synthetic", prefetch=2, holdout_every=0, synthetic_vocab=256)
