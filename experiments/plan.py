@@ -31,7 +31,7 @@ from chronodreamer_jax import viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data.windows import streams_from_dataset, window_starts
 from chronodreamer_jax.planner.closed_loop import ClosedLoopConfig, OracleJudge, run_episode, sim_functions
-from chronodreamer_jax.planner.judges import ContactJudge, VLMJudge, contact_scores
+from chronodreamer_jax.planner.judges import ContactJudge, VLMJudge, contact_scores, judge_needs_rgb
 from chronodreamer_jax.planner.loop import PlannerConfig
 from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
@@ -178,10 +178,13 @@ def run(args) -> dict:
     models = RolloutModels(params, wm_cfg, tok_params, tok_cfg)
     t_h, t_f = wm_cfg.num_history_frames, wm_cfg.T - wm_cfg.num_history_frames
     planner_cfg = PlannerConfig(num_candidates=args.candidates, horizon=t_f, sampler=args.sampler)
+    judge_class = {"contact": ContactJudge, "vlm": VLMJudge, "oracle": OracleJudge}.get(args.judge)
+    if judge_class is None:
+        raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
     # Only the VLM judge looks at the predicted RGB; the contact judge (and its calibration) and the
     # oracle read the splats, so their rollouts leave the video tokens undecoded.
     rollout, encode_history = make_rollout(models, num_frames=t_f, maskgit_steps=args.maskgit_steps,
-                                           decode_rgb=args.judge == "vlm")
+                                           decode_rgb=judge_needs_rgb(judge_class))
     dataset = open_dataset(config["data"]["root"])
     scenarios = [s for s in args.scenarios.split(",") if s] or list(dataset.scenarios)
     unknown = sorted(set(scenarios) - set(SCENARIOS))
@@ -193,8 +196,6 @@ def run(args) -> dict:
                "scenarios": {}}
     if args.judge == "vlm":
         judge = VLMJudge(url=args.judge_url, model=args.judge_model)
-    elif args.judge not in ("oracle", "contact"):
-        raise ValueError(f"--judge must be contact, vlm or oracle, got {args.judge!r}")
 
     def rollout_factory(rgb_hist, q_hist, a_hist, splat_hist):
         # One history per candidate, as the calibration's windows come: the same compiled rollout.
