@@ -24,9 +24,15 @@ install_wheels
 log="$out/suite.log"
 run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep -v "^[a-z_]*[0-9]* *[0-9.]* *[0-9.]* *[0-9.]*%$" | tail -"${TAIL:-10}"; }
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
+# 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2). First: the
+#    last figure issue 2 waits for.
+#    The Pallas/Triton kernel (one program per output block, each pixel written once) beside the
+#    scatter default, with a few block shapes and warp counts.
+want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
+  --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-64x128-w8 --out "$out/splat.json"
 # 0. The planner's generate call (one history, 8 candidates): the cached call prefilling every row
 #    against the default, which finds the rows equal and prefills one (issue 7; not in the default
-#    PARTS: name wm_shared). First: the newest change.
+#    PARTS: name wm_shared).
 want wm_shared && TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul-size 0 --shared-prompt \
   --out "$out/wm_generate_shared.json"
 # 0b. The whole planning step without the judge (that generate plus the paper tokenizer decoding
@@ -39,11 +45,6 @@ want rollout && TAIL=40 run timeout 300 python3 -m bench.profile_gpu --parts rol
 #     200 ms (not in the default PARTS: name wm_cmdbuf). The planner's call (--shared-prompt).
 want wm_cmdbuf && XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
   TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul-size 0 --shared-prompt --out "$out/wm_generate_cmdbuf.json"
-# 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2).
-#    The Pallas/Triton kernel (one program per output block, each pixel written once) beside the
-#    scatter default, with a few block shapes and warp counts.
-want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
-  --methods auto,pallas,pallas-16x128,pallas-32x64,pallas-64x128-w8 --out "$out/splat.json"
 # 2. World model, paper config: train step, cuDNN spatial attention padded to 1088 (its training
 #    kernels refuse 1025), remat (without it batch 8 needs 104 GiB): the sixth session's best
 #    (421k tokens/s at batch 16 on an H100) against lean activations and the reduce temporal
