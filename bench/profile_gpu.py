@@ -109,7 +109,8 @@ def part_rollout(smoke: bool = False) -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
     frames x 2 MaskGIT steps, cached generate plus tokenizer decoding of the 64 RGB and 64 contact
     frames; the contact judge's call decoding the splats only; and that one compiled with the
-    loops in CUDA graphs. Paper world model and paper tokenizer (random weights: the speed does
+    loops in CUDA graphs. Each splats-only call is also timed as issue 7's whole planning step
+    (:func:`time_plan_step`). Paper world model and paper tokenizer (random weights: the speed does
     not depend on them)."""
     from chronodreamer_jax import tokenizer as tok
     from chronodreamer_jax.model import WorldModelConfig, init
@@ -141,11 +142,38 @@ def part_rollout(smoke: bool = False) -> list:
             continue
         if not decode_rgb:
             splats.append(np.asarray(call()[1]))
+            profiles.append(time_plan_step(rollout, hist, joints, acts, f"{label}: plan_step with the contact judge"))
     if len(splats) == 2:  # the same program either way: the graphs change launches, not results
         diff = float(np.max(np.abs(splats[0] - splats[1])))
         print(f"command buffers vs not: max |splat difference| {diff:.3g}")
-        profiles[-1]["max_abs_splat_difference"] = diff
+        profiles.append({"label": "command buffers vs not: max |splat difference|", "max_abs_splat_difference": diff})
     return profiles
+
+
+def time_plan_step(rollout, hist, joints, acts, label: str, steps: int = 5) -> dict:
+    """Wall ms of issue 7's whole planning step (``planner.plan_step``: sample 8 candidates, the
+    rollout, the predictions copied to the host, the contact judge's red-mass scores; one round,
+    the judge accepting every candidate), the median of ``steps`` steps after a warm-up."""
+    from chronodreamer_jax.planner import ContactJudge, PlannerConfig, plan_step
+
+    n, t_f = 8, 8
+    cfg = PlannerConfig(num_candidates=n, horizon=t_f)
+    judge = ContactJudge(threshold=float("inf"))
+    history_rgb = np.zeros((hist.shape[0], 8, 8, 3), np.uint8)  # the contact judge never reads it
+    roll = lambda key, cands: rollout(key, hist, joints, acts, cands)[:2]  # noqa: E731
+    nominal = np.zeros((t_f, acts.shape[-1]), np.float32)
+    times = []
+    for i in range(steps + 1):
+        decision = plan_step(jax.random.key(10 + i), nominal, roll, judge, history_rgb, cfg)
+        times.append(decision.seconds)
+    step_ms = [1e3 * t["step"] for t in times[1:]]
+    rollout_ms = [1e3 * t["rollout"] for t in times[1:]]
+    judge_ms = [1e3 * t["judge"] for t in times[1:]]
+    row = {"label": label, "wall_ms": round(float(np.median(step_ms)), 3),
+           "rollout_ms": round(float(np.median(rollout_ms)), 3), "judge_and_copy_ms": round(float(np.median(judge_ms)), 3)}
+    print(f"\n== {label}: {row['wall_ms']:.2f} ms per step (rollout {row['rollout_ms']:.2f} ms, copy to host "
+          f"and judge {row['judge_and_copy_ms']:.2f} ms; median of {steps})")
+    return row
 
 
 def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:
