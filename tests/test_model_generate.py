@@ -272,3 +272,36 @@ def test_shared_prompt_true_checks_the_rows(params):
         generate(params, CFG, v, j, a, jax.random.key(0), num_frames=2, shared_prompt=True)
     with pytest.raises(ValueError, match="shared_prompt must be"):
         generate(params, CFG, v, j, a, jax.random.key(0), num_frames=2, shared_prompt="yes")
+
+
+def test_decode_chunk_heads_from_gives_the_later_frames_outputs_of_the_whole_chunk():
+    """``heads_from=1`` (generate's two-frame passes) runs the heads on the chunk's second frame
+    only: the same logits and joints as the heads over both frames, sliced, and the same cache
+    keys/values; with a copy-prior model the copy sources are those of the headed frames."""
+    from chronodreamer_jax.model import transformer as tr
+
+    cfg = CFG.replace(T=6, copy_prior=True, contact_input=True)
+    p = init(jax.random.key(3), cfg)
+    rng = np.random.default_rng(7)
+    B, C, t0 = 2, 2, 3
+    video = rng.integers(0, cfg.vocab_size, (B, t0 + C, cfg.S)).astype(np.int32)
+    contact = rng.integers(0, cfg.vocab_size, (B, t0 + C, cfg.S)).astype(np.int32)
+    actions = rng.normal(size=(B, t0 + C, cfg.action_dim)).astype(np.float32)
+    joints = rng.normal(size=(B, t0 + C, cfg.num_joints)).astype(np.float32)
+    cache = tr.init_cache(cfg, B, cfg.T)
+    _, kv = tr.decode_chunk(p, cfg, cache, video[:, :t0], actions[:, :t0], joints[:, :t0], 0, history_frames=t0,
+                            with_heads=False, contact_tokens_BCS=contact[:, :t0])
+    cache = tr.write_cache(cache, kv, 0)
+    copy = tr.copy_sources(cfg, video, contact, history_frames=t0, actions_BTA=actions)
+    chunk = lambda a: a[:, t0:]  # noqa: E731
+    full, kv_full = tr.decode_chunk(p, cfg, cache, chunk(video), chunk(actions), chunk(joints), t0,
+                                    history_frames=t0, contact_tokens_BCS=chunk(contact),
+                                    copy_BCS=jax.tree_util.tree_map(chunk, copy))
+    later, kv_later = tr.decode_chunk(p, cfg, cache, chunk(video), chunk(actions), chunk(joints), t0,
+                                      history_frames=t0, heads_from=1, contact_tokens_BCS=chunk(contact),
+                                      copy_BCS=jax.tree_util.tree_map(lambda a: a[:, t0 + 1:], copy))
+    assert later["video_logits"].shape == (B, 1, cfg.S, cfg.num_factored_vocabs, cfg.factored_vocab_size)
+    for name in ("video_logits", "contact_logits", "joints"):
+        np.testing.assert_allclose(np.asarray(later[name]), np.asarray(full[name][:, 1:]), rtol=1e-5, atol=1e-5)
+    for name in ("k", "v"):
+        np.testing.assert_array_equal(np.asarray(kv_later[name]), np.asarray(kv_full[name]))

@@ -257,18 +257,15 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # One 2-frame pass: frame t-1 with its final tokens (its keys/values go into the cache)
             # and frame t fully masked (step 0's logits: that input does not depend on any sample).
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
-            # (frame t-1's own logits are discarded: its copy sources are left "none".)
-            copy_B2S = jax.tree_util.tree_map(lambda a: jnp.concatenate([jnp.full_like(a, -1), a], axis=1),
-                                              copy_of(prev_BS[:, None], prev2_BS[:, None], t))  # (None stays None)
-            outputs, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
-                                          two_slice(joints_BTJ, t), t - 1, history_frames=Th,
-                                          contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
-                                          copy_BCS=copy_B2S)
+            copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
+            # The heads run on frame t only: frame t-1 is in the pass for its keys and values.
+            first, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
+                                        two_slice(joints_BTJ, t), t - 1, history_frames=Th, heads_from=1,
+                                        contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
+                                        copy_BCS=copy_B1S)
             cache = tr.write_cache(cache, {n: a[:, :, :1] for n, a in kv.items()}, t - 1)
-            first = jax.tree_util.tree_map(lambda a: a[:, 1:], outputs)
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
-            copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,

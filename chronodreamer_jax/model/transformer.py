@@ -962,11 +962,14 @@ def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
-                 *, history_frames, with_heads=True, contact_tokens_BCS=None, copy_BCS=None):
+                 *, history_frames, with_heads=True, heads_from=0, contact_tokens_BCS=None, copy_BCS=None):
     """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
 
-    ``copy_BCS``: the chunk's ``copy_sources`` (they may point before ``t0``, so the caller gives
-    them); needed with ``cfg.copy_prior`` and ``with_heads``.
+    ``heads_from``: the heads run on the chunk's frames ``heads_from..C-1`` only (the outputs then
+    have ``C - heads_from`` frames): generate's two-frame passes need the logits of their second
+    frame alone, and the heads act on each frame by itself, so the others' would be thrown away.
+    ``copy_BCS``: the ``copy_sources`` of those frames (they may point before ``t0``, so the
+    caller gives them); needed with ``cfg.copy_prior`` and ``with_heads``.
 
     Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
     keys and values with ``write_cache`` once its tokens are final.
@@ -980,7 +983,7 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
         return x, (k, v)
 
     x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, (cache["k"], cache["v"]))
-    outputs = heads(params, cfg, x_BCPD, copy_BCS) if with_heads else None
+    outputs = heads(params, cfg, x_BCPD[:, heads_from:], copy_BCS) if with_heads else None
     return outputs, {"k": k_L, "v": v_L}
 
 
