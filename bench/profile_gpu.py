@@ -107,9 +107,9 @@ def part_generate(scan_layers: bool, smoke: bool = False) -> list:
 
 def part_rollout(smoke: bool = False) -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
-    frames x 2 MaskGIT steps, cached generate plus tokenizer decoding of the 64 RGB and 64 contact
-    frames; the contact judge's call decoding the splats only; and that one compiled with the
-    loops in CUDA graphs. Each splats-only call is also timed as issue 7's whole planning step
+    frames x 2 MaskGIT steps, cached generate plus tokenizer decoding: the contact judge's call
+    decoding the 64 contact frames only, that one compiled with the loops in CUDA graphs, and the
+    VLM judge's call decoding the 64 RGB frames too. Each splats-only call is also timed as issue 7's whole planning step
     (:func:`time_plan_step`). Paper world model and paper tokenizer (random weights: the speed does
     not depend on them)."""
     from chronodreamer_jax import tokenizer as tok
@@ -125,12 +125,13 @@ def part_rollout(smoke: bool = False) -> list:
     acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
     cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
     profiles, splats = [], []
-    # Both decoded (the VLM judge's call), then the splats only (the contact and oracle judges'),
-    # then that with the loops in CUDA graphs (GPU_COMMAND_BUFFERS, for this compile only).
-    variants = ((True, None, "decode RGB + splats"), (False, None, "decode splats only"),
-                (False, GPU_COMMAND_BUFFERS, "decode splats only, command buffers"))
+    # The splats only (the contact and oracle judges' call: issue 7's figure), that with the loops
+    # in CUDA graphs (GPU_COMMAND_BUFFERS, for this compile only), then both decoded (the VLM
+    # judge's call). Most wanted first: a call cut short by its timeout keeps the printed rows.
+    variants = ((False, None, "decode splats only"), (False, GPU_COMMAND_BUFFERS, "decode splats only, command buffers"),
+                (True, None, "decode RGB + splats"))
     for decode_rgb, options, what in variants:
-        label = f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, paper models"
+        label = f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, {'tiny (smoke)' if smoke else 'paper'} models"
         rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb,
                                   compiler_options=options)
         call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
