@@ -35,9 +35,9 @@ want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
 #    PARTS: name wm_shared).
 want wm_shared && TAIL=6 run wm 150 --skip-train --variants auto:einsum --matmul-size 0 --shared-prompt \
   --out "$out/wm_generate_shared.json"
-# 0b. The whole planning step without the judge (that generate plus the paper tokenizer decoding
-#     64 RGB and 64 contact frames, then the contact judge's call decoding the 64 contact frames
-#     only): issue 7's <= 100 ms (name rollout).
+# 0b. Issue 7's <= 100 ms (name rollout): that generate plus the paper tokenizer's decoding, as
+#     the contact judge's call (64 contact frames), the same in CUDA graphs (each also timed as the
+#     whole plan_step), then as the VLM judge's (64 RGB frames too).
 want rollout && TAIL=40 run timeout 300 python3 -m bench.profile_gpu --parts rollout --out "$out"
 # 3c. Cached generate with the while loops of the frame and MaskGIT scans inside CUDA graphs
 #     (command buffers with WHILE and CONDITIONAL added to XLA's default kinds): the profile of the

@@ -109,9 +109,9 @@ def part_rollout(smoke: bool = False) -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
     frames x 2 MaskGIT steps, cached generate plus tokenizer decoding: the contact judge's call
     decoding the 64 contact frames only, that one compiled with the loops in CUDA graphs, and the
-    VLM judge's call decoding the 64 RGB frames too. Each splats-only call is also timed as issue 7's whole planning step
-    (:func:`time_plan_step`). Paper world model and paper tokenizer (random weights: the speed does
-    not depend on them)."""
+    VLM judge's call decoding the 64 RGB frames too. Each splats-only call is also timed as issue
+    7's whole planning step (:func:`time_plan_step`). Paper world model and paper tokenizer
+    (random weights: the speed does not depend on them)."""
     from chronodreamer_jax import tokenizer as tok
     from chronodreamer_jax.model import WorldModelConfig, init
     from chronodreamer_jax.planner.rollout import GPU_COMMAND_BUFFERS, RolloutModels, make_rollout
@@ -143,7 +143,8 @@ def part_rollout(smoke: bool = False) -> list:
             continue
         if not decode_rgb:
             splats.append(np.asarray(call()[1]))
-            profiles.append(time_plan_step(rollout, hist, joints, acts, f"{label}: plan_step with the contact judge"))
+            profiles.append(time_plan_step(rollout, hist, joints, acts, cands.shape[:2],
+                                           f"{label}: plan_step with the contact judge"))
     if len(splats) == 2:  # the same program either way: the graphs change launches, not results
         diff = float(np.max(np.abs(splats[0] - splats[1])))
         print(f"command buffers vs not: max |splat difference| {diff:.3g}")
@@ -151,13 +152,14 @@ def part_rollout(smoke: bool = False) -> list:
     return profiles
 
 
-def time_plan_step(rollout, hist, joints, acts, label: str, steps: int = 5) -> dict:
-    """Wall ms of issue 7's whole planning step (``planner.plan_step``: sample 8 candidates, the
+def time_plan_step(rollout, hist, joints, acts, candidates_shape, label: str, steps: int = 5) -> dict:
+    """Wall ms of issue 7's whole planning step (``planner.plan_step``: sample the candidates, the
     rollout, the predictions copied to the host, the contact judge's red-mass scores; one round,
-    the judge accepting every candidate), the median of ``steps`` steps after a warm-up."""
+    the judge accepting every candidate), the median of ``steps`` steps after a warm-up.
+    ``candidates_shape``: ``(N, T_f)`` of the calls the rollout was timed with (no new compile)."""
     from chronodreamer_jax.planner import ContactJudge, PlannerConfig, plan_step
 
-    n, t_f = 8, 8
+    n, t_f = candidates_shape
     cfg = PlannerConfig(num_candidates=n, horizon=t_f)
     judge = ContactJudge(threshold=float("inf"))
     history_rgb = np.zeros((hist.shape[0], 8, 8, 3), np.uint8)  # the contact judge never reads it
