@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import subprocess
+import sys
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -269,3 +274,42 @@ def test_optional_extra_fields_are_kept(tmp_path):
         write_archive(tmp_path / "flashlight_box_01.zip", [dict(fake_episode(3), reward=np.zeros(5))],
                       {"scenario": "flashlight-box", "archive_index": 1, "seeds": [3]})
     assert not (tmp_path / "flashlight_box_01.zip").exists()
+
+
+def test_atomic_path_replaces_on_success_and_keeps_the_old_file_on_failure(tmp_path):
+    target = tmp_path / "meta.json"
+    target.write_text("old")
+    with writer_mod.atomic_path(target) as tmp:
+        assert tmp.parent == tmp_path and tmp.name.startswith(".") and target.read_text() == "old"
+        tmp.write_text("new")
+    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["meta.json"]
+    with pytest.raises(RuntimeError, match="disk full"):
+        with writer_mod.atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("disk full")
+    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["meta.json"]
+
+
+def test_remove_stale_temps_removes_only_dead_writers_temporaries(tmp_path):
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # its pid now names no process (a reuse within the test is vanishingly unlikely)
+    dead = tmp_path / f".flashlight_box_00.zip.{gone.pid}.tmp"
+    mine = writer_mod.temp_path_for(tmp_path / "flashlight_box_01.zip")
+    others = [tmp_path / "flashlight_box_02.zip", tmp_path / ".notes.tmp", tmp_path / f".x.zip.{gone.pid}.bak"]
+    for path in [dead, mine, *others]:
+        path.write_bytes(b"partial")
+    assert mine.name == f".flashlight_box_01.zip.{os.getpid()}.tmp"
+    assert writer_mod.remove_stale_temps(tmp_path) == [dead]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in [mine, *others])
+    assert writer_mod.remove_stale_temps(tmp_path / "missing") == []
+
+
+def test_npy_header_is_numpys_and_to_json_makes_plain_values():
+    array = np.arange(12, dtype=np.int16).reshape(3, 4)
+    stream = io.BytesIO()
+    np.save(stream, array)
+    assert stream.getvalue().startswith(writer_mod.npy_header(array))
+    assert len(writer_mod.npy_header(array)) % 64 == 0  # numpy pads headers for aligned data
+    value = {"a": np.float32(0.5), 3: (np.int64(2), Path("x/y")), "arr": np.ones((2,), np.int8), "bad": float("nan")}
+    assert writer_mod.to_json(value) == {"a": 0.5, "3": [2, "x/y"], "arr": [1, 1], "bad": "nan"}
+    assert json.loads(writer_mod.dump_json(value)) == writer_mod.to_json(value)

@@ -237,6 +237,43 @@ def test_train_flops_helper():
     assert math.isclose(forward_flops(cfg, 2), 2 * forward_flops(cfg, 1))
 
 
+def _dot_flops(jaxpr, scale=1.0):
+    """(name stack, FLOPs) of every dot_general in a jaxpr: 2 x contracted size x output size, times
+    the trip count of the scans around it (layers scanned or not must count the same)."""
+    import jax.extend.core as jcore
+
+    rows = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            (contract, _), _ = eqn.params["dimension_numbers"]
+            k = math.prod(eqn.invars[0].aval.shape[i] for i in contract)
+            rows.append((str(eqn.source_info.name_stack), scale * 2.0 * k * math.prod(eqn.outvars[0].aval.shape)))
+        inner = scale * (eqn.params["length"] if eqn.primitive.name == "scan" else 1)
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else [value]:
+                if isinstance(sub, jcore.ClosedJaxpr):
+                    rows += _dot_flops(sub.jaxpr, inner)
+                elif isinstance(sub, jcore.Jaxpr):
+                    rows += _dot_flops(sub, inner)
+    return rows
+
+
+@pytest.mark.parametrize("cfg", [CFG, CFG.replace(scan_layers=False), WorldModelConfig.paper()],
+                         ids=["tiny", "tiny-unrolled", "paper"])
+def test_forward_flops_equals_the_matmuls_that_apply_runs(cfg):
+    from chronodreamer_jax.model import forward_flops
+
+    B = 2
+    params = jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
+    args = (jax.ShapeDtypeStruct((B, cfg.T, cfg.S), jnp.int32), jax.ShapeDtypeStruct((B, cfg.T, cfg.action_dim), jnp.float32),
+            jax.ShapeDtypeStruct((B, cfg.T, cfg.num_joints), jnp.float32))
+    rows = _dot_flops(jax.make_jaxpr(lambda p, v, a, j: apply(p, cfg, v, a, j, train=False))(params, *args).jaxpr)
+    # forward_flops leaves out only the control token's two projections (A and N_j inputs: tiny).
+    embed = [f for name, f in rows if "Embedder" in name]
+    assert sum(embed) == 2.0 * B * cfg.T * cfg.d_model * (cfg.action_dim + cfg.num_joints)
+    assert sum(f for _, f in rows) - sum(embed) == forward_flops(cfg, B)
+
+
 def test_bad_inputs_raise(params):
     v, a, j = _inputs(CFG)
     with pytest.raises(ValueError, match="video_tokens"):

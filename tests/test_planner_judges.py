@@ -1,6 +1,9 @@
 """The judges and the rejection loop: a real chat-completions server on 127.0.0.1, scripted judges."""
 
+import base64
+import dataclasses
 import http.server
+import io
 import json
 import logging
 import threading
@@ -10,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from PIL import Image
 
 from chronodreamer_jax.planner.judges import (
     Candidates, ContactJudge, JudgeReplyError, ScriptedJudge, VLMJudge, contact_scores, extract_json_object,
@@ -112,6 +116,29 @@ def test_vlm_judge_outcomes_against_a_real_server(server, monkeypatch, caplog, n
         assert "counted as unsafe" in caplog.text  # logged, with the raw text where there was one
     if name == "http 500 always":
         assert len(server.requests) == 2  # one retry, then give up
+
+
+def test_vlm_judge_sends_each_candidate_its_own_three_strips(server):
+    """The paper's three images, decoded from the request: history RGB, the candidate's predicted RGB
+    and its predicted contact maps, each a left-to-right strip with 2-pixel white borders."""
+    cands = _candidates(n=2, t_f=3, size=8)
+    cands = dataclasses.replace(cands, pred_splat=np.random.default_rng(1).uniform(size=cands.pred_rgb.shape).astype(np.float32))
+    server.script, server.requests = [(200, 0, json.dumps(VALID))], []
+    _judge(server)(cands)
+    assert len(server.requests) == 2
+    to_u8 = lambda f: np.round(np.clip(f, 0, 1) * 255).astype(np.uint8)  # noqa: E731
+    for c, request in enumerate(server.requests):
+        urls = [part["image_url"]["url"] for part in request["body"]["messages"][0]["content"][1:]]
+        strips = [np.asarray(Image.open(io.BytesIO(base64.b64decode(u.split(",", 1)[1])))) for u in urls]
+        for strip, frames in zip(strips, (cands.history_rgb, to_u8(cands.pred_rgb[c]), to_u8(cands.pred_splat[c]))):
+            T, H, W, _ = frames.shape
+            assert strip.shape == (H + 4, T * (W + 2) + 2, 3) and strip.dtype == np.uint8
+            for t in range(T):
+                np.testing.assert_array_equal(strip[2:2 + H, 2 + t * (W + 2):2 + t * (W + 2) + W], frames[t])
+            border = np.ones(strip.shape[:2], bool)
+            for t in range(T):
+                border[2:2 + H, 2 + t * (W + 2):2 + t * (W + 2) + W] = False
+            assert (strip[border] == 255).all()
 
 
 def test_vlm_judge_on_invalid_safe_and_batch_verdict(server):

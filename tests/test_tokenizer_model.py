@@ -267,3 +267,30 @@ def test_clip_aware_error_matches_numpy_reference(monkeypatch):
     # The gradient is zero where the error is clipped away, and the plain one elsewhere.
     g = jax.grad(lambda r: jnp.sum(jnp.square(losses.clip_aware_error(r, jnp.asarray(target)))))(jnp.asarray(recon))
     np.testing.assert_allclose(np.asarray(g), 2 * expected, atol=1e-6)
+
+
+def test_depth_to_space_matches_a_pixel_loop():
+    from chronodreamer_jax.tokenizer.model import depth_to_space
+
+    rng = np.random.default_rng(0)
+    for block, (h, w, c) in ((2, (3, 4, 5)), (4, (2, 3, 2))):
+        x = rng.normal(size=(2, h, w, c * block * block)).astype(np.float32)
+        want = np.zeros((2, h * block, w * block, c), np.float32)
+        for i in range(h * block):
+            for j in range(w * block):
+                # The (i mod b, j mod b) sub-pixel comes from channel group (i mod b) * b + (j mod b).
+                group = (i % block) * block + j % block
+                want[:, i, j] = x[:, i // block, j // block, group * c:(group + 1) * c]
+        np.testing.assert_array_equal(np.asarray(depth_to_space(jnp.asarray(x), block)), want)
+
+
+def test_image_gradient_l1_matches_numpy_reference():
+    from chronodreamer_jax.tokenizer.losses import image_gradient_l1
+
+    rng = np.random.default_rng(1)
+    recon, target = (rng.uniform(size=(3, 6, 5, 3)).astype(np.float32) for _ in range(2))
+    dy = np.abs(np.diff(recon, axis=1) - np.diff(target, axis=1)).mean()
+    dx = np.abs(np.diff(recon, axis=2) - np.diff(target, axis=2)).mean()
+    np.testing.assert_allclose(float(image_gradient_l1(recon, target)), 0.5 * (dy + dx), rtol=1e-6)
+    # Invariant to a constant offset (only edges count); zero for identical images.
+    assert float(image_gradient_l1(recon + 0.25, recon)) == pytest.approx(0.0, abs=1e-6)

@@ -201,6 +201,63 @@ def test_paper_training_config_uses_lean_activations_and_the_cpu_configs_do_not(
     assert not train_mod.build_model_config(train_mod.build_config("paper", ["model.lean_activations=false"])).lean_activations
 
 
+def _adamw_reference(params, grads, optim, total_steps):
+    """NumPy AdamW with global-norm clipping, linear warmup from 0 and a cosine to lr * min_lr_ratio
+    (the equations of build_optimizer's docstring; optax's bias-corrected form, eps 1e-8)."""
+    lr, ratio, wd, b1, b2, clip = (optim[k] for k in ("lr", "min_lr_ratio", "weight_decay", "b1", "b2", "grad_clip"))
+    warmup = max(1, min(optim["warmup_steps"], total_steps - 1))
+    decay = max(total_steps, warmup + 1) - warmup
+    p = {k: np.asarray(v, np.float64) for k, v in params.items()}
+    m = {k: np.zeros_like(v) for k, v in p.items()}
+    v2 = {k: np.zeros_like(v) for k, v in p.items()}
+    history = []
+    for t, g in enumerate(grads):
+        g = {k: np.asarray(x, np.float64) for k, x in g.items()}
+        norm = np.sqrt(sum(np.sum(x * x) for x in g.values()))
+        if clip > 0 and norm > clip:
+            g = {k: x * clip / norm for k, x in g.items()}
+        rate = lr * t / warmup if t < warmup else (
+            lr * ratio + (lr - lr * ratio) * 0.5 * (1 + np.cos(np.pi * min(t - warmup, decay) / decay)))
+        for k in p:
+            m[k] = b1 * m[k] + (1 - b1) * g[k]
+            v2[k] = b2 * v2[k] + (1 - b2) * g[k] ** 2
+            step = (m[k] / (1 - b1 ** (t + 1))) / (np.sqrt(v2[k] / (1 - b2 ** (t + 1))) + 1e-8)
+            p[k] = p[k] - rate * (step + wd * p[k])
+        history.append({k: x.copy() for k, x in p.items()})
+    return history
+
+
+@pytest.mark.parametrize("optim, total_steps", [
+    (dict(lr=0.1, warmup_steps=2, min_lr_ratio=0.1, weight_decay=0.05, b1=0.9, b2=0.95, grad_clip=1.0), 6),
+    (dict(lr=0.02, warmup_steps=3, min_lr_ratio=0.0, weight_decay=0.0, b1=0.8, b2=0.99, grad_clip=0.0), 7),
+    (dict(lr=0.05, warmup_steps=50, min_lr_ratio=0.5, weight_decay=0.1, b1=0.9, b2=0.95, grad_clip=0.5), 5),
+], ids=["clipped", "no-clip", "warmup-longer-than-the-run"])
+def test_build_optimizer_matches_a_numpy_adamw_with_clipping_warmup_and_cosine(optim, total_steps):
+    import jax
+    import optax
+
+    from chronodreamer_jax.train_utils import build_optimizer
+
+    rng = np.random.default_rng(0)
+    params = {"w": rng.normal(size=(3, 2)).astype(np.float32), "b": rng.normal(size=(2,)).astype(np.float32)}
+    # Gradients from small to large, so that clipping acts on some steps and not on others.
+    grads = [{k: (rng.normal(size=v.shape) * scale).astype(np.float32) for k, v in params.items()}
+             for scale in np.geomspace(0.05, 5.0, total_steps + 2)]
+    tx = build_optimizer(optim, total_steps)
+    state, p = tx.init(params), params
+
+    @jax.jit
+    def step(p, state, g):
+        updates, state = tx.update(g, state, p)
+        return optax.apply_updates(p, updates), state
+
+    expected = _adamw_reference(params, grads, optim, total_steps)
+    for t, g in enumerate(grads):  # past total_steps the rate stays at its end value
+        p, state = step(p, state, g)
+        for k in params:
+            np.testing.assert_allclose(np.asarray(p[k]), expected[t][k], rtol=2e-5, atol=1e-6, err_msg=f"step {t} {k}")
+
+
 def test_unknown_override_is_an_error():
     with pytest.raises(ValueError, match="unknown config key 'train.batchsize'"):
         train_mod.build_config("demo", ["train.batchsize=4"])
