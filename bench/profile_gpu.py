@@ -169,11 +169,8 @@ def time_plan_step(rollout, hist, joints, acts, candidates_shape, label: str, st
     for i in range(steps + 1):
         decision = plan_step(jax.random.key(10 + i), nominal, roll, judge, history_rgb, cfg)
         times.append(decision.seconds)
-    step_ms = [1e3 * t["step"] for t in times[1:]]
-    rollout_ms = [1e3 * t["rollout"] for t in times[1:]]
-    judge_ms = [1e3 * t["judge"] for t in times[1:]]
-    row = {"label": label, "wall_ms": round(float(np.median(step_ms)), 3),
-           "rollout_ms": round(float(np.median(rollout_ms)), 3), "judge_and_copy_ms": round(float(np.median(judge_ms)), 3)}
+    ms = {part: round(float(np.median([1e3 * t[part] for t in times[1:]])), 3) for part in ("step", "rollout", "judge")}
+    row = {"label": label, "wall_ms": ms["step"], "rollout_ms": ms["rollout"], "judge_and_copy_ms": ms["judge"]}
     print(f"\n== {label}: {row['wall_ms']:.2f} ms per step (rollout {row['rollout_ms']:.2f} ms, copy to host "
           f"and judge {row['judge_and_copy_ms']:.2f} ms; median of {steps})")
     return row

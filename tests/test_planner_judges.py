@@ -133,11 +133,11 @@ def test_vlm_judge_sends_each_candidate_its_own_three_strips(server):
         for strip, frames in zip(strips, (cands.history_rgb, to_u8(cands.pred_rgb[c]), to_u8(cands.pred_splat[c]))):
             T, H, W, _ = frames.shape
             assert strip.shape == (H + 4, T * (W + 2) + 2, 3) and strip.dtype == np.uint8
-            for t in range(T):
-                np.testing.assert_array_equal(strip[2:2 + H, 2 + t * (W + 2):2 + t * (W + 2) + W], frames[t])
             border = np.ones(strip.shape[:2], bool)
             for t in range(T):
-                border[2:2 + H, 2 + t * (W + 2):2 + t * (W + 2) + W] = False
+                window = (slice(2, 2 + H), slice(2 + t * (W + 2), 2 + t * (W + 2) + W))
+                np.testing.assert_array_equal(strip[window], frames[t])
+                border[window] = False
             assert (strip[border] == 255).all()
 
 
