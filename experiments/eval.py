@@ -25,8 +25,10 @@ Writes ``eval.json`` and the figures under ``--out`` (default ``RUN/eval``).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
+from typing import NamedTuple
 
 import chronodreamer_jax  # noqa: F401  (CPU XLA flag before jax starts)
 import jax
@@ -136,7 +138,7 @@ def detector_summary(detector: ev.ContactEventDetector) -> dict:
 
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 64, max_windows: int = 128,
              batch_size: int = 8, maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
-             contact_copy_margin: float | None = None, split: str = "held_out") -> dict:
+             contact_copy_margin: float | None = None, split: str = "held_out", compile_ahead: bool = True) -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
     ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own).
     ``split="train"`` scores its training archives instead, to choose a decoding rule such as a
@@ -145,7 +147,11 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
 
     Per scenario, the held-out archives' disjoint windows of ``T`` frames are sampled evenly (in
     order, over every episode): ``max_windows`` of them for the teacher-forced metrics and
-    ``max_rollouts`` for the rollouts (the first rollout is the figure's example)."""
+    ``max_rollouts`` for the rollouts (the first rollout is the figure's example).
+
+    ``compile_ahead`` compiles the teacher-forced metrics, the rollouts' ``generate`` and their
+    decoding in a background thread while the contact-event rules are fitted (about 20 s of
+    compiles on the 2-core CPU that then overlap that work); the results are the same either way."""
     if max_rollouts < 1 or max_windows < 1:
         raise ValueError(f"max_rollouts and max_windows must be >= 1, got {max_rollouts} and {max_windows}")
     if split not in ("held_out", "train"):
@@ -158,10 +164,97 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     if not held_archives:
         raise ValueError(f"{run_dir}: the run holds out no archive (data.holdout_every="
                          f"{config['data']['holdout_every']} over {len(train_archives)} archives); nothing to evaluate on")
-    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
-
     decode = jax.jit(lambda t: tok.decode(tok_params, tok_cfg, t))
     h, w = int(np.sqrt(cfg.S)), int(np.sqrt(cfg.S))
+
+    key = jax.random.PRNGKey(seed)
+    by_scenario = {}
+    for archive in held_archives if split == "held_out" else train_archives:
+        by_scenario.setdefault(archive.scenario, []).append(archive)
+    # Per scenario: its windows (teacher-forced) and rows (rollouts), evenly spaced over the disjoint
+    # windows of its archives in order, and the rollouts' batch (padded to one compiled shape).
+    scenario_plans = []
+    for scenario, archives in sorted(by_scenario.items()):
+        streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
+        all_windows = non_overlapping_windows(streams, cfg.T)  # (stream index, start), in order
+        if not all_windows:
+            continue
+        rows = evenly_spaced(all_windows, max_rollouts)
+        rows_padded = rows + [rows[-1]] * (batch_size - len(rows)) if len(rows) < batch_size else rows
+        scenario_plans.append(_ScenarioPlan(scenario, archives, streams, evenly_spaced(all_windows, max_windows),
+                                            len(all_windows), rows, window_batch(streams, rows_padded, cfg.T)))
+
+    compiler = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-compile")
+    try:
+        ahead = _compile_ahead(compiler, params, cfg, decode, scenario_plans, batch_size, maskgit_steps, h, w) \
+            if compile_ahead else {}
+        results = _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_plans, ahead, key,
+                                      out_dir, batch_size=batch_size, maskgit_steps=maskgit_steps, h=h, w=w,
+                                      step=step, tok_step=tok_step, split=split)
+    finally:
+        compiler.shutdown(wait=True, cancel_futures=True)
+    with open(os.path.join(out_dir, "eval.json"), "w") as fh:
+        json.dump(results, fh, indent=2)
+    dataset.close()
+    return results
+
+
+class _ScenarioPlan(NamedTuple):
+    """One scenario's evaluation inputs: ``windows`` for the teacher-forced metrics (of the
+    ``windows_held_out`` disjoint windows), ``rows`` rolled out, ``rollout_batch`` their batch."""
+
+    scenario: str
+    archives: list
+    streams: list
+    windows: list
+    windows_held_out: int
+    rows: list
+    rollout_batch: dict
+
+
+def _compile_ahead(compiler, params, cfg, decode, scenario_plans, batch_size, maskgit_steps, h, w) -> dict:
+    """Submits the compiles of the evaluation's jitted calls to the ``compiler`` thread, in the
+    order the scenario loop first calls them: ``{name: future}``, ``name`` = (function, shapes).
+    The loop waits for a name's future before that call, so it never compiles one twice."""
+    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
+    key = jax.random.PRNGKey(0)  # only its shape and dtype: no randomness is drawn here
+    jobs = {}
+    for plan in scenario_plans:
+        b = plan.rollout_batch
+        # The first and the last teacher-forced batch: the last may have fewer real rows.
+        for start in sorted({0, (len(plan.windows) - 1) // batch_size * batch_size}):
+            rows = plan.windows[start : start + batch_size]
+            batch = window_batch(plan.streams, rows + [rows[-1]] * (batch_size - len(rows)), cfg.T)
+            real = {k: v[: len(rows)] for k, v in batch.items()}
+            jobs.setdefault(_call_name("teacher_forced", batch),
+                            lambda batch=batch: ev.teacher_forced_metrics.lower(params, cfg, batch, key))
+            jobs.setdefault(_call_name("next_frame", real),
+                            lambda real=real: ev.next_frame_metrics.lower(params, cfg, real))
+        jobs.setdefault(_call_name("generate", b), lambda b=b: wm.lower_generate(
+            params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h], b["actions"], key, num_frames=t_f,
+            maskgit_steps=maskgit_steps, temperature=0.0, cached=True, prompt_contact=b["contact_tokens"][:, :t_h]))
+        n = len(plan.rows)
+        for shape, dtype in (((n * t_f, h, w), np.int32), ((n, h, w), b["video_tokens"].dtype)):
+            tokens = jax.ShapeDtypeStruct(shape, dtype)
+            jobs.setdefault(_call_name("decode", tokens), lambda tokens=tokens: decode.lower(tokens))
+    return {name: compiler.submit(lambda lower=lower: lower().compile()) for name, lower in jobs.items()}
+
+
+def _call_name(function: str, args) -> tuple:
+    """``(function, shapes and dtypes of args)``: one compiled program of ``function``."""
+    leaves = jax.tree_util.tree_leaves(args)
+    return (function,) + tuple((tuple(np.shape(a)), str(np.dtype(a.dtype))) for a in leaves)
+
+
+def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_plans, ahead, key, out_dir, *,
+                        batch_size, maskgit_steps, h, w, step, tok_step, split) -> dict:
+    """The body of ``evaluate`` once the runs are loaded: the event rules, then each scenario."""
+    t_h, t_f = cfg.num_history_frames, cfg.T - cfg.num_history_frames
+
+    def compiled(name):  # wait for the background compile of this call, if it has one
+        future = ahead.pop(name, None)
+        if future is not None:
+            future.result()
 
     detectors, thresholds = contact_event_rules(train_archives, decode, h, w)
     results = {"checkpoint_step": step, "tokenizer_step": tok_step,
@@ -170,30 +263,23 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
                "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "split": split,
                "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
-    key = jax.random.PRNGKey(seed)
-    by_scenario = {}
-    for archive in held_archives if split == "held_out" else train_archives:
-        by_scenario.setdefault(archive.scenario, []).append(archive)
-    for scenario, archives in sorted(by_scenario.items()):
-        streams = streams_from_dataset(dataset, cfg.vocab_size, cfg.S, archives)
+    for scenario, archives, streams, windows, windows_held_out, rows, b in scenario_plans:
         tf_sums: dict = {}
-        all_windows = non_overlapping_windows(streams, cfg.T)  # (stream index, start), in order
-        if not all_windows:
-            continue
-        windows = evenly_spaced(all_windows, max_windows)
-
         nf_sums: dict = {}
         for i in range(0, len(windows), batch_size):
-            rows = windows[i : i + batch_size]
-            real = len(rows)
-            rows = rows + [rows[-1]] * (batch_size - len(rows))  # one compiled shape
-            batch = window_batch(streams, rows, cfg.T)
+            tf_rows = windows[i : i + batch_size]
+            real = len(tf_rows)
+            tf_rows = tf_rows + [tf_rows[-1]] * (batch_size - len(tf_rows))  # one compiled shape
+            batch = window_batch(streams, tf_rows, cfg.T)
             key, sub = jax.random.split(key)
+            compiled(_call_name("teacher_forced", batch))
             sums = jax.device_get(ev.teacher_forced_metrics(params, cfg, batch, sub))
             for k, v in sums.items():
                 tf_sums[k] = tf_sums.get(k, 0.0) + float(v)
             # Next-frame teacher forcing on the real rows only (padding rows repeat the last one).
-            nf = jax.device_get(ev.next_frame_metrics(params, cfg, {k: v[:real] for k, v in batch.items()}))
+            real_batch = {k: v[:real] for k, v in batch.items()}
+            compiled(_call_name("next_frame", real_batch))
+            nf = jax.device_get(ev.next_frame_metrics(params, cfg, real_batch))
             for k, v in nf.items():
                 nf_sums[k] = nf_sums.get(k, 0.0) + np.asarray(v, np.float64)
         m = max(tf_sums["masked"], 1.0)
@@ -215,18 +301,18 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
                        "contact_acc": tf_sums["contact_correct"] / m,
                        "contact_acc_copy_last_clean": tf_sums["contact_copy_correct"] / m,
                        "video_ce": tf_sums["video_nll"] / m, "contact_ce": tf_sums["contact_nll"] / m},
-                   "windows": len(windows), "windows_held_out": len(all_windows)}
+                   "windows": len(windows), "windows_held_out": windows_held_out}
 
         # Rollouts.
-        rows = evenly_spaced(all_windows, max_rollouts)
-        rows_padded = rows + [rows[-1]] * (batch_size - len(rows)) if len(rows) < batch_size else rows
-        b = window_batch(streams, rows_padded, cfg.T)
         key, sub = jax.random.split(key)
+        compiled(_call_name("generate", b))
         gen = jax.device_get(wm.generate(params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h],
                                          b["actions"], sub, num_frames=t_f, maskgit_steps=maskgit_steps,
                                          temperature=0.0, cached=True,
                                          prompt_contact=b["contact_tokens"][:, :t_h]))
         n = len(rows)
+        compiled(_call_name("decode", jax.ShapeDtypeStruct((n * t_f, h, w), np.int32)))
+        compiled(_call_name("decode", jax.ShapeDtypeStruct((n, h, w), b["video_tokens"].dtype)))
         decoded = np.asarray(decode(gen["video_tokens"][:n].reshape(n * t_f, h, w)))
         pred_rgb = decoded.reshape((n, t_f) + decoded.shape[1:])
         pred_splat = np.asarray(decode(gen["contact_tokens"][:n].reshape(n * t_f, h, w))).reshape(pred_rgb.shape)
@@ -292,10 +378,6 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
         viz.save_png(os.path.join(out_dir, f"{scenario}_rollout.png"), viz.image_grid(grid))
         side = np.concatenate([pred_rgb[0], true_rgb[0], pred_splat[0], true_splat[0]], axis=2)
         viz.save_gif(os.path.join(out_dir, f"{scenario}_rollout.gif"), side, fps=4)
-
-    with open(os.path.join(out_dir, "eval.json"), "w") as fh:
-        json.dump(results, fh, indent=2)
-    dataset.close()
     return results
 
 

@@ -1,5 +1,6 @@
 """MaskGIT decoding: schedule, determinism, greedy unmasking, cached == uncached, shapes, vmap."""
 
+import logging
 import math
 
 import jax
@@ -7,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from chronodreamer_jax.model import WorldModelConfig, generate, init, masked_counts, maskgit_decode_frame
+from chronodreamer_jax.model import (WorldModelConfig, generate, init, lower_generate, masked_counts,
+                                     maskgit_decode_frame)
 
 CFG = WorldModelConfig.tiny()  # T=4, S=16, V=16^2, fp32
 
@@ -185,6 +187,25 @@ def test_generate_rejects_bad_inputs(params):
         generate(params, CFG, v, j, a, key, num_frames=2, temperature=-1.0)
     with pytest.raises(ValueError, match="maskgit_steps"):
         generate(params, CFG, v, j, a, key, num_frames=2, maskgit_steps=0)
+
+
+def test_lower_generate_compiles_the_program_that_generate_then_runs(params, caplog):
+    # Batch 5 and 2 prompt frames + 2 future frames at 3 steps: a shape no other test compiles.
+    v, j, a = _prompt(CFG, B=5, Th=2, Tf=2, seed=3)
+    kw = dict(num_frames=2, maskgit_steps=3, temperature=0.7, unmask_mode="random")
+    compiled = lower_generate(params, CFG, v, j, a, jax.random.key(0), **kw).compile()
+    v6, j6, a6 = _prompt(CFG, B=6, Th=2, Tf=2, seed=3)
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        out = generate(params, CFG, v, j, a, jax.random.key(4), **kw)  # found the executable
+        generate(params, CFG, v6, j6, a6, jax.random.key(4), **kw)  # batch 6 was not lowered: compiles
+    assert caplog.text.count("Finished XLA compilation of jit(_generate)") == 1
+    # The executable takes ``_generate``'s arguments (no contact input here) and draws from the key
+    # it is given, not from the one that lowered it.
+    direct = compiled(params, jnp.asarray(v), jnp.asarray(j), jnp.asarray(a), jax.random.key(4), None)
+    for name in ("video_tokens", "contact_tokens", "joints"):
+        np.testing.assert_array_equal(np.asarray(out[name]), np.asarray(direct[name]))
+    with pytest.raises(ValueError, match="actions"):  # the same checks as generate
+        lower_generate(params, CFG, v, j, a[:, :3], jax.random.key(0), num_frames=2)
 
 
 def test_cast_matmul_params_is_bit_exact_in_bf16():

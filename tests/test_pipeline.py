@@ -1,7 +1,9 @@
 """The chain data -> token files -> world-model training -> evaluation, on a small fake dataset."""
 
 import json
+import logging
 import os
+import re
 
 import jax
 import numpy as np
@@ -73,7 +75,21 @@ def _wm_config(data):
     return config
 
 
-def test_train_on_token_files_then_evaluate(pipeline):
+# The scenario loop's jitted calls, as jax's compile log names them.
+_EVAL_CALLS = ("teacher_forced_metrics", "next_frame_metrics", "_generate", "<lambda>")
+
+
+def _compiles_by_thread(records) -> dict:
+    """``{function: [thread names]}`` of the XLA compiles in ``records`` of ``_EVAL_CALLS``."""
+    out: dict = {}
+    for r in records:
+        m = re.match(r"Finished XLA compilation of jit\((.+?)\) in", r.getMessage())
+        if m and m.group(1) in _EVAL_CALLS:
+            out.setdefault(m.group(1), []).append(r.threadName)
+    return out
+
+
+def test_train_on_token_files_then_evaluate(pipeline, caplog):
     root, data, tok_run, _ = pipeline
     make_tokens.tokenize_dataset(str(data), str(tok_run), batch_size=8, progress=False)
     run = root / "wm"
@@ -81,6 +97,26 @@ def test_train_on_token_files_then_evaluate(pipeline):
     assert summary["status"] == "finished" and summary["step"] == 6
     assert summary["held_out_archives"] and summary["held_out_archives"][0].endswith("flashlight_box_01.zip")
     assert all(np.isfinite(l) for _, l in summary["losses"])
+    # Batch 3 (3 rollouts, 3 windows per teacher-forced batch): shapes no other test compiles, so the
+    # compile log shows where each program compiles. The global flag (jax.log_compiles() is a
+    # thread-local context) so that the background thread logs too.
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            ahead = eval_mod.evaluate(str(run), str(tok_run), str(run / "eval_ahead"), max_rollouts=3, batch_size=3)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    by_thread = _compiles_by_thread(caplog.records)
+    # Every shape compiled in the compile thread (next_frame_metrics twice: its last batch has fewer
+    # real rows): the loop found each one ready. The rollouts' two decodes (the "<lambda>"s) too;
+    # the event rules' own decode compiles in the main thread.
+    assert by_thread.get("next_frame_metrics", []) == ["eval-compile_0"] * 2, by_thread
+    for name in ("teacher_forced_metrics", "_generate"):
+        assert by_thread.get(name, []) == ["eval-compile_0"], (name, by_thread)
+    assert sum(t.startswith("eval-compile") for t in by_thread["<lambda>"]) == 2
+    in_loop = eval_mod.evaluate(str(run), str(tok_run), str(run / "eval_in_loop"), max_rollouts=3, batch_size=3,
+                                compile_ahead=False)
+    assert json.dumps(ahead, sort_keys=True) == json.dumps(in_loop, sort_keys=True)
     results = eval_mod.evaluate(str(run), str(tok_run), str(run / "eval"), max_rollouts=2, batch_size=2)
     r = results["scenarios"]["flashlight-box"]
     for key in ("video_acc", "video_acc_copy_last", "contact_acc", "contact_acc_copy_last"):

@@ -4,17 +4,18 @@ Public API (pure functions; ``cfg`` is a frozen, hashable ``WorldModelConfig``):
   ``init(key, cfg) -> params``; ``apply(params, cfg, video_tokens, actions, joints, *, train)``;
   ``loss_fn(params, cfg, batch, key) -> (loss, metrics)``;
   ``generate(params, cfg, prompt_video, prompt_joints, actions, key, *, num_frames, maskgit_steps,
-  temperature, unmask_mode, cached)``; ``count_params(params)``; ``train_flops`` for MFU.
+  temperature, unmask_mode, cached)``; ``lower_generate`` (the same call lowered, to compile it ahead);
+  ``count_params(params)``; ``train_flops`` for MFU.
 """
 
 from chronodreamer_jax.model.config import WorldModelConfig
 from chronodreamer_jax.model.flops import forward_flops, train_flops
-from chronodreamer_jax.model.generate import generate, masked_counts, maskgit_decode_frame
+from chronodreamer_jax.model.generate import generate, lower_generate, masked_counts, maskgit_decode_frame
 from chronodreamer_jax.model.maskgit import corrupt_and_mask, loss_fn, mask_probabilities
 from chronodreamer_jax.model.transformer import apply, count_params, factorize, init, unfactorize
 
 __all__ = [
-    "WorldModelConfig", "init", "apply", "loss_fn", "generate", "count_params", "factorize", "unfactorize",
-    "corrupt_and_mask", "mask_probabilities", "maskgit_decode_frame", "masked_counts", "train_flops",
+    "WorldModelConfig", "init", "apply", "loss_fn", "generate", "lower_generate", "count_params", "factorize",
+    "unfactorize", "corrupt_and_mask", "mask_probabilities", "maskgit_decode_frame", "masked_counts", "train_flops",
     "forward_flops",
 ]

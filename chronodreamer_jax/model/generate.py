@@ -311,6 +311,29 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
       {"video_tokens": (B,Tf,S) int32, "contact_tokens": (B,Tf,S) int32, "joints": (B,Tf,J) fp32}
       plus "video_logits" / "contact_logits" (B,Tf,S,K,V) fp32 with ``return_logits``.
     """
+    args, kwargs = _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames,
+                                       maskgit_steps, temperature, unmask_mode, cached, return_logits,
+                                       prompt_contact, shared_prompt)
+    return _generate(*args, **kwargs)
+
+
+def lower_generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
+                   maskgit_steps: int = 2, temperature: float = 0.0, unmask_mode: str = "random",
+                   cached: bool = True, return_logits: bool = False, prompt_contact=None, shared_prompt="auto"):
+    """``generate``'s jitted program for these arguments (same signature and checks), lowered but
+    not run: ``lower_generate(...).compile()`` compiles it ahead of the call, e.g. in a background
+    thread (XLA compiles with the GIL released). JAX keeps the executable, so a later ``generate``
+    with arguments of the same shapes and dtypes only traces. Consumes no randomness: ``key`` is
+    only a shape."""
+    args, kwargs = _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames,
+                                       maskgit_steps, temperature, unmask_mode, cached, return_logits,
+                                       prompt_contact, shared_prompt)
+    return _generate.lower(*args, **kwargs)
+
+
+def _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames, maskgit_steps,
+                        temperature, unmask_mode, cached, return_logits, prompt_contact, shared_prompt):
+    """``generate``'s checks, then the positional and keyword arguments of ``_generate``."""
     if unmask_mode not in ("random", "greedy"):
         raise ValueError(f"unmask_mode must be 'random' or 'greedy', got {unmask_mode!r}")
     if not isinstance(num_frames, int) or num_frames < 1:
@@ -345,10 +368,9 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
         raise ValueError(f"shared_prompt must be True, False or 'auto', got {shared_prompt!r}")
     if shared_prompt is True:
         _check_shared_prompt(prompt_video, prompt_joints, actions, contact, Th)
-    return _generate(params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key,
-                     contact, cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
-                     unmask_mode=unmask_mode, cached=cached, return_logits=return_logits,
-                     shared_prompt=shared_prompt)
+    return ((params, jnp.asarray(prompt_video), jnp.asarray(prompt_joints), jnp.asarray(actions), key, contact),
+            dict(cfg=cfg, num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
+                 unmask_mode=unmask_mode, cached=cached, return_logits=return_logits, shared_prompt=shared_prompt))
 
 
 def _check_shared_prompt(prompt_video, prompt_joints, actions, contact, Th):
