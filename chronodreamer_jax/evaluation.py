@@ -157,9 +157,22 @@ def best_threshold(scores, actual) -> float:
     scores, actual = np.asarray(scores, np.float64).ravel(), np.asarray(actual, bool).ravel()
     if scores.size == 0:
         raise ValueError("best_threshold needs at least one frame")
+    if scores.size != actual.size:
+        raise ValueError(f"best_threshold needs one flag per score, got {scores.size} scores and {actual.size} flags")
+    if np.isnan(scores).any():
+        raise ValueError("best_threshold: the scores hold NaN")
     candidates = np.unique(np.concatenate([[-np.inf], scores]))
-    f1s = [precision_recall_f1(scores > t, actual)["f1"] for t in candidates]
-    return float(candidates[int(np.argmax(f1s))])
+    # The counts above each candidate from sorted scores: O(N log N) for all candidates at once,
+    # with precision_recall_f1's arithmetic elementwise (the same floats, so the same argmax).
+    pos, neg = np.sort(scores[actual]), np.sort(scores[~actual])
+    tp = pos.size - np.searchsorted(pos, candidates, side="right")
+    fp = neg.size - np.searchsorted(neg, candidates, side="right")
+    fn = pos.size - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        precision = np.where(tp + fp > 0, tp / (tp + fp), 0.0)
+        recall = np.where(tp + fn > 0, tp / (tp + fn), 0.0)
+        f1 = np.where(precision + recall > 0, 2 * precision * recall / (precision + recall), 0.0)
+    return float(candidates[int(np.argmax(f1))])
 
 
 def event_thresholds(scores_by_group: dict, flags_by_group: dict) -> dict:

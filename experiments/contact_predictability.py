@@ -22,15 +22,23 @@ on the last quarter of the training episodes, and it is scored on the held-out a
 copying the last history frame's flag. It is a probe, not a world model: where it cannot beat the
 copy, the flags' changes over the horizon are not in the past and the actions (not linearly, at
 this much data), and a world model that beats the token copy on contact F1 does so by noise.
+
+``--probes logistic,mlp`` adds a nonlinear probe beside it (:func:`fit_mlp_probe`: two hidden
+layers, early stopping on the same validation episodes, the threshold placed the same way).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from typing import Sequence
 
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from chronodreamer_jax import evaluation as ev
 from chronodreamer_jax.data.windows import window_starts
@@ -113,10 +121,94 @@ def fit_probe(features, flags, episodes, *, l2: float = 1.0, validation_fraction
     return {"mean": mean, "scale": scale, "weights": weights, "bias": bias, "threshold": threshold}
 
 
+class _ProbeMLP(nn.Module):
+    """``(N, D)`` standardised features -> ``(N,)`` logits: two GELU layers of ``hidden`` units."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.gelu(nn.Dense(self.hidden)(x))
+        return nn.Dense(1)(x)[:, 0]
+
+
+@functools.lru_cache(maxsize=8)
+def _mlp_train_chunk(hidden: int, steps: int, batch_size: int, lr: float, weight_decay: float):
+    """A jitted ``(params, opt_state, key, x, y) -> (params, opt_state, mean loss)``: ``steps`` AdamW
+    steps on minibatches of ``batch_size`` rows drawn with replacement (one ``lax.scan``)."""
+    model, optimizer = _ProbeMLP(hidden), optax.adamw(lr, weight_decay=weight_decay)
+
+    def loss(params, x, y):
+        return optax.sigmoid_binary_cross_entropy(model.apply(params, x), y).mean()
+
+    def step(carry, key):
+        params, opt_state, x, y = carry
+        rows = jax.random.randint(key, (batch_size,), 0, x.shape[0])
+        value, grads = jax.value_and_grad(loss)(params, x[rows], y[rows])
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state, x, y), value
+
+    @jax.jit
+    def chunk(params, opt_state, key, x, y):
+        (params, opt_state, _, _), losses = jax.lax.scan(step, (params, opt_state, x, y), jax.random.split(key, steps))
+        return params, opt_state, losses.mean()
+
+    return model, optimizer, chunk
+
+
+def fit_mlp_probe(features, flags, episodes, *, hidden: int = 64, steps: int = 4000, eval_every: int = 250,
+                  batch_size: int = 512, lr: float = 1e-3, weight_decay: float = 1e-4,
+                  validation_fraction: float = 0.25, seed: int = 0) -> dict:
+    """A two-hidden-layer MLP probe (``hidden`` GELU units each) of ``(N, D)`` features on ``(N,)``
+    flags, standardised by the fitting rows. AdamW on the binary cross-entropy of minibatches of the
+    first episodes' rows (``(N,)`` ids); of the parameters after every ``eval_every`` steps, the ones
+    with the lowest cross-entropy on the last ``validation_fraction`` of the episodes are kept (early
+    stopping), and the threshold is placed for the best F1 there. Deterministic in ``seed``.
+    ``{"kind": "mlp", "mean", "scale", "params", "hidden", "threshold", "best_step"}``."""
+    x = np.asarray(features, np.float64)
+    y = np.asarray(flags, bool).ravel()
+    if x.ndim != 2 or len(x) != y.size or y.size != np.asarray(episodes).size or y.size == 0:
+        raise ValueError(f"fit_mlp_probe wants (N, D) features with N flags and N episode ids, got {x.shape}, "
+                         f"{y.shape}, {np.shape(episodes)}")
+    if steps < eval_every or eval_every < 1:
+        raise ValueError(f"fit_mlp_probe needs steps >= eval_every >= 1, got {steps} and {eval_every}")
+    val = ev.validation_rows(episodes, validation_fraction)
+    for name, rows in (("fitting", ~val), ("validation", val)):
+        if not (y[rows].any() and not y[rows].all()):
+            raise ValueError(f"fit_mlp_probe: the {name} episodes need both classes "
+                             f"({int(rows.sum())} rows, {int(y[rows].sum())} positive)")
+    mean, scale = x[~val].mean(0), np.maximum(x[~val].std(0), 1e-6)
+    z = jnp.asarray((x - mean) / scale, jnp.float32)
+    z_fit, y_fit = z[~val], jnp.asarray(y[~val], jnp.float32)
+    z_val, y_val = z[val], jnp.asarray(y[val], jnp.float32)
+    model, optimizer, chunk = _mlp_train_chunk(hidden, eval_every, batch_size, lr, weight_decay)
+    key_init, key = jax.random.split(jax.random.PRNGKey(seed))
+    params = model.init(key_init, z_fit[:1])
+    opt_state = optimizer.init(params)
+    val_loss = jax.jit(lambda p: optax.sigmoid_binary_cross_entropy(model.apply(p, z_val), y_val).mean())
+    best = (float(val_loss(params)), 0, params)
+    for done in range(eval_every, steps + 1, eval_every):
+        key, sub = jax.random.split(key)
+        params, opt_state, _ = chunk(params, opt_state, sub, z_fit, y_fit)
+        loss = float(val_loss(params))
+        if loss < best[0]:
+            best = (loss, done, params)
+    params = jax.device_get(best[2])
+    threshold = ev.best_threshold(np.asarray(model.apply(params, z_val)), y[val])
+    return {"kind": "mlp", "mean": mean, "scale": scale, "params": params, "hidden": hidden,
+            "threshold": threshold, "best_step": best[1]}
+
+
 def probe_predict(probe: dict, features) -> np.ndarray:
-    """``(N, D)`` features -> ``(N,)`` bool predicted flags."""
-    logits = ev.standardised_logits(np.asarray(features, np.float64), probe["mean"], probe["scale"],
-                                    probe["weights"], probe["bias"])
+    """``(N, D)`` features -> ``(N,)`` bool predicted flags (a :func:`fit_probe` or
+    :func:`fit_mlp_probe` probe)."""
+    f = np.asarray(features, np.float64)
+    if probe.get("kind") == "mlp":
+        z = jnp.asarray((f - probe["mean"]) / probe["scale"], jnp.float32)
+        logits = np.asarray(_ProbeMLP(probe["hidden"]).apply(probe["params"], z))
+    else:
+        logits = ev.standardised_logits(f, probe["mean"], probe["scale"], probe["weights"], probe["bias"])
     return logits > probe["threshold"]
 
 
@@ -138,9 +230,13 @@ def _stack(archives, history, horizon):
 
 
 def evaluate(train_archives: Sequence, held_archives: Sequence, *, history: int = 4,
-             horizons: Sequence[int] = (4,), l2: float = 1.0) -> dict:
-    """Per scenario of the held-out archives and horizon: the probe's and the copy's P/R/F1 on the
-    held-out future frames, the rate of positives and of changes from the last flag."""
+             horizons: Sequence[int] = (4,), l2: float = 1.0, probes: Sequence[str] = ("logistic",)) -> dict:
+    """Per scenario of the held-out archives and horizon: each probe's (``"probe"`` for the logistic
+    one, ``"probe_mlp"`` for :func:`fit_mlp_probe`) and the copy's P/R/F1 on the held-out future
+    frames, the rate of positives and of changes from the last flag."""
+    unknown = set(probes) - {"logistic", "mlp"}
+    if unknown or not probes:
+        raise ValueError(f"probes must name 'logistic' and/or 'mlp', got {list(probes)}")
     out = {}
     for scenario in sorted({a.scenario for a in held_archives}):
         train = [a for a in train_archives if a.scenario == scenario]
@@ -152,13 +248,17 @@ def evaluate(train_archives: Sequence, held_archives: Sequence, *, history: int 
             x_ho, y_ho, last_ho, _ = _stack(held, history, horizon)
             if y_ho.size == 0 or y_tr.size == 0:
                 raise ValueError(f"{scenario}: no window of {history} + {horizon} frames inside one episode")
-            probe = fit_probe(x_tr, y_tr, ep_tr, l2=l2)
-            out.setdefault(scenario, {})[str(horizon)] = {
+            row = out.setdefault(scenario, {})[str(horizon)] = {
                 "frames": int(y_ho.size), "positive_rate": float(y_ho.mean()),
                 "change_rate": float((y_ho != last_ho).mean()),
                 "copy": ev.precision_recall_f1(last_ho, y_ho),
-                "probe": ev.precision_recall_f1(probe_predict(probe, x_ho), y_ho),
             }
+            if "logistic" in probes:
+                row["probe"] = ev.precision_recall_f1(probe_predict(fit_probe(x_tr, y_tr, ep_tr, l2=l2), x_ho), y_ho)
+            if "mlp" in probes:
+                mlp = fit_mlp_probe(x_tr, y_tr, ep_tr)
+                row["probe_mlp"] = ev.precision_recall_f1(probe_predict(mlp, x_ho), y_ho)
+                row["probe_mlp"]["best_step"] = mlp["best_step"]
     return out
 
 
@@ -169,6 +269,7 @@ def main(argv=None):
     parser.add_argument("--history", type=int, default=4)
     parser.add_argument("--horizons", default="4,8,16", help="comma list of future frames per window")
     parser.add_argument("--l2", type=float, default=1.0)
+    parser.add_argument("--probes", default="logistic", help="comma list of probes: logistic, mlp")
     parser.add_argument("--out", help="write the table as JSON here")
     args = parser.parse_args(argv)
     from chronodreamer_jax.data import open_dataset
@@ -178,15 +279,18 @@ def main(argv=None):
     if not train or not held:
         raise SystemExit(f"need training and held-out archives; got {len(train)} and {len(held)}")
     horizons = [int(h) for h in args.horizons.split(",") if h]
-    result = evaluate(train, held, history=args.history, horizons=horizons, l2=args.l2)
-    print(f"{'scenario':<18} {'horizon':>7} {'frames':>7} {'pos':>6} {'change':>7} {'F1 copy':>8} {'F1 probe':>9}")
+    probes = [p for p in args.probes.split(",") if p]
+    result = evaluate(train, held, history=args.history, horizons=horizons, l2=args.l2, probes=probes)
+    columns = [c for c, p in (("probe", "logistic"), ("probe_mlp", "mlp")) if p in probes]
+    print(f"{'scenario':<18} {'horizon':>7} {'frames':>7} {'pos':>6} {'change':>7} {'F1 copy':>8}"
+          + "".join(f" {'F1 ' + c:>13}" for c in columns))
     for scenario, by_h in result.items():
         for h, r in by_h.items():
             print(f"{scenario:<18} {h:>7} {r['frames']:>7} {r['positive_rate']:>6.3f} {r['change_rate']:>7.3f} "
-                  f"{r['copy']['f1']:>8.3f} {r['probe']['f1']:>9.3f}")
+                  f"{r['copy']['f1']:>8.3f}" + "".join(f" {r[c]['f1']:>13.3f}" for c in columns))
     if args.out:
         with open(args.out, "w") as fh:
-            json.dump({"history": args.history, "l2": args.l2, "scenarios": result}, fh, indent=1)
+            json.dump({"history": args.history, "l2": args.l2, "probes": probes, "scenarios": result}, fh, indent=1)
     return result
 
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from chronodreamer_jax import evaluation as ev
-from experiments.contact_predictability import (DISTANCE_CAP, contact_state_features, fit_probe,
-                                                probe_predict)
+from experiments.contact_predictability import (DISTANCE_CAP, contact_state_features, evaluate, fit_mlp_probe,
+                                                fit_probe, probe_predict)
 
 
 def _stream(rng, F, J=4, A=3, N=5):
@@ -60,6 +60,35 @@ def test_the_probe_learns_a_rule_the_copy_misses():
     copy_f1 = ev.precision_recall_f1(last_ho, y_ho)["f1"]
     probe_f1 = ev.precision_recall_f1(probe_predict(probe, x_ho), y_ho)["f1"]
     assert copy_f1 < 0.7 and probe_f1 > 0.9
+
+
+def _xor_rows(rng, n, d=6):
+    """Flags that are the sign of x0 * x1: no linear rule separates them, a small MLP does."""
+    x = rng.normal(size=(n, d))
+    return x, x[:, 0] * x[:, 1] > 0
+
+
+def test_the_mlp_probe_learns_a_nonlinear_rule_that_the_logistic_one_cannot():
+    rng = np.random.default_rng(3)
+    x_tr, y_tr = _xor_rows(rng, 2000)
+    x_ho, y_ho = _xor_rows(rng, 1000)
+    episodes = np.repeat(np.arange(8), 250)
+    mlp = fit_mlp_probe(x_tr, y_tr, episodes, steps=1500, eval_every=250)
+    logistic = fit_probe(x_tr, y_tr, episodes)
+    acc = lambda probe: float((probe_predict(probe, x_ho) == y_ho).mean())  # noqa: E731
+    assert acc(mlp) > 0.9 and acc(logistic) < 0.65
+    assert 0 < mlp["best_step"] <= 1500
+    again = fit_mlp_probe(x_tr, y_tr, episodes, steps=1500, eval_every=250)  # deterministic in the seed
+    assert again["threshold"] == mlp["threshold"] and again["best_step"] == mlp["best_step"]
+    np.testing.assert_array_equal(probe_predict(again, x_ho), probe_predict(mlp, x_ho))
+    with pytest.raises(ValueError, match="both classes"):
+        fit_mlp_probe(x_tr, np.zeros(2000, bool), episodes)
+    with pytest.raises(ValueError, match="steps >= eval_every"):
+        fit_mlp_probe(x_tr, y_tr, episodes, steps=100, eval_every=250)
+    with pytest.raises(ValueError, match="fit_mlp_probe wants"):
+        fit_mlp_probe(x_tr[:5], y_tr, episodes)
+    with pytest.raises(ValueError, match="probes must name"):
+        evaluate([], [], probes=("forest",))
 
 
 def test_bad_inputs_raise():

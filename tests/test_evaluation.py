@@ -37,6 +37,33 @@ def test_precision_recall_f1_and_best_threshold():
     assert ev.precision_recall_f1(np.zeros(3, bool), np.zeros(3, bool))["f1"] == 0.0
 
 
+def _best_threshold_by_loop(scores, actual):
+    """The definition: every candidate threshold scored by precision_recall_f1, the first best kept."""
+    candidates = np.unique(np.concatenate([[-np.inf], scores]))
+    f1s = [ev.precision_recall_f1(scores > t, actual)["f1"] for t in candidates]
+    return float(candidates[int(np.argmax(f1s))])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_best_threshold_equals_the_loop_over_every_candidate(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 400))
+    # Rounded scores (many ties), a class balance from all-negative to all-positive, +-inf allowed.
+    scores = np.round(rng.normal(size=n), int(rng.integers(0, 3)))
+    scores[rng.random(n) < 0.02] = np.inf
+    actual = rng.random(n) < [0.0, 0.05, 0.3, 0.5, 0.9, 1.0][seed]
+    assert ev.best_threshold(scores, actual) == _best_threshold_by_loop(scores, actual)
+
+
+def test_best_threshold_refuses_bad_inputs():
+    with pytest.raises(ValueError, match="at least one frame"):
+        ev.best_threshold([], [])
+    with pytest.raises(ValueError, match="one flag per score"):
+        ev.best_threshold([0.1, 0.2], [True])
+    with pytest.raises(ValueError, match="NaN"):
+        ev.best_threshold([0.1, np.nan], [True, False])
+
+
 def test_event_thresholds_per_scenario_and_pooled():
     # Scene a's resting contacts put every frame 0.5 higher than scene b's: one pooled threshold
     # cannot separate both scenes' events, a threshold per scene does.
