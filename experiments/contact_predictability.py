@@ -107,15 +107,22 @@ def contact_state_features(flags_F, q_FJ, qdot_FJ, actions_FA, cam_pos_F3, conta
             np.asarray(window, np.int64))
 
 
+def _probe_inputs(name: str, features, flags, episodes):
+    """``(N, D)`` float64 features and ``(N,)`` bool flags; raises unless there is one flag and one
+    episode id per row."""
+    x = np.asarray(features, np.float64)
+    y = np.asarray(flags, bool).ravel()
+    if x.ndim != 2 or len(x) != y.size or y.size != np.asarray(episodes).size or y.size == 0:
+        raise ValueError(f"{name} wants (N, D) features with N flags and N episode ids, got {x.shape}, "
+                         f"{y.shape}, {np.shape(episodes)}")
+    return x, y
+
+
 def fit_probe(features, flags, episodes, *, l2: float = 1.0, validation_fraction: float = 0.25) -> dict:
     """A logistic regression of ``(N, D)`` features on ``(N,)`` flags: weights on the first episodes
     (``(N,)`` ids), threshold for the best F1 on the last ``validation_fraction`` of them (on all
     rows where that part has one class only). ``{"mean", "scale", "weights", "bias", "threshold"}``."""
-    x = np.asarray(features, np.float64)
-    y = np.asarray(flags, bool).ravel()
-    if x.ndim != 2 or len(x) != y.size or y.size != np.asarray(episodes).size or y.size == 0:
-        raise ValueError(f"fit_probe wants (N, D) features with N flags and N episode ids, got {x.shape}, "
-                         f"{y.shape}, {np.shape(episodes)}")
+    x, y = _probe_inputs("fit_probe", features, flags, episodes)
     mean, scale, weights, bias, threshold, _ = ev.fit_thresholded_logistic(
         x, y, ev.validation_rows(episodes, validation_fraction), l2)
     return {"mean": mean, "scale": scale, "weights": weights, "bias": bias, "threshold": threshold}
@@ -135,8 +142,9 @@ class _ProbeMLP(nn.Module):
 
 @functools.lru_cache(maxsize=8)
 def _mlp_train_chunk(hidden: int, steps: int, batch_size: int, lr: float, weight_decay: float):
-    """A jitted ``(params, opt_state, key, x, y) -> (params, opt_state, mean loss)``: ``steps`` AdamW
-    steps on minibatches of ``batch_size`` rows drawn with replacement (one ``lax.scan``)."""
+    """``(model, optimizer, chunk, loss)``: ``chunk`` is a jitted ``(params, opt_state, key, x, y) ->
+    (params, opt_state, mean loss)`` of ``steps`` AdamW steps on minibatches of ``batch_size`` rows
+    drawn with replacement (one ``lax.scan``); ``loss`` the jitted ``(params, x, y)`` cross-entropy."""
     model, optimizer = _ProbeMLP(hidden), optax.adamw(lr, weight_decay=weight_decay)
 
     def loss(params, x, y):
@@ -154,7 +162,7 @@ def _mlp_train_chunk(hidden: int, steps: int, batch_size: int, lr: float, weight
         (params, opt_state, _, _), losses = jax.lax.scan(step, (params, opt_state, x, y), jax.random.split(key, steps))
         return params, opt_state, losses.mean()
 
-    return model, optimizer, chunk
+    return model, optimizer, chunk, jax.jit(loss)
 
 
 def fit_mlp_probe(features, flags, episodes, *, hidden: int = 64, steps: int = 4000, eval_every: int = 250,
@@ -166,11 +174,7 @@ def fit_mlp_probe(features, flags, episodes, *, hidden: int = 64, steps: int = 4
     with the lowest cross-entropy on the last ``validation_fraction`` of the episodes are kept (early
     stopping), and the threshold is placed for the best F1 there. Deterministic in ``seed``.
     ``{"kind": "mlp", "mean", "scale", "params", "hidden", "threshold", "best_step"}``."""
-    x = np.asarray(features, np.float64)
-    y = np.asarray(flags, bool).ravel()
-    if x.ndim != 2 or len(x) != y.size or y.size != np.asarray(episodes).size or y.size == 0:
-        raise ValueError(f"fit_mlp_probe wants (N, D) features with N flags and N episode ids, got {x.shape}, "
-                         f"{y.shape}, {np.shape(episodes)}")
+    x, y = _probe_inputs("fit_mlp_probe", features, flags, episodes)
     if steps < eval_every or eval_every < 1:
         raise ValueError(f"fit_mlp_probe needs steps >= eval_every >= 1, got {steps} and {eval_every}")
     val = ev.validation_rows(episodes, validation_fraction)
@@ -182,16 +186,15 @@ def fit_mlp_probe(features, flags, episodes, *, hidden: int = 64, steps: int = 4
     z = jnp.asarray((x - mean) / scale, jnp.float32)
     z_fit, y_fit = z[~val], jnp.asarray(y[~val], jnp.float32)
     z_val, y_val = z[val], jnp.asarray(y[val], jnp.float32)
-    model, optimizer, chunk = _mlp_train_chunk(hidden, eval_every, batch_size, lr, weight_decay)
+    model, optimizer, chunk, loss_fn = _mlp_train_chunk(hidden, eval_every, batch_size, lr, weight_decay)
     key_init, key = jax.random.split(jax.random.PRNGKey(seed))
     params = model.init(key_init, z_fit[:1])
     opt_state = optimizer.init(params)
-    val_loss = jax.jit(lambda p: optax.sigmoid_binary_cross_entropy(model.apply(p, z_val), y_val).mean())
-    best = (float(val_loss(params)), 0, params)
+    best = (float(loss_fn(params, z_val, y_val)), 0, params)
     for done in range(eval_every, steps + 1, eval_every):
         key, sub = jax.random.split(key)
         params, opt_state, _ = chunk(params, opt_state, sub, z_fit, y_fit)
-        loss = float(val_loss(params))
+        loss = float(loss_fn(params, z_val, y_val))
         if loss < best[0]:
             best = (loss, done, params)
     params = jax.device_get(best[2])

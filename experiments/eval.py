@@ -233,8 +233,10 @@ def _compile_ahead(compiler, params, cfg, decode, scenario_plans, batch_size, ma
         jobs.setdefault(_call_name("generate", b), lambda b=b: wm.lower_generate(
             params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h], b["actions"], key, num_frames=t_f,
             maskgit_steps=maskgit_steps, temperature=0.0, cached=True, prompt_contact=b["contact_tokens"][:, :t_h]))
-        n = len(plan.rows)
-        for shape, dtype in (((n * t_f, h, w), np.int32), ((n, h, w), b["video_tokens"].dtype)):
+        # The rollout section's decodes: the generated frames (int32), and the batch's last prompt
+        # frame and true future frames (the batch's dtype).
+        n, batch_dtype = len(plan.rows), b["video_tokens"].dtype
+        for shape, dtype in (((n * t_f, h, w), np.int32), ((n, h, w), batch_dtype), ((n * t_f, h, w), batch_dtype)):
             tokens = jax.ShapeDtypeStruct(shape, dtype)
             jobs.setdefault(_call_name("decode", tokens), lambda tokens=tokens: decode.lower(tokens))
     return {name: compiler.submit(lambda lower=lower: lower().compile()) for name, lower in jobs.items()}
@@ -255,6 +257,10 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         future = ahead.pop(name, None)
         if future is not None:
             future.result()
+
+    def decoded(tokens):  # (N, h, w) tokens -> (N, H, W, 3) frames, once their decode is compiled
+        compiled(_call_name("decode", tokens))
+        return np.asarray(decode(tokens))
 
     detectors, thresholds = contact_event_rules(train_archives, decode, h, w)
     results = {"checkpoint_step": step, "tokenizer_step": tok_step,
@@ -311,11 +317,9 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
                                          temperature=0.0, cached=True,
                                          prompt_contact=b["contact_tokens"][:, :t_h]))
         n = len(rows)
-        compiled(_call_name("decode", jax.ShapeDtypeStruct((n * t_f, h, w), np.int32)))
-        compiled(_call_name("decode", jax.ShapeDtypeStruct((n, h, w), b["video_tokens"].dtype)))
-        decoded = np.asarray(decode(gen["video_tokens"][:n].reshape(n * t_f, h, w)))
-        pred_rgb = decoded.reshape((n, t_f) + decoded.shape[1:])
-        pred_splat = np.asarray(decode(gen["contact_tokens"][:n].reshape(n * t_f, h, w))).reshape(pred_rgb.shape)
+        pred_rgb = decoded(gen["video_tokens"][:n].reshape(n * t_f, h, w))
+        pred_rgb = pred_rgb.reshape((n, t_f) + pred_rgb.shape[1:])
+        pred_splat = decoded(gen["contact_tokens"][:n].reshape(n * t_f, h, w)).reshape(pred_rgb.shape)
         true_rgb, true_splat, true_collision, prompt_rgb = [], [], [], []
         for s, t in rows:
             archive = archives[s]
@@ -331,8 +335,8 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         last_rgb = np.repeat(viz.to_float01(np.stack(prompt_rgb)[:, -1:]), t_f, axis=1)
         # Copy-last through the tokenizer: the last prompt frame's tokens decoded, i.e. what a model
         # that copies its input produces (the raw-frame copy above skips the tokenizer's own loss).
-        last_tok_rgb = np.repeat(np.asarray(decode(b["video_tokens"][:n, t_h - 1].reshape(n, h, w)))[:, None], t_f, 1)
-        last_tok_splat = np.asarray(decode(b["contact_tokens"][:n, t_h - 1].reshape(n, h, w)))
+        last_tok_rgb = np.repeat(decoded(b["video_tokens"][:n, t_h - 1].reshape(n, h, w))[:, None], t_f, 1)
+        last_tok_splat = decoded(b["contact_tokens"][:n, t_h - 1].reshape(n, h, w))
         flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
         p_pred = np.asarray(psnr(flat(pred_rgb), flat(true_rgb))).reshape(n, t_f)
         p_copy = np.asarray(psnr(flat(last_rgb), flat(true_rgb))).reshape(n, t_f)
@@ -347,7 +351,7 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         copy_events = np.repeat(true_collision[:, t_h - 1 : t_h], t_f, axis=1)
         copy_tok_events = np.repeat(ev.detect_contact_events(detector, last_tok_splat)[:, None], t_f, axis=1)
         # The rule on the true future tokens: the most a model can get through tokenizer and rule.
-        true_tok_splat = np.asarray(decode(b["contact_tokens"][:n, t_h:].reshape(n * t_f, h, w)))
+        true_tok_splat = decoded(b["contact_tokens"][:n, t_h:].reshape(n * t_f, h, w))
         true_tok_events = ev.detect_contact_events(detector, true_tok_splat).reshape(n, t_f)
         # The same through the red-mass threshold, the rule of the earlier sessions.
         pred_events_red = ev.contact_event_scores(pred_splat) > threshold
