@@ -8,6 +8,8 @@
 - ``progress_bar``: a tqdm bar that can resume at a step and is quiet off a terminal if asked.
 - ``save_config`` / ``load_config``: the run's config as JSON beside the weights.
 - ``build_optimizer``: AdamW with linear warmup, cosine decay and global-norm clipping.
+- ``metric_series`` / ``training_curve_panels`` / ``write_training_curves``: a run's metrics
+  file as line charts (``curves.png``; ``python -m experiments.plot_metrics RUN``).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from typing import Any, Callable, Mapping, Optional, Tuple
+from typing import Any, Callable, Mapping, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
@@ -68,6 +70,68 @@ def read_metrics(path: str) -> list:
     """All records of a JSONL metrics file."""
     with open(path, encoding="utf-8") as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def metric_series(records: list, key: str) -> tuple:
+    """``(steps (N,), values (N,))`` of ``key`` over metrics records, sorted by step. A step logged
+    twice (a run killed after logging it and resumed from an earlier checkpoint logs it again)
+    keeps its last record, the one the resumed run continued from. Records without ``key`` are
+    skipped; a value that is not a number (e.g. null for NaN) becomes NaN."""
+    by_step = {}
+    for record in records:
+        if key in record:
+            value = record[key]
+            by_step[int(record["step"])] = float(value) if isinstance(value, (int, float)) else float("nan")
+    steps = np.array(sorted(by_step), np.int64)
+    return steps, np.array([by_step[s] for s in steps.tolist()], np.float64)
+
+
+# The panels of training_curve_panels: (title, which metric keys it draws).
+CURVE_PANELS = (
+    ("loss", lambda k: k == "loss"),
+    ("loss terms", lambda k: k.startswith("loss_") or k in ("l1", "l2", "grad_l1", "entropy")),
+    ("masked-token accuracy", lambda k: k.startswith("acc")),
+    ("PSNR (dB)", lambda k: "psnr" in k),
+    ("gradient norm (before clipping)", lambda k: k == "grad_norm"),
+    ("tokens / s", lambda k: k == "tokens_per_s"),
+)
+
+
+def training_curve_panels(records: list, keys: Sequence[str] | None = None) -> dict:
+    """The panels of ``viz.render_line_charts`` for metrics records: with ``keys``, one panel per
+    key; without, the ``CURVE_PANELS`` that have a key in the records (time stamps and per-step
+    timings are left out). Raises ValueError for no records or a key that no record has."""
+    if not records:
+        raise ValueError("no metrics records to plot")
+    present = sorted({k for r in records for k in r} - {"step", "time"})
+    if keys is not None:
+        missing = [k for k in keys if k not in present]
+        if missing:
+            raise ValueError(f"metrics {missing} are not in the records; they have {present}")
+        return {k: {k: metric_series(records, k)} for k in keys}
+    panels = {}
+    for title, wanted in CURVE_PANELS:
+        chosen = [k for k in present if wanted(k)]
+        if chosen:
+            panels[title] = {k: metric_series(records, k) for k in chosen}
+    if not panels:
+        raise ValueError(f"none of the metrics {present} has a default panel; name them with keys")
+    return panels
+
+
+def write_training_curves(run_dir: str, path: str | None = None, keys: Sequence[str] | None = None,
+                          title: str | None = None) -> str:
+    """Draws ``run_dir/metrics.jsonl`` as ``path`` (default ``run_dir/curves.png``) and returns the
+    path. Raises FileNotFoundError without a metrics file, ValueError as ``training_curve_panels``."""
+    from chronodreamer_jax import viz
+
+    metrics = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(metrics):
+        raise FileNotFoundError(f"{metrics}: no metrics file to plot")
+    records = read_metrics(metrics)
+    panels = training_curve_panels(records, keys)
+    image = viz.render_line_charts(panels, title=title if title is not None else f"{run_dir}: {len(records)} records")
+    return viz.save_png(path or os.path.join(run_dir, "curves.png"), image)
 
 
 def build_checkpoint_manager(directory: str, max_to_keep: Optional[int] = 3,
@@ -169,3 +233,14 @@ def build_optimizer(optim: Mapping[str, Any], total_steps: int) -> optax.Gradien
     chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
     chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
     return optax.chain(*chain)
+
+
+def write_training_curves_or_warn(run_dir: str) -> Optional[str]:
+    """``write_training_curves(run_dir)`` at the end of a trainer's run, or a printed warning and
+    None where it cannot draw (no metrics logged yet, say): the picture must not fail a run whose
+    weights and summary are already written."""
+    try:
+        return write_training_curves(run_dir)
+    except (OSError, ValueError) as err:
+        print(f"warning: no training curves for {run_dir}: {err}", flush=True)
+        return None

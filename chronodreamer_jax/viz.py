@@ -60,3 +60,141 @@ def save_gif(path: str, frames, fps: float = 8.0) -> str:
     images = [Image.fromarray(f) for f in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+# Margins of render_line_charts' plot area inside each panel, in pixels: left (the y labels),
+# right, top (the panel's title), bottom (the x labels).
+CHART_MARGINS = (64, 12, 22, 30)
+# Line colours of render_line_charts, in order (the "tab10" colours, readable on white).
+CHART_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                 (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+
+
+def _tick_label(value: float) -> str:
+    if value == 0:
+        return "0"
+    if abs(value) >= 1e4 or abs(value) < 1e-3:
+        return f"{value:.2e}"
+    return f"{value:.4g}"
+
+
+def _nice_ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
+    """Round tick values inside ``[lo, hi]``: the multiples of 1, 2 or 5 times a power of ten
+    whose number in the range is closest to ``count`` (the wider step on a tie)."""
+    power = 10.0 ** np.floor(np.log10(hi - lo))
+    best = None
+    for step in sorted((m * power * 10.0 ** e for e in (-2, -1, 0) for m in (1.0, 2.0, 5.0)), reverse=True):
+        ticks = np.arange(np.ceil(lo / step - 1e-9) * step, hi + step * 1e-9, step)
+        if best is None or abs(len(ticks) - count) < abs(len(best[1]) - count):
+            best = (step, ticks)
+    step, ticks = best
+    return np.where(np.abs(ticks) < step * 1e-9, 0.0, ticks)
+
+
+def _panel_range(series) -> tuple:
+    """``(x_lo, x_hi, y_lo, y_hi)`` over the finite points of a panel's series, padded so that a
+    flat series or a single point still gets an axis; None when no point is finite."""
+    xs = np.concatenate([x[np.isfinite(y)] for x, y in series.values()] or [np.zeros(0)])
+    ys = np.concatenate([y[np.isfinite(y)] for _, y in series.values()] or [np.zeros(0)])
+    if xs.size == 0:
+        return None
+    x_lo, x_hi, y_lo, y_hi = float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max())
+    if x_hi == x_lo:
+        x_lo, x_hi = x_lo - 0.5, x_hi + 0.5
+    pad = 0.05 * (y_hi - y_lo) if y_hi > y_lo else max(abs(y_lo) * 0.05, 0.5)
+    return x_lo, x_hi, y_lo - pad, y_hi + pad
+
+
+def render_line_charts(panels, *, title: str = "", columns: int = 2, panel_width: int = 440,
+                       panel_height: int = 240) -> np.ndarray:
+    """Line charts, e.g. of training metrics, as one ``(H, W, 3)`` uint8 image (white background).
+
+    ``panels``: ``{panel title: {series name: (x (N,), y (N,))}}``, drawn left to right and top to
+    bottom, ``columns`` panels a row. Each panel scales its axes to its own finite points (5 grid
+    lines with labels) and draws each series as a line in ``CHART_COLOURS`` order, with a legend.
+    A non-finite ``y`` breaks the line there (a diverged loss shows as a gap, not as a spike to the
+    axis); a panel with no finite point says so. Raises ValueError for no panels, a panel without
+    series, ``x`` and ``y`` of different lengths or not 1-D, or a non-finite ``x``.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    if not panels:
+        raise ValueError("render_line_charts needs at least one panel")
+    checked = {}
+    for name, series in panels.items():
+        if not series:
+            raise ValueError(f"panel {name!r} has no series")
+        checked[name] = {}
+        for label, (x, y) in series.items():
+            x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+            if x.ndim != 1 or x.shape != y.shape:
+                raise ValueError(f"series {label!r} of panel {name!r}: x {x.shape} and y {y.shape} must be "
+                                 "1-D of one length")
+            if not np.isfinite(x).all():
+                raise ValueError(f"series {label!r} of panel {name!r}: x has non-finite values")
+            checked[name][label] = (x, y)
+    if columns < 1:
+        raise ValueError(f"columns must be >= 1, got {columns}")
+    font, small = ImageFont.load_default(size=13), ImageFont.load_default(size=11)
+    top = 30 if title else 6
+    rows = -(-len(checked) // columns)
+    img = Image.new("RGB", (columns * panel_width, top + rows * panel_height), "white")
+    draw = ImageDraw.Draw(img)
+    if title:
+        draw.text((10, 8), title, fill="black", font=font)
+    left, right, head, foot = CHART_MARGINS
+    for i, (name, series) in enumerate(checked.items()):
+        px, py = (i % columns) * panel_width, top + (i // columns) * panel_height
+        x0, x1, y0, y1 = px + left, px + panel_width - right, py + head, py + panel_height - foot
+        draw.text((x0, py + 4), name, fill="black", font=font)
+        draw.rectangle([x0, y0, x1, y1], outline=(160, 160, 160))
+        pixels = []  # the lines every few pixels, for placing the legend where it hides the least
+        bounds = _panel_range(series)
+        if bounds is None:
+            draw.text((x0 + 10, (y0 + y1) // 2), "no finite values", fill=(120, 120, 120), font=small)
+            series_to_draw = {}
+        else:
+            series_to_draw = series
+            xl, xh, yl, yh = bounds
+
+        def to_px(x, y):
+            return (x0 + (x - xl) / (xh - xl) * (x1 - x0), y1 - (y - yl) / (yh - yl) * (y1 - y0))
+
+        for yv in (_nice_ticks(yl, yh) if series_to_draw else ()):  # grid and labels
+            yp = to_px(xl, yv)[1]
+            draw.line([(x0 + 1, yp), (x1 - 1, yp)], fill=(232, 232, 232))
+            draw.text((px + 4, yp - 6), _tick_label(float(yv)), fill=(90, 90, 90), font=small)
+        for xv in (_nice_ticks(xl, xh) if series_to_draw else ()):
+            xp = to_px(xv, yl)[0]
+            draw.line([(xp, y1), (xp, y1 + 3)], fill=(160, 160, 160))
+            draw.text((xp - 3 * len(_tick_label(float(xv))), y1 + 5), _tick_label(float(xv)), fill=(90, 90, 90),
+                      font=small)
+        for j, (label, (x, y)) in enumerate(series_to_draw.items()):
+            colour = CHART_COLOURS[j % len(CHART_COLOURS)]
+            finite = np.isfinite(y)
+            # Runs of consecutive finite points, each one polyline (or a dot when alone).
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+            for start, stop in zip(edges[::2], edges[1::2]):
+                points = [to_px(a, b) for a, b in zip(x[start:stop], y[start:stop])]
+                for (a0, b0), (a1, b1) in zip(points, points[1:] or points):
+                    n = int(max(abs(a1 - a0), abs(b1 - b0)) // 4) + 1
+                    pixels += [(a0 + (a1 - a0) * t, b0 + (b1 - b0) * t) for t in np.linspace(0.0, 1.0, n + 1)]
+                if len(points) == 1:
+                    (a, b), = points
+                    draw.ellipse([a - 2, b - 2, a + 2, b + 2], fill=colour)
+                else:
+                    draw.line(points, fill=colour, width=2)
+        # The legend in the corner of the plot area that hides the fewest points.
+        width = 22 + 7 * max(len(label[:24]) for label in series)
+        height = 6 + 14 * len(series)
+        corners = ((x1 - width - 4, y0 + 4), (x1 - width - 4, y1 - height - 4), (x0 + 4, y0 + 4),
+                   (x0 + 4, y1 - height - 4))
+        hidden = [sum(cx <= a <= cx + width and cy <= b <= cy + height for a, b in pixels) for cx, cy in corners]
+        cx, cy = corners[int(np.argmin(hidden))]
+        draw.rectangle([cx, cy, cx + width, cy + height], fill="white", outline=(210, 210, 210))
+        for j, label in enumerate(series):
+            colour = CHART_COLOURS[j % len(CHART_COLOURS)]
+            ly = cy + 3 + 14 * j
+            draw.rectangle([cx + 5, ly + 3, cx + 15, ly + 11], fill=colour)
+            draw.text((cx + 20, ly), label[:24], fill="black", font=small)
+    return np.asarray(img)

@@ -282,6 +282,8 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
                    losses=losses, wall_s=time.perf_counter() - run_t0, resumed_from=start_step if resumed else None,
                    windows=loader.num_windows, future_contact_fraction=loader.future_contact_fraction,
                    held_out_archives=[s.name for s in held_out], step_prior_pretraining=prior_info or None)
+    if process_index == 0:
+        summary["curves"] = train_utils.write_training_curves_or_warn(out_dir)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
     return summary

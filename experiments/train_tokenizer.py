@@ -223,7 +223,8 @@ def main(args) -> dict:
         logger.close()
         manager.wait_until_finished()
         manager.close()
-    summary = {"steps": step, "resumed_from": start if resumed else None, "train_time_s": time.time() - t0, **last}
+    summary = {"steps": step, "resumed_from": start if resumed else None, "train_time_s": time.time() - t0, **last,
+               "curves": train_utils.write_training_curves_or_warn(out)}
     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}, flush=True)
     return summary
 

@@ -95,6 +95,7 @@ def test_train_on_token_files_then_evaluate(pipeline, caplog):
     run = root / "wm"
     summary = train_mod.train(_wm_config(data), str(run), progress=False)
     assert summary["status"] == "finished" and summary["step"] == 6
+    assert summary["curves"] == str(run / "curves.png") and (run / "curves.png").exists()
     assert summary["held_out_archives"] and summary["held_out_archives"][0].endswith("flashlight_box_01.zip")
     assert all(np.isfinite(l) for _, l in summary["losses"])
     # Batch 3 (3 rollouts, 3 windows per teacher-forced batch): shapes no other test compiles, so the

@@ -145,6 +145,10 @@ def test_train_script_runs_resumes_and_loads(tmp_path):
     assert [r["step"] for r in records] == [1, 10, 20, 30]
     assert {"loss", "l1", "l2", "psnr", "entropy", "eval_psnr_rgb", "eval_psnr_splat"} <= set(records[-1])
     assert records[-1]["loss"] < records[0]["loss"]
+    # Both runs drew the curves of the metrics file so far (the second over the first's PNG).
+    from PIL import Image
+    assert first["curves"] == second["curves"] == os.path.join(out, "curves.png")
+    assert Image.open(second["curves"]).size == (2 * 440, 30 + 2 * 240)  # loss, its terms, PSNR, grad norm
     assert train_utils.load_config(out)["model"]["base_channels"] == 8
     params, cfg, step = load_tokenizer(out)
     assert cfg == TINY and step == 30
