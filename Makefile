@@ -61,4 +61,4 @@ bench: $(STAMP)
 	$(PY) -m bench.bench_world_model --config tiny --out runs/bench/world_model_tiny_cpu.json
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .jax_cache
