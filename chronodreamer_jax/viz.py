@@ -105,21 +105,80 @@ def _panel_range(series) -> tuple:
     return x_lo, x_hi, y_lo - pad, y_hi + pad
 
 
+def _series_runs(x: np.ndarray, y: np.ndarray):
+    """``(x, y)`` of each run of consecutive finite ``y`` values."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.isfinite(y).astype(np.int8), [0]])))
+    return [(x[a:b], y[a:b]) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def _draw_chart_panel(draw, box, name: str, series: dict, fonts) -> None:
+    """One panel of ``render_line_charts``: title, frame, grid, lines and legend inside
+    ``box = (x0, y0, x1, y1)``, the plot area in image pixels."""
+    font, small = fonts
+    x0, y0, x1, y1 = box
+    draw.text((x0, y0 - CHART_MARGINS[2] + 4), name, fill="black", font=font)
+    draw.rectangle([x0, y0, x1, y1], outline=(160, 160, 160))
+    pixels = []  # the lines every few pixels, for placing the legend where it hides the least
+    bounds = _panel_range(series)
+    if bounds is None:
+        draw.text((x0 + 10, (y0 + y1) // 2), "no finite values", fill=(120, 120, 120), font=small)
+    else:
+        xl, xh, yl, yh = bounds
+
+        def to_px(x, y):
+            return (x0 + (x - xl) / (xh - xl) * (x1 - x0), y1 - (y - yl) / (yh - yl) * (y1 - y0))
+
+        for yv in _nice_ticks(yl, yh):
+            yp = to_px(xl, yv)[1]
+            draw.line([(x0 + 1, yp), (x1 - 1, yp)], fill=(232, 232, 232))
+            draw.text((x0 - CHART_MARGINS[0] + 4, yp - 6), _tick_label(float(yv)), fill=(90, 90, 90), font=small)
+        for xv in _nice_ticks(xl, xh):
+            xp, label = to_px(xv, yl)[0], _tick_label(float(xv))
+            draw.line([(xp, y1), (xp, y1 + 3)], fill=(160, 160, 160))
+            draw.text((xp - 3 * len(label), y1 + 5), label, fill=(90, 90, 90), font=small)
+        for j, (x, y) in enumerate(series.values()):
+            colour = CHART_COLOURS[j % len(CHART_COLOURS)]
+            for xs, ys in _series_runs(x, y):  # a NaN breaks the line; a lone point is a dot
+                points = [to_px(a, b) for a, b in zip(xs, ys)]
+                for (a0, b0), (a1, b1) in zip(points, points[1:] or points):
+                    n = int(max(abs(a1 - a0), abs(b1 - b0)) // 4) + 1
+                    pixels += [(a0 + (a1 - a0) * t, b0 + (b1 - b0) * t) for t in np.linspace(0.0, 1.0, n + 1)]
+                if len(points) == 1:
+                    (a, b), = points
+                    draw.ellipse([a - 2, b - 2, a + 2, b + 2], fill=colour)
+                else:
+                    draw.line(points, fill=colour, width=2)
+    # The legend in the corner of the plot area that hides the least of the lines.
+    width, height = 22 + 7 * max(len(label[:24]) for label in series), 6 + 14 * len(series)
+    corners = ((x1 - width - 4, y0 + 4), (x1 - width - 4, y1 - height - 4), (x0 + 4, y0 + 4),
+               (x0 + 4, y1 - height - 4))
+    hidden = [sum(cx <= a <= cx + width and cy <= b <= cy + height for a, b in pixels) for cx, cy in corners]
+    cx, cy = corners[int(np.argmin(hidden))]
+    draw.rectangle([cx, cy, cx + width, cy + height], fill="white", outline=(210, 210, 210))
+    for j, label in enumerate(series):
+        ly = cy + 3 + 14 * j
+        draw.rectangle([cx + 5, ly + 3, cx + 15, ly + 11], fill=CHART_COLOURS[j % len(CHART_COLOURS)])
+        draw.text((cx + 20, ly), label[:24], fill="black", font=small)
+
+
 def render_line_charts(panels, *, title: str = "", columns: int = 2, panel_width: int = 440,
                        panel_height: int = 240) -> np.ndarray:
     """Line charts, e.g. of training metrics, as one ``(H, W, 3)`` uint8 image (white background).
 
     ``panels``: ``{panel title: {series name: (x (N,), y (N,))}}``, drawn left to right and top to
-    bottom, ``columns`` panels a row. Each panel scales its axes to its own finite points (5 grid
-    lines with labels) and draws each series as a line in ``CHART_COLOURS`` order, with a legend.
-    A non-finite ``y`` breaks the line there (a diverged loss shows as a gap, not as a spike to the
+    bottom, ``columns`` panels a row (plot areas inside ``CHART_MARGINS``). Each panel scales its
+    axes to its own finite points (about 5 round grid values a side) and draws each series as a
+    line in ``CHART_COLOURS`` order, with a legend in the corner that hides the least of them. A
+    non-finite ``y`` breaks the line there (a diverged loss shows as a gap, not as a spike to the
     axis); a panel with no finite point says so. Raises ValueError for no panels, a panel without
-    series, ``x`` and ``y`` of different lengths or not 1-D, or a non-finite ``x``.
+    series, ``x`` and ``y`` of different lengths or not 1-D, a non-finite ``x``, or ``columns`` < 1.
     """
     from PIL import Image, ImageDraw, ImageFont
 
     if not panels:
         raise ValueError("render_line_charts needs at least one panel")
+    if columns < 1:
+        raise ValueError(f"columns must be >= 1, got {columns}")
     checked = {}
     for name, series in panels.items():
         if not series:
@@ -133,68 +192,16 @@ def render_line_charts(panels, *, title: str = "", columns: int = 2, panel_width
             if not np.isfinite(x).all():
                 raise ValueError(f"series {label!r} of panel {name!r}: x has non-finite values")
             checked[name][label] = (x, y)
-    if columns < 1:
-        raise ValueError(f"columns must be >= 1, got {columns}")
-    font, small = ImageFont.load_default(size=13), ImageFont.load_default(size=11)
+    fonts = ImageFont.load_default(size=13), ImageFont.load_default(size=11)
     top = 30 if title else 6
     rows = -(-len(checked) // columns)
     img = Image.new("RGB", (columns * panel_width, top + rows * panel_height), "white")
     draw = ImageDraw.Draw(img)
     if title:
-        draw.text((10, 8), title, fill="black", font=font)
+        draw.text((10, 8), title, fill="black", font=fonts[0])
     left, right, head, foot = CHART_MARGINS
     for i, (name, series) in enumerate(checked.items()):
         px, py = (i % columns) * panel_width, top + (i // columns) * panel_height
-        x0, x1, y0, y1 = px + left, px + panel_width - right, py + head, py + panel_height - foot
-        draw.text((x0, py + 4), name, fill="black", font=font)
-        draw.rectangle([x0, y0, x1, y1], outline=(160, 160, 160))
-        pixels = []  # the lines every few pixels, for placing the legend where it hides the least
-        bounds = _panel_range(series)
-        if bounds is None:
-            draw.text((x0 + 10, (y0 + y1) // 2), "no finite values", fill=(120, 120, 120), font=small)
-            series_to_draw = {}
-        else:
-            series_to_draw = series
-            xl, xh, yl, yh = bounds
-
-        def to_px(x, y):
-            return (x0 + (x - xl) / (xh - xl) * (x1 - x0), y1 - (y - yl) / (yh - yl) * (y1 - y0))
-
-        for yv in (_nice_ticks(yl, yh) if series_to_draw else ()):  # grid and labels
-            yp = to_px(xl, yv)[1]
-            draw.line([(x0 + 1, yp), (x1 - 1, yp)], fill=(232, 232, 232))
-            draw.text((px + 4, yp - 6), _tick_label(float(yv)), fill=(90, 90, 90), font=small)
-        for xv in (_nice_ticks(xl, xh) if series_to_draw else ()):
-            xp = to_px(xv, yl)[0]
-            draw.line([(xp, y1), (xp, y1 + 3)], fill=(160, 160, 160))
-            draw.text((xp - 3 * len(_tick_label(float(xv))), y1 + 5), _tick_label(float(xv)), fill=(90, 90, 90),
-                      font=small)
-        for j, (label, (x, y)) in enumerate(series_to_draw.items()):
-            colour = CHART_COLOURS[j % len(CHART_COLOURS)]
-            finite = np.isfinite(y)
-            # Runs of consecutive finite points, each one polyline (or a dot when alone).
-            edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
-            for start, stop in zip(edges[::2], edges[1::2]):
-                points = [to_px(a, b) for a, b in zip(x[start:stop], y[start:stop])]
-                for (a0, b0), (a1, b1) in zip(points, points[1:] or points):
-                    n = int(max(abs(a1 - a0), abs(b1 - b0)) // 4) + 1
-                    pixels += [(a0 + (a1 - a0) * t, b0 + (b1 - b0) * t) for t in np.linspace(0.0, 1.0, n + 1)]
-                if len(points) == 1:
-                    (a, b), = points
-                    draw.ellipse([a - 2, b - 2, a + 2, b + 2], fill=colour)
-                else:
-                    draw.line(points, fill=colour, width=2)
-        # The legend in the corner of the plot area that hides the fewest points.
-        width = 22 + 7 * max(len(label[:24]) for label in series)
-        height = 6 + 14 * len(series)
-        corners = ((x1 - width - 4, y0 + 4), (x1 - width - 4, y1 - height - 4), (x0 + 4, y0 + 4),
-                   (x0 + 4, y1 - height - 4))
-        hidden = [sum(cx <= a <= cx + width and cy <= b <= cy + height for a, b in pixels) for cx, cy in corners]
-        cx, cy = corners[int(np.argmin(hidden))]
-        draw.rectangle([cx, cy, cx + width, cy + height], fill="white", outline=(210, 210, 210))
-        for j, label in enumerate(series):
-            colour = CHART_COLOURS[j % len(CHART_COLOURS)]
-            ly = cy + 3 + 14 * j
-            draw.rectangle([cx + 5, ly + 3, cx + 15, ly + 11], fill=colour)
-            draw.text((cx + 20, ly), label[:24], fill="black", font=small)
+        _draw_chart_panel(draw, (px + left, py + head, px + panel_width - right, py + panel_height - foot),
+                          name, series, fonts)
     return np.asarray(img)
