@@ -25,6 +25,8 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
+from chronodreamer_jax import viz
+
 CONFIG_NAME = "config.json"
 
 
@@ -123,8 +125,6 @@ def write_training_curves(run_dir: str, path: str | None = None, keys: Sequence[
                           title: str | None = None) -> str:
     """Draws ``run_dir/metrics.jsonl`` as ``path`` (default ``run_dir/curves.png``) and returns the
     path. Raises FileNotFoundError without a metrics file, ValueError as ``training_curve_panels``."""
-    from chronodreamer_jax import viz
-
     metrics = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(metrics):
         raise FileNotFoundError(f"{metrics}: no metrics file to plot")
@@ -132,6 +132,17 @@ def write_training_curves(run_dir: str, path: str | None = None, keys: Sequence[
     panels = training_curve_panels(records, keys)
     image = viz.render_line_charts(panels, title=title if title is not None else f"{run_dir}: {len(records)} records")
     return viz.save_png(path or os.path.join(run_dir, "curves.png"), image)
+
+
+def write_training_curves_or_warn(run_dir: str) -> Optional[str]:
+    """``write_training_curves(run_dir)`` at the end of a trainer's run, or a printed warning and
+    None where it cannot draw (no metrics logged yet, say): the picture must not fail a run whose
+    weights and summary are already written."""
+    try:
+        return write_training_curves(run_dir)
+    except (OSError, ValueError) as err:
+        print(f"warning: no training curves for {run_dir}: {err}", flush=True)
+        return None
 
 
 def build_checkpoint_manager(directory: str, max_to_keep: Optional[int] = 3,
@@ -233,14 +244,3 @@ def build_optimizer(optim: Mapping[str, Any], total_steps: int) -> optax.Gradien
     chain = [optax.clip_by_global_norm(optim["grad_clip"])] if optim["grad_clip"] > 0 else []
     chain.append(optax.adamw(schedule, b1=optim["b1"], b2=optim["b2"], weight_decay=optim["weight_decay"]))
     return optax.chain(*chain)
-
-
-def write_training_curves_or_warn(run_dir: str) -> Optional[str]:
-    """``write_training_curves(run_dir)`` at the end of a trainer's run, or a printed warning and
-    None where it cannot draw (no metrics logged yet, say): the picture must not fail a run whose
-    weights and summary are already written."""
-    try:
-        return write_training_curves(run_dir)
-    except (OSError, ValueError) as err:
-        print(f"warning: no training curves for {run_dir}: {err}", flush=True)
-        return None
