@@ -41,6 +41,100 @@ def image_grid(rows: Sequence[Sequence[np.ndarray]], pad: int = 2, background: i
     return out
 
 
+def labelled_image_grid(rows: Sequence[Sequence], *, row_labels: Sequence[str],
+                        column_labels: Sequence[str] | None = None, title: str = "", scale: int = 1,
+                        pad: int = 2) -> np.ndarray:
+    """Rows of equally sized ``(H, W, 3)`` images, each row named on its left, as one uint8 image.
+
+    A cell may be ``None`` (left blank: a row that starts later in time, e.g. predictions beside
+    their prompt). ``column_labels`` (optional) head the columns, ``title`` the whole picture.
+    ``scale`` enlarges each image by nearest-neighbour repetition (64 x 64 frames are hard to read
+    at their own size). The background is white and the text black (Pillow's default font).
+    Raises ValueError for no image, a label count that does not match, images of different shapes
+    or ``scale`` < 1."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    if scale < 1:
+        raise ValueError(f"scale must be >= 1, got {scale}")
+    if len(row_labels) != len(rows):
+        raise ValueError(f"{len(row_labels)} row labels for {len(rows)} rows")
+    cells = [[None if im is None else to_uint8(im) for im in row] for row in rows]
+    images = [im for row in cells for im in row if im is not None]
+    if not images:
+        raise ValueError("labelled_image_grid needs at least one image")
+    shape = images[0].shape
+    if len(shape) != 3 or shape[2] != 3 or any(im.shape != shape for im in images):
+        raise ValueError(f"all images must be {shape} (H, W, 3), got {sorted({im.shape for im in images})}")
+    n_cols = max(len(row) for row in cells)
+    if column_labels is not None and len(column_labels) != n_cols:
+        raise ValueError(f"{len(column_labels)} column labels for {n_cols} columns")
+    font = ImageFont.load_default(size=12)
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    text_w = lambda text: int(np.ceil(measure.textlength(text, font=font)))  # noqa: E731
+    height, width = shape[0] * scale, shape[1] * scale
+    left = max([text_w(label) for label in row_labels] + [0]) + 8
+    top = (20 if title else 0) + (16 if column_labels is not None else 0) + pad
+    img = Image.new("RGB", (left + n_cols * (width + pad), top + len(cells) * (height + pad)), "white")
+    draw = ImageDraw.Draw(img)
+    if title:
+        draw.text((4, 3), title, fill="black", font=font)
+    if column_labels is not None:
+        for j, label in enumerate(column_labels):
+            x = left + j * (width + pad) + max(0, (width - text_w(label)) // 2)
+            draw.text((x, top - 16), label, fill="black", font=font)
+    for i, (label, row) in enumerate(zip(row_labels, cells)):
+        y = top + i * (height + pad)
+        draw.text((4, y + height // 2 - 7), label, fill="black", font=font)
+        for j, im in enumerate(row):
+            if im is not None:
+                big = np.repeat(np.repeat(im, scale, axis=0), scale, axis=1)
+                img.paste(Image.fromarray(big), (left + j * (width + pad), y))
+    return np.asarray(img)
+
+
+def rollout_figure(prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat, *, title: str = "",
+                   scale: int = 2) -> np.ndarray:
+    """One rollout as the paper draws it: time left to right, the simulator's frames above the model's.
+
+    ``prompt_*``: ``(T_h, H, W, 3)`` history frames; ``true_*`` / ``pred_*``: ``(T_f, H, W, 3)`` future
+    frames of the simulator and of the model (uint8 or float in [0, 1]). Four rows: ego RGB of the
+    simulator (prompt, then its future), the predicted RGB (blank under the prompt), the contact
+    splats of the simulator and the predicted ones; columns ``prompt 1..T_h`` and ``future 1..T_f``.
+    Returns a uint8 image (``labelled_image_grid``)."""
+    t_h, t_f = len(prompt_rgb), len(true_rgb)
+    if len(prompt_splat) != t_h or not len(pred_rgb) == len(true_splat) == len(pred_splat) == t_f:
+        raise ValueError(f"rollout_figure needs {t_h} prompt and {t_f} future frames of each kind, got "
+                         f"{len(prompt_splat)} prompt splats and {len(pred_rgb)} / {len(true_splat)} / "
+                         f"{len(pred_splat)} predicted RGB / true / predicted splats")
+    blank = [None] * t_h
+    rows = [list(prompt_rgb) + list(true_rgb), blank + list(pred_rgb),
+            list(prompt_splat) + list(true_splat), blank + list(pred_splat)]
+    labels = ["RGB, simulator", "RGB, predicted", "contact, simulator", "contact, predicted"]
+    columns = [f"prompt {k + 1}" for k in range(t_h)] + [f"future {k + 1}" for k in range(t_f)]
+    return labelled_image_grid(rows, row_labels=labels, column_labels=columns, title=title, scale=scale)
+
+
+def rollout_gif_frames(prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat, *,
+                       title: str = "", scale: int = 2) -> np.ndarray:
+    """The same rollout as ``(T_h + T_f, H', W', 3)`` uint8 animation frames, one per time step.
+
+    Each frame holds the simulator's and the model's RGB and contact splat side by side (the
+    model's cells blank during the prompt), headed by ``title`` and the step ("prompt k" or
+    "future k"). Arguments as ``rollout_figure``."""
+    t_h, t_f = len(prompt_rgb), len(true_rgb)
+    columns = ["RGB, simulator", "RGB, predicted", "contact, simulator", "contact, predicted"]
+    frames = []
+    for t in range(t_h + t_f):
+        if t < t_h:
+            row, step = [prompt_rgb[t], None, prompt_splat[t], None], f"prompt {t + 1}"
+        else:
+            k = t - t_h
+            row, step = [true_rgb[k], pred_rgb[k], true_splat[k], pred_splat[k]], f"future {k + 1}"
+        frames.append(labelled_image_grid([row], row_labels=[""], column_labels=columns,
+                                          title=f"{title}: {step}" if title else step, scale=scale))
+    return np.stack(frames)
+
+
 def save_png(path: str, image) -> str:
     from PIL import Image
 

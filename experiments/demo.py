@@ -83,7 +83,10 @@ def run_splat_demo(out_dir: str, num_frames: int = 12, size: int = 96) -> dict:
     start = time.perf_counter()
     frames = np.asarray(render_contact_splat(points, forces, valid, cams, cfg))
     seconds = time.perf_counter() - start
-    strip = viz.image_grid([list(frames)])
+    # Enlarged 2x and labelled: the splats of a 96-pixel frame are a few pixels across.
+    strip = viz.labelled_image_grid([list(frames)], row_labels=[""], column_labels=[f"t={t}" for t in range(num_frames)],
+                                    title="scripted press-slide-release: red = force magnitude, green/blue = "
+                                          "its image-plane direction", scale=2)
     png = viz.save_png(os.path.join(out_dir, "contact_splats.png"), strip)
     gif = viz.save_gif(os.path.join(out_dir, "contact_splats.gif"), frames, fps=6)
     lit = (frames.max(-1) > 0).mean(axis=(1, 2))

@@ -16,8 +16,11 @@ each number beside its copy-last-frame baseline (two of them where it matters: s
   red-mass threshold beside it) against the simulator's arm-object contact flag, and the same
   rule on the true future tokens (the most a model can get through tokenizer and rule);
   joint-angle RMSE;
-* figures: per scenario a PNG grid (prompt, predicted RGB, true RGB, predicted and true contact
-  splats) and a GIF (prediction beside the truth).
+* figures: per scenario a labelled PNG grid, time left to right (the simulator's ego RGB, prompt
+  then future, over the predicted RGB, then the simulator's contact splats over the predicted
+  ones) and a GIF of the same, one frame per step, of the first rollout (``{scenario}_rollout.*``)
+  and of the first one with a contact starting in its future frames
+  (``{scenario}_rollout_contact.*``, where that is another window); ``eval.json`` names them.
 
 Writes ``eval.json`` and the figures under ``--out`` (default ``RUN/eval``).
 """
@@ -320,14 +323,16 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         pred_rgb = decoded(gen["video_tokens"][:n].reshape(n * t_f, h, w))
         pred_rgb = pred_rgb.reshape((n, t_f) + pred_rgb.shape[1:])
         pred_splat = decoded(gen["contact_tokens"][:n].reshape(n * t_f, h, w)).reshape(pred_rgb.shape)
-        true_rgb, true_splat, true_collision, prompt_rgb = [], [], [], []
+        true_rgb, true_splat, true_collision, prompt_rgb, prompt_splat = [], [], [], [], []
         for s, t in rows:
             archive = archives[s]
             frames = np.arange(t, t + cfg.T)
             rgb = _episode_frames(archive, "rgb_ego", frames)
+            splat = _episode_frames(archive, "contact_splat", frames)
             prompt_rgb.append(rgb[:t_h])
+            prompt_splat.append(splat[:t_h])
             true_rgb.append(viz.to_float01(rgb[t_h:]))
-            true_splat.append(viz.to_float01(_episode_frames(archive, "contact_splat", frames)[t_h:]))
+            true_splat.append(viz.to_float01(splat[t_h:]))
             true_collision.append(_episode_frames(archive, "collision", frames))
         true_rgb, true_splat = np.stack(true_rgb), np.stack(true_splat)
         true_collision = np.stack(true_collision)
@@ -378,11 +383,34 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout,
                                           "archives": [a.path.name for a in archives]}
 
-        grid = [list(prompt_rgb[0]), list(pred_rgb[0]), list(true_rgb[0]), list(pred_splat[0]), list(true_splat[0])]
-        viz.save_png(os.path.join(out_dir, f"{scenario}_rollout.png"), viz.image_grid(grid))
-        side = np.concatenate([pred_rgb[0], true_rgb[0], pred_splat[0], true_splat[0]], axis=2)
-        viz.save_gif(os.path.join(out_dir, f"{scenario}_rollout.gif"), side, fps=4)
+        results["scenarios"][scenario]["figures"] = save_rollout_figures(
+            out_dir, scenario, rows, [a.path.name for a in archives], true_collision, t_h,
+            (prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat))
     return results
+
+
+def save_rollout_figures(out_dir: str, scenario: str, rows, archive_names, collision, t_h: int, frames) -> list:
+    """PNG and GIF of the scenario's first rollout (``{scenario}_rollout.*``) and of its first one with
+    a contact starting in the future frames (``{scenario}_rollout_contact.*``; see
+    ``evaluation.contact_example_window``), if that is another window. ``frames``: the six
+    ``(n, T_h or T_f, H, W, 3)`` stacks of ``viz.rollout_figure``; ``collision`` ``(n, T)``. Returns
+    the written names, one dict per example (window, file names)."""
+    examples = [("", 0)]
+    contact = ev.contact_example_window(collision, t_h)
+    if contact not in (None, 0):
+        examples.append(("_contact", contact))
+    written = []
+    for suffix, i in examples:
+        s, t = rows[i]
+        title = f"{scenario}, {archive_names[s]} frames {t}-{t + collision.shape[1] - 1}"
+        example = [f[i] for f in frames]
+        png = f"{scenario}_rollout{suffix}.png"
+        gif = f"{scenario}_rollout{suffix}.gif"
+        viz.save_png(os.path.join(out_dir, png), viz.rollout_figure(*example, title=title))
+        viz.save_gif(os.path.join(out_dir, gif), viz.rollout_gif_frames(*example, title=title), fps=4)
+        written.append({"window": i, "archive": archive_names[s], "start_frame": int(t), "png": png, "gif": gif,
+                        "contact_onset_example": bool(suffix)})
+    return written
 
 
 def results_table(results: dict) -> str:

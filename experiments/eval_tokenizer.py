@@ -34,7 +34,7 @@ import jax
 import numpy as np
 from PIL import Image
 
-from chronodreamer_jax import evaluation
+from chronodreamer_jax import evaluation, viz
 from chronodreamer_jax.viz import to_float01
 from chronodreamer_jax.tokenizer import decode, encode, synthetic
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
@@ -195,15 +195,25 @@ def scenario_table(scenarios: dict) -> str:
     return "\n".join(lines)
 
 
-def save_png(path: str, originals: dict, recons: dict, count: int) -> None:
-    rows = []
+def lit_frames_first(splats) -> np.ndarray:
+    """``(N, H, W, 3)`` splat frames -> ``(N,)`` frame order, the most lit first (ties in frame
+    order), so the PNG shows splats rather than empty frames. The sums are taken in int64: the
+    negated sum of uint8 frames would wrap around and put the empty frames first."""
+    lit = np.asarray(splats).reshape(len(splats), -1).sum(axis=1, dtype=np.int64)
+    return np.argsort(-lit, kind="stable")
+
+
+def save_png(path: str, originals: dict, recons: dict, count: int, title: str = "") -> None:
+    """Originals over their reconstructions, ``count`` frames of each kind, labelled (``viz.labelled_image_grid``;
+    frames under 128 pixels wide are enlarged by a whole factor to about that)."""
+    rows, labels = [], []
     for kind in originals:
         n = min(count, len(originals[kind]))
-        rows.append(np.concatenate(list(originals[kind][:n]), axis=1))
-        rows.append(np.concatenate(list(np.round(recons[kind][:n] * 255).astype(np.uint8)), axis=1))
-    width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
-    Image.fromarray(np.concatenate(rows, axis=0)).save(path)
+        rows += [list(originals[kind][:n]), list(np.clip(recons[kind][:n], 0.0, 1.0))]
+        labels += [f"{kind}, original", f"{kind}, decoded"]
+    width = rows[0][0].shape[1]
+    Image.fromarray(viz.labelled_image_grid(rows, row_labels=labels, title=title,
+                                            scale=max(1, 128 // width))).save(path)
 
 
 def main_dataset(args) -> dict:
@@ -228,11 +238,10 @@ def main_dataset(args) -> dict:
           f"(AUROC {f1['true']['auroc']:.3f})", flush=True)
     with open(os.path.join(out, "eval_dataset.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
-    # Lit frames first, so the PNG shows splats rather than empty frames.
-    order = np.argsort(-data["held"]["splat"].reshape(len(data["held"]["splat"]), -1).sum(axis=1))[: args.png_count]
+    order = lit_frames_first(data["held"]["splat"])[: args.png_count]
     save_png(os.path.join(out, "reconstructions_dataset.png"),
              {k: data["held"][k][order] for k in ("rgb", "splat")}, {k: v[order] for k, v in recons.items()},
-             args.png_count)
+             args.png_count, title=f"held-out frames, step {step}")
     print(f"wrote {os.path.join(out, 'eval_dataset.json')} and reconstructions_dataset.png", flush=True)
     return result
 
@@ -261,7 +270,7 @@ def main(args) -> dict:
     result["codebook_all"] = codebook_usage(np.concatenate(all_tokens), cfg.codebook_size)
     with open(os.path.join(out, "eval.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
-    save_png(os.path.join(out, "reconstructions.png"), frames, recons, args.png_count)
+    save_png(os.path.join(out, "reconstructions.png"), frames, recons, args.png_count, title=f"step {step}")
     print(f"wrote {os.path.join(out, 'eval.json')} and reconstructions.png", flush=True)
     return result
 

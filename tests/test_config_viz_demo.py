@@ -65,7 +65,8 @@ def test_demo_splat_stage_writes_pictures_of_the_scripted_contacts(tmp_path):
     assert points.shape == (10, 4, 3) and valid[5].sum() >= 2 and not valid[0].any()
     summary = run_splat_demo(str(tmp_path), num_frames=10, size=48)
     strip = np.asarray(Image.open(summary["png"]))
-    assert strip.shape == (48 + 4, 10 * 50 + 2, 3)
+    # One labelled row of the 10 frames, enlarged 2x (96 pixels each, 2 between), title and times above.
+    assert strip.shape[1] == 8 + 10 * (96 + 2) and strip.shape[0] == 20 + 16 + 2 + 96 + 2
     lit = summary["lit_fraction_per_frame"]
     assert lit[0] == 0.0 and max(lit) > 0.005  # nothing before the press, visible splats after it
     json.dumps(summary)
@@ -103,3 +104,68 @@ def test_demo_keeps_its_48_frame_episodes_and_12_prior_epochs_over_make_datas_co
         demo.run_pipeline(str(tmp_path), ["world_model"])
     assert seen["train"]["train"]["step_prior_epochs"] == demo.DEMO_STEP_PRIOR_EPOCHS == 12
     assert train_mod.build_config("demo", [])["train"]["step_prior_epochs"] == 4
+
+
+def _solid(colour, shape=(4, 5)):
+    return np.broadcast_to(np.asarray(colour, np.uint8), shape + (3,)).copy()
+
+
+def _box_of(image, colour):
+    """(rows, columns) index ranges holding exactly ``colour``, and its pixel count."""
+    ys, xs = np.nonzero((image == np.asarray(colour, np.uint8)).all(axis=-1))
+    return (ys.min(), ys.max() + 1), (xs.min(), xs.max() + 1), len(ys)
+
+
+def test_labelled_image_grid_places_scaled_images_in_rows_with_labels_and_blanks():
+    red, green, blue = (200, 0, 0), (0, 200, 0), (0, 0, 200)
+    plain = viz.labelled_image_grid([[_solid(red), None], [_solid(green), _solid(blue)]],
+                                    row_labels=["first row", "second"], scale=3, pad=2)
+    assert plain.dtype == np.uint8 and plain.ndim == 3 and plain.shape[2] == 3
+    (ry, rx, rn), (gy, gx, gn), (by, bx, bn) = (_box_of(plain, c) for c in (red, green, blue))
+    # Each image is its 4 x 5 pixels repeated 3 x 3 times, in one solid block.
+    assert rn == gn == bn == 12 * 15 and ry[1] - ry[0] == 12 and rx[1] - rx[0] == 15
+    assert rx == gx and gy == by and bx[0] == gx[1] + 2 and gy[0] == ry[1] + 2
+    # The blank cell right of the red image stays white; the labels are drawn left of the images.
+    assert (plain[ry[0] : ry[1], bx[0] : bx[1]] == 255).all()
+    assert (plain[:, : rx[0]] < 128).any() and rx[0] > 20
+    headed = viz.labelled_image_grid([[_solid(red), None], [_solid(green), _solid(blue)]],
+                                     row_labels=["first row", "second"], column_labels=["a", "b"],
+                                     title="a title", scale=3, pad=2)
+    assert headed.shape[1] == plain.shape[1] and headed.shape[0] > plain.shape[0]
+    assert (headed[: _box_of(headed, red)[0][0]] < 128).any()  # title and column labels above the images
+    for rows, kwargs, message in [
+        ([[None]], {"row_labels": ["x"]}, "at least one image"),
+        ([[_solid(red)]], {"row_labels": ["x", "y"]}, "2 row labels for 1 rows"),
+        ([[_solid(red), _solid(red, (3, 5))]], {"row_labels": ["x"]}, "all images must be"),
+        ([[_solid(red)]], {"row_labels": ["x"], "column_labels": ["a", "b"]}, "2 column labels for 1 columns"),
+        ([[_solid(red)]], {"row_labels": ["x"], "scale": 0}, "scale must be >= 1"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            viz.labelled_image_grid(rows, **kwargs)
+
+
+def test_rollout_figure_puts_the_future_right_of_the_prompt_and_the_model_under_the_simulator():
+    colours = {"prompt_rgb": (250, 0, 0), "prompt_splat": (250, 250, 0), "true_rgb": (0, 250, 0),
+               "pred_rgb": (0, 0, 250), "true_splat": (0, 250, 250), "pred_splat": (250, 0, 250)}
+    t_h, t_f = 3, 2
+    stacks = {k: np.stack([_solid(c)] * (t_h if k.startswith("prompt") else t_f)) for k, c in colours.items()}
+    args = [stacks[k] for k in ("prompt_rgb", "prompt_splat", "true_rgb", "pred_rgb", "true_splat", "pred_splat")]
+    fig = viz.rollout_figure(*args, title="scene", scale=2)
+    box = {k: _box_of(fig, c) for k, c in colours.items()}
+    for k, (_, _, count) in box.items():
+        assert count == len(stacks[k]) * 8 * 10, k
+    # Rows top to bottom: simulator RGB, predicted RGB, simulator splats, predicted splats.
+    assert box["prompt_rgb"][0] == box["true_rgb"][0]
+    assert box["true_rgb"][0][1] < box["pred_rgb"][0][0] < box["prompt_splat"][0][0] < box["pred_splat"][0][0]
+    assert box["prompt_splat"][0] == box["true_splat"][0]
+    # The future columns start right of the prompt's, and the predictions stand under them.
+    assert box["prompt_rgb"][1][1] < box["true_rgb"][1][0]
+    assert box["pred_rgb"][1] == box["true_rgb"][1] == box["pred_splat"][1] == box["true_splat"][1]
+    with pytest.raises(ValueError, match="3 prompt and 2 future frames"):
+        viz.rollout_figure(args[0], args[1][:2], *args[2:])
+    frames = viz.rollout_gif_frames(*args, title="scene", scale=2)
+    assert frames.shape[0] == t_h + t_f and frames.dtype == np.uint8
+    blue = np.asarray(colours["pred_rgb"], np.uint8)
+    has_blue = [(f == blue).all(axis=-1).any() for f in frames]
+    assert has_blue == [False] * t_h + [True] * t_f  # the model's cells are blank during the prompt
+    assert all((f == np.asarray(colours["prompt_rgb"], np.uint8)).all(axis=-1).sum() == 80 for f in frames[:t_h])

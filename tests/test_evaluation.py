@@ -330,3 +330,19 @@ def test_contact_event_rules_take_every_scenario_of_the_training_archives():
         np.testing.assert_array_equal(ev.detect_contact_events(every[scene], splats), [False, True])
     with pytest.raises(ValueError, match="no training archive"):
         contact_event_rules([], decode, 1, 1)
+
+
+def test_contact_example_window_prefers_an_onset_in_the_future_frames():
+    c = np.array([[0, 0, 0, 0],   # no contact
+                  [1, 1, 1, 1],   # contact throughout: no onset
+                  [0, 0, 0, 1],   # onset in the future
+                  [0, 1, 0, 0]],  # onset in the history only
+                 bool)
+    assert ev.contact_example_window(c, 2) == 2
+    assert ev.contact_example_window(c[:2], 2) == 1  # no onset anywhere: the first with a future contact
+    assert ev.contact_example_window(c[[0, 3]], 2) is None
+    # The last history frame counts as the frame before the first future frame.
+    assert ev.contact_example_window(np.array([[0, 1, 1, 1], [1, 0, 1, 1]], bool), 2) == 1
+    for bad, t_h in [(c[0], 2), (c, 0), (c, 4)]:
+        with pytest.raises(ValueError, match="need \\(B, T\\) flags"):
+            ev.contact_example_window(bad, t_h)

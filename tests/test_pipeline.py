@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import optax
 import pytest
+from PIL import Image
 
 import data_gen.__main__ as data_cli
 from chronodreamer_jax import tokenizer as tok
@@ -135,6 +136,12 @@ def test_train_on_token_files_then_evaluate(pipeline, caplog):
         assert roll[key]["frames"] == roll["contact_event"]["frames"] == 2 * 2
     for name in ("eval.json", "flashlight-box_rollout.png", "flashlight-box_rollout.gif"):
         assert (run / "eval" / name).exists()
+    figures = r["figures"]
+    assert figures[0]["png"] == "flashlight-box_rollout.png" and figures[0]["window"] == 0
+    for fig in figures:
+        png = np.asarray(Image.open(run / "eval" / fig["png"]))
+        assert png.ndim == 3 and png.shape[1] > png.shape[0]  # 4 rows of T frames, time left to right
+        assert Image.open(run / "eval" / fig["gif"]).n_frames == 4  # T = 4: one frame per time step
     assert "| flashlight-box |" in eval_mod.results_table(results)
     json.loads((run / "eval" / "eval.json").read_text())
     # The training archives' split, for choosing a decoding rule without the held-out archives.

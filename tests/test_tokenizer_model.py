@@ -166,7 +166,9 @@ def test_train_script_runs_resumes_and_loads(tmp_path):
     with open(os.path.join(out, "eval", "eval.json")) as f:
         assert json.load(f)["step"] == 30
     from PIL import Image
-    assert Image.open(os.path.join(out, "eval", "reconstructions.png")).size == (32, 64)
+    # Two 16 x 16 frames of each kind, originals over reconstructions, enlarged 8x, with row labels.
+    width, height = Image.open(os.path.join(out, "eval", "reconstructions.png")).size
+    assert width > 2 * 16 * 8 and height > 4 * 16 * 8
     with pytest.raises(ValueError, match="unknown config key"):
         tt.main(tt.parse_args(["--config", "small", "--out", out, "--set", "train.stepz=1"]))
     with pytest.raises(ValueError, match="--resume"):  # never silently mix two runs' checkpoints
@@ -298,3 +300,12 @@ def test_image_gradient_l1_matches_numpy_reference():
     np.testing.assert_allclose(float(image_gradient_l1(recon, target)), 0.5 * (dy + dx), rtol=1e-6)
     # Invariant to a constant offset (only edges count); zero for identical images.
     assert float(image_gradient_l1(recon + 0.25, recon)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_lit_frames_first_orders_uint8_splats_by_how_much_is_lit():
+    from experiments.eval_tokenizer import lit_frames_first
+    splats = np.zeros((4, 3, 3, 3), np.uint8)
+    splats[1, 0, 0] = 255          # one lit pixel
+    splats[3] = 200                # a fully lit frame
+    # Frames 0 and 2 are empty: they come last, in frame order (a negated uint8 sum put them first).
+    assert lit_frames_first(splats).tolist() == [3, 1, 0, 2]
