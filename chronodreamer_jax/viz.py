@@ -92,6 +92,35 @@ def labelled_image_grid(rows: Sequence[Sequence], *, row_labels: Sequence[str],
     return np.asarray(img)
 
 
+def lit_frames_first(splats) -> np.ndarray:
+    """``(N, H, W, 3)`` splat frames -> ``(N,)`` frame order, the most lit first (ties in frame
+    order), so a picture shows splats rather than empty frames. The sums are taken in int64: the
+    negated sum of uint8 frames would wrap around and put the empty frames first."""
+    lit = np.asarray(splats).reshape(len(splats), -1).sum(axis=1, dtype=np.int64)
+    return np.argsort(-lit, kind="stable")
+
+
+def reconstruction_grid(originals: dict, recons: dict, count: int, *, title: str = "") -> np.ndarray:
+    """A tokenizer's reconstructions under their originals, as one labelled uint8 image.
+
+    ``originals`` / ``recons``: ``{kind: (N, H, W, 3)}`` (uint8 or float in [0, 1]; reconstructions
+    are clipped), the same kinds; ``count`` frames of each kind, a row of originals over a row of
+    reconstructions per kind. Frames under 128 pixels wide are enlarged by a whole factor to about
+    that. Raises ValueError for kinds that differ or ``count`` < 1."""
+    if set(originals) != set(recons) or not originals:
+        raise ValueError(f"originals and reconstructions of the same kinds needed, got {sorted(originals)} "
+                         f"and {sorted(recons)}")
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    rows, labels = [], []
+    for kind in originals:
+        n = min(count, len(originals[kind]), len(recons[kind]))
+        rows += [list(originals[kind][:n]), list(np.clip(to_float01(recons[kind][:n]), 0.0, 1.0))]
+        labels += [f"{kind}, original", f"{kind}, decoded"]
+    width = to_uint8(rows[0][0]).shape[1]
+    return labelled_image_grid(rows, row_labels=labels, title=title, scale=max(1, 128 // width))
+
+
 def rollout_figure(prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat, *, title: str = "",
                    scale: int = 2) -> np.ndarray:
     """One rollout as the paper draws it: time left to right, the simulator's frames above the model's.

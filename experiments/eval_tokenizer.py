@@ -195,25 +195,9 @@ def scenario_table(scenarios: dict) -> str:
     return "\n".join(lines)
 
 
-def lit_frames_first(splats) -> np.ndarray:
-    """``(N, H, W, 3)`` splat frames -> ``(N,)`` frame order, the most lit first (ties in frame
-    order), so the PNG shows splats rather than empty frames. The sums are taken in int64: the
-    negated sum of uint8 frames would wrap around and put the empty frames first."""
-    lit = np.asarray(splats).reshape(len(splats), -1).sum(axis=1, dtype=np.int64)
-    return np.argsort(-lit, kind="stable")
-
-
 def save_png(path: str, originals: dict, recons: dict, count: int, title: str = "") -> None:
-    """Originals over their reconstructions, ``count`` frames of each kind, labelled (``viz.labelled_image_grid``;
-    frames under 128 pixels wide are enlarged by a whole factor to about that)."""
-    rows, labels = [], []
-    for kind in originals:
-        n = min(count, len(originals[kind]))
-        rows += [list(originals[kind][:n]), list(np.clip(recons[kind][:n], 0.0, 1.0))]
-        labels += [f"{kind}, original", f"{kind}, decoded"]
-    width = rows[0][0].shape[1]
-    Image.fromarray(viz.labelled_image_grid(rows, row_labels=labels, title=title,
-                                            scale=max(1, 128 // width))).save(path)
+    """Originals over their reconstructions, ``count`` frames of each kind (``viz.reconstruction_grid``)."""
+    Image.fromarray(viz.reconstruction_grid(originals, recons, count, title=title)).save(path)
 
 
 def main_dataset(args) -> dict:
@@ -238,7 +222,7 @@ def main_dataset(args) -> dict:
           f"(AUROC {f1['true']['auroc']:.3f})", flush=True)
     with open(os.path.join(out, "eval_dataset.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
-    order = lit_frames_first(data["held"]["splat"])[: args.png_count]
+    order = viz.lit_frames_first(data["held"]["splat"])[: args.png_count]
     save_png(os.path.join(out, "reconstructions_dataset.png"),
              {k: data["held"][k][order] for k in ("rgb", "splat")}, {k: v[order] for k, v in recons.items()},
              args.png_count, title=f"held-out frames, step {step}")

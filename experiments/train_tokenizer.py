@@ -5,7 +5,9 @@
 
 Writes into ``--out``: ``config.json`` (the full config; ``model`` is the TokenizerConfig),
 ``metrics.jsonl`` (training loss terms every ``train.log_every`` steps, held-out PSNR per frame
-kind every ``train.eval_every``), ``checkpoints/`` (orbax: params, optimizer state, step).
+kind every ``train.eval_every``), ``checkpoints/`` (orbax: params, optimizer state, step), and at
+the end ``curves.png`` (the metrics as line charts) and ``reconstructions.png`` (held-out frames
+of each kind over their reconstructions, the most lit splats first).
 ``--resume`` continues from the latest checkpoint (batches depend only on (seed, step), so a
 resumed run sees the batches an uninterrupted one would have seen).
 """
@@ -23,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from chronodreamer_jax import train_utils
+from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.config import apply_overrides
 from chronodreamer_jax.tokenizer import model as tok
 from chronodreamer_jax.tokenizer import synthetic
@@ -170,6 +172,23 @@ def evaluate_psnr(params, cfg: tok.TokenizerConfig, data: FrameData, batch_size:
     return out
 
 
+def write_reconstructions(params, cfg: tok.TokenizerConfig, data: FrameData, path: str, count: int = 8,
+                          title: str = "") -> Optional[str]:
+    """``count`` held-out frames of each kind over decode(encode(x)) as a labelled PNG at ``path``
+    (``viz.reconstruction_grid``): the first RGB frames, the most lit splat frames. None (and no
+    file) when no kind has held-out frames."""
+    originals = {}
+    for kind, frames in data.held_out.items():
+        frames = np.asarray(frames)
+        if len(frames):
+            order = viz.lit_frames_first(frames) if kind == "splat" else np.arange(len(frames))
+            originals[kind] = frames[order[:count]]
+    if not originals:
+        return None
+    recons = {kind: np.asarray(tok.decode(params, cfg, tok.encode(params, cfg, x))) for kind, x in originals.items()}
+    return viz.save_png(path, viz.reconstruction_grid(originals, recons, count, title=title))
+
+
 def main(args) -> dict:
     config = build_config(args.config, args.set or [])
     out = args.out or os.path.join("runs", f"tokenizer_{args.config}")
@@ -224,7 +243,9 @@ def main(args) -> dict:
         manager.wait_until_finished()
         manager.close()
     summary = {"steps": step, "resumed_from": start if resumed else None, "train_time_s": time.time() - t0, **last,
-               "curves": train_utils.write_training_curves_or_warn(out)}
+               "curves": train_utils.write_training_curves_or_warn(out),
+               "reconstructions": write_reconstructions(params, cfg, data, os.path.join(out, "reconstructions.png"),
+                                                        title=f"held-out frames, step {step}")}
     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}, flush=True)
     return summary
 

@@ -169,3 +169,29 @@ def test_rollout_figure_puts_the_future_right_of_the_prompt_and_the_model_under_
     has_blue = [(f == blue).all(axis=-1).any() for f in frames]
     assert has_blue == [False] * t_h + [True] * t_f  # the model's cells are blank during the prompt
     assert all((f == np.asarray(colours["prompt_rgb"], np.uint8)).all(axis=-1).sum() == 80 for f in frames[:t_h])
+
+
+def test_lit_frames_first_orders_uint8_splats_by_how_much_is_lit():
+    splats = np.zeros((4, 3, 3, 3), np.uint8)
+    splats[1, 0, 0] = 255          # one lit pixel
+    splats[3] = 200                # a fully lit frame
+    # Frames 0 and 2 are empty: they come last, in frame order (a negated uint8 sum put them first).
+    assert viz.lit_frames_first(splats).tolist() == [3, 1, 0, 2]
+
+
+def test_reconstruction_grid_puts_each_kinds_reconstructions_under_its_originals():
+    red, dark = (240, 0, 0), (0, 0, 60)
+    originals = {"rgb": np.stack([_solid(red, (16, 16))] * 3), "splat": np.stack([_solid(dark, (16, 16))] * 3)}
+    recons = {"rgb": np.full((3, 16, 16, 3), 1.5, np.float32),  # out of range: clipped to white
+              "splat": np.zeros((3, 16, 16, 3), np.float32)}
+    grid = viz.reconstruction_grid(originals, recons, 2, title="step 3")
+    (ry, rx, rn), (dy, dx, dn) = _box_of(grid, red), _box_of(grid, dark)
+    assert rn == dn == 2 * 128 * 128  # two frames of each kind, enlarged 8x to 128 pixels
+    assert rx == dx and dy[0] > ry[1] + 128  # the rgb reconstructions row stands between them
+    below = grid[dy[1] + 2 : dy[1] + 2 + 128]
+    for x0 in (dx[0], dx[1] - 128):  # the splat reconstructions under the splat originals
+        assert (below[:, x0 : x0 + 128] == 0).all()
+    with pytest.raises(ValueError, match="same kinds"):
+        viz.reconstruction_grid(originals, {"rgb": recons["rgb"]}, 2)
+    with pytest.raises(ValueError, match="count must be >= 1"):
+        viz.reconstruction_grid(originals, recons, 0)

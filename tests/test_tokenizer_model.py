@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 
-from chronodreamer_jax import train_utils
+from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.tokenizer import TokenizerConfig, decode, encode, init
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.losses import LossConfig
@@ -149,6 +149,17 @@ def test_train_script_runs_resumes_and_loads(tmp_path):
     from PIL import Image
     assert first["curves"] == second["curves"] == os.path.join(out, "curves.png")
     assert Image.open(second["curves"]).size == (2 * 440, 30 + 2 * 240)  # loss, its terms, PSNR, grad norm
+    # And the held-out reconstructions: the run's 4 held-out frames of each kind at step 30, the
+    # same pixels as encoding and decoding them with the final weights (the most lit splats first).
+    assert second["reconstructions"] == os.path.join(out, "reconstructions.png")
+    data = tt.build_data(tt.build_config("small", TRAIN_SET + ["data.num_rgb=8", "data.num_splat=8",
+                                                                "data.num_eval=4"]), None)
+    final, cfg_final, _ = load_tokenizer(out)
+    originals = {"rgb": data.held_out["rgb"],
+                 "splat": data.held_out["splat"][viz.lit_frames_first(data.held_out["splat"])]}
+    recons = {k: np.asarray(decode(final, cfg_final, encode(final, cfg_final, v))) for k, v in originals.items()}
+    expected = viz.reconstruction_grid(originals, recons, 8, title="held-out frames, step 30")
+    np.testing.assert_array_equal(np.asarray(Image.open(second["reconstructions"]).convert("RGB")), expected)
     assert train_utils.load_config(out)["model"]["base_channels"] == 8
     params, cfg, step = load_tokenizer(out)
     assert cfg == TINY and step == 30
@@ -301,11 +312,3 @@ def test_image_gradient_l1_matches_numpy_reference():
     # Invariant to a constant offset (only edges count); zero for identical images.
     assert float(image_gradient_l1(recon + 0.25, recon)) == pytest.approx(0.0, abs=1e-6)
 
-
-def test_lit_frames_first_orders_uint8_splats_by_how_much_is_lit():
-    from experiments.eval_tokenizer import lit_frames_first
-    splats = np.zeros((4, 3, 3, 3), np.uint8)
-    splats[1, 0, 0] = 255          # one lit pixel
-    splats[3] = 200                # a fully lit frame
-    # Frames 0 and 2 are empty: they come last, in frame order (a negated uint8 sum put them first).
-    assert lit_frames_first(splats).tolist() == [3, 1, 0, 2]
