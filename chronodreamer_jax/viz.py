@@ -164,6 +164,39 @@ def rollout_gif_frames(prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat,
     return np.stack(frames)
 
 
+def judged_candidates_figure(history_rgb, pred_splat, score, unsafe, *, oracle=None, pred_rgb=None,
+                             threshold=None, title: str = "", scale: int = 2) -> np.ndarray:
+    """One planning round as its judge saw it: the history, then a row per candidate with its verdict.
+
+    ``history_rgb`` ``(T_h, H, W, 3)`` the frames the rollout was prompted with; ``pred_splat``
+    (and ``pred_rgb``, optional, placed before the splats) ``(N, T_f, H, W, 3)`` each candidate's
+    predicted frames; ``score`` / ``unsafe`` ``(N,)`` the judge's score and verdict; ``oracle``
+    ``(N,)`` bool (optional): whether the candidate really hits an object (MJX replay);
+    ``threshold`` (optional) the judge's, put in the history row's label. Each candidate's row
+    label reads ``#i score reject|accept`` and, with the oracle, ``hits`` or ``clear``. Returns a
+    uint8 image (``labelled_image_grid``); raises ValueError for counts that disagree."""
+    pred_splat = np.asarray(pred_splat)
+    n = len(pred_splat)
+    score, unsafe = np.asarray(score, np.float64).reshape(-1), np.asarray(unsafe, bool).reshape(-1)
+    if len(score) != n or len(unsafe) != n or (oracle is not None and len(oracle) != n) or (
+            pred_rgb is not None and len(pred_rgb) != n):
+        raise ValueError(f"judged_candidates_figure: {n} candidates' splats but {len(score)} scores, "
+                         f"{len(unsafe)} verdicts" + ("" if oracle is None else f", {len(oracle)} oracle labels")
+                         + ("" if pred_rgb is None else f", {len(pred_rgb)} candidates' RGB"))
+    t_f = pred_splat.shape[1]
+    rows = [list(history_rgb)]
+    labels = ["history" + ("" if threshold is None else f" (threshold {threshold:.4g})")]
+    for i in range(n):
+        label = f"#{i} {score[i]:.4g} {'reject' if unsafe[i] else 'accept'}"
+        if oracle is not None:
+            label += ", hits" if oracle[i] else ", clear"
+        rows.append(([] if pred_rgb is None else list(pred_rgb[i])) + list(pred_splat[i]))
+        labels.append(label)
+    # The history row has other frames than the candidates' columns: the layout goes in the title.
+    shown = ("predicted RGB, then " if pred_rgb is not None else "") + f"predicted contact, future frames 1-{t_f}"
+    return labelled_image_grid(rows, row_labels=labels, title=f"{title}: {shown}" if title else shown, scale=scale)
+
+
 def save_png(path: str, image) -> str:
     from PIL import Image
 

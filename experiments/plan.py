@@ -9,7 +9,10 @@ replay from the true state): precision, recall and AUROC of the judge.
 
 Judges: ``contact`` (default; its threshold is calibrated on the planned scenario's held-out
 dataset windows to ``--fpr``), ``vlm`` (``--judge-url``, ``--judge-model``, key from ``$CHRONODREAMER_JUDGE_API_KEY``),
-``oracle``. Writes ``plan.json`` and ``plan.png`` under ``--out``.
+``oracle``. Writes ``plan.json`` and ``plan.png`` under ``--out``, and per scenario
+``plan_judged_{scenario}.png``: one planning round of the first gated episode (the first that
+rejected a candidate) as the judge saw it, each candidate's predicted contact splats (and RGB,
+for the VLM judge) with its score, verdict and the oracle's label.
 """
 
 from __future__ import annotations
@@ -172,6 +175,26 @@ def plot_results(results: dict, path: str) -> str:
     return viz.save_png(path, np.asarray(img))
 
 
+def save_judged_figure(out_dir: str, scenario: str, gated_runs: list, threshold=None):
+    """``plan_judged_{scenario}.png``: the first gated episode's example planning round
+    (``closed_loop.judged_example``: its first round that rejected a candidate, else its first
+    round) drawn by ``viz.judged_candidates_figure``. Returns the file name, or None without one."""
+    for r in gated_runs:
+        ex = r.get("example")
+        if ex is None:
+            continue
+        outcome = "retreat" if ex["retreat"] else f"a candidate accepted in round {ex['attempts']}"
+        title = f"{scenario}, seed {r['seed']}, frame {ex['frame']}: round 1 (the step ended with {outcome})"
+        image = viz.judged_candidates_figure(ex["history_rgb"], ex["pred_splat"], ex["score"], ex["unsafe"],
+                                             oracle=ex["oracle"], pred_rgb=ex["pred_rgb"], threshold=threshold,
+                                             title=title)
+        name = f"plan_judged_{scenario}.png"
+        os.makedirs(out_dir, exist_ok=True)
+        viz.save_png(os.path.join(out_dir, name), image)
+        return name
+    return None
+
+
 def run(args) -> dict:
     params, wm_cfg, config, step = load_world_model(args.checkpoint)
     wm_cfg = override_margins(wm_cfg, args.copy_margin, args.contact_copy_margin)  # the rollouts' decisions
@@ -251,7 +274,10 @@ def run(args) -> dict:
                                            else float("nan")),
                 "judge_vs_oracle": judge_metrics([j for r in runs["on"] for j in r["judged"]]),
                 "episodes": args.episodes, "frames": args.frames, "calibration": calib,
-                "runs": [{k: v for k, v in r.items() if k != "judged"} for g in runs.values() for r in g],
+                "runs": [{k: v for k, v in r.items() if k not in ("judged", "example")}
+                         for g in runs.values() for r in g],
+                "judged_figure": save_judged_figure(args.out, scenario, runs["on"],
+                                                    getattr(scenario_judge, "threshold", None)),
             }
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "plan.json"), "w") as fh:

@@ -195,3 +195,24 @@ def test_reconstruction_grid_puts_each_kinds_reconstructions_under_its_originals
         viz.reconstruction_grid(originals, {"rgb": recons["rgb"]}, 2)
     with pytest.raises(ValueError, match="count must be >= 1"):
         viz.reconstruction_grid(originals, recons, 0)
+
+
+def test_judged_candidates_figure_has_the_history_then_one_row_per_candidate():
+    hist, splat_c, rgb_c = (90, 90, 250), (250, 40, 40), (40, 250, 40)
+    history = np.stack([_solid(hist)] * 3)
+    splats = np.stack([np.stack([_solid(splat_c)] * 2)] * 4)        # 4 candidates x 2 future frames
+    score, unsafe = np.array([0.01, 0.2, 0.0, 0.5]), np.array([False, True, False, True])
+    fig = viz.judged_candidates_figure(history, splats, score, unsafe, oracle=[False, True, True, False],
+                                       threshold=0.1, title="box", scale=2)
+    (hy, hx, hn), (sy, sx, sn) = _box_of(fig, hist), _box_of(fig, splat_c)
+    assert hn == 3 * 8 * 10 and sn == 4 * 2 * 8 * 10  # every frame, enlarged 2x
+    assert hy[1] < sy[0] and hx[0] == sx[0]  # the history row above the candidates, left-aligned
+    assert sy[1] - sy[0] == 4 * 8 + 3 * 2  # four candidate rows, 2 pixels apart
+    with_rgb = viz.judged_candidates_figure(history, splats, score, unsafe,
+                                            pred_rgb=np.stack([np.stack([_solid(rgb_c)] * 2)] * 4))
+    (_, gx, gn), (_, sx2, _) = _box_of(with_rgb, rgb_c), _box_of(with_rgb, splat_c)
+    assert gn == 4 * 2 * 8 * 10 and gx[1] < sx2[0]  # each row: predicted RGB, then the splats
+    with pytest.raises(ValueError, match="4 candidates' splats but 3 scores"):
+        viz.judged_candidates_figure(history, splats, score[:3], unsafe)
+    with pytest.raises(ValueError, match="2 oracle labels"):
+        viz.judged_candidates_figure(history, splats, score, unsafe, oracle=[True, False])

@@ -77,6 +77,13 @@ def test_gated_episode_hands_the_history_to_the_rollout_and_retreats_when_all_re
     assert out["retreats"] >= 1 and judge.calls == 3 * len(seen)
     assert out["frames"] == 4 and 0.0 <= out["collision_rate"] <= 1.0 and len(out["plan_latency_s"]) == len(seen)
     assert off["retreats"] == 0 and not off["plan_latency_s"]
+    # The example kept for a picture: the first planning step, whose first round was all rejected.
+    ex = out["example"]
+    assert ex["rejected"] and ex["retreat"] and ex["attempts"] == 3 and ex["frame"] == T_H
+    np.testing.assert_array_equal(ex["history_rgb"], seen[0]["rgb"])
+    assert ex["pred_splat"].shape == (N, T_F, CFG.image_size, CFG.image_size, 3) and ex["pred_rgb"].shape == ex["pred_splat"].shape
+    assert ex["unsafe"].tolist() == [True] * N and ex["score"].shape == (N,) and ex["oracle"] is None
+    assert off["example"] is None
     assert out["progress_m"] > 0 and off["progress_m"] > 0
 
 

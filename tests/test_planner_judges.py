@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from chronodreamer_jax import viz
 from chronodreamer_jax.planner.judges import (
     Candidates, ContactJudge, JudgeReplyError, ScriptedJudge, VLMJudge, contact_scores, extract_json_object,
     validate_reply,
@@ -238,6 +239,11 @@ def test_rejection_loop_resamples_then_retreats_upward_with_one_compile():
     d = plan_step(jax.random.PRNGKey(1), nominal, rollout, judge, history, cfg)
     assert not d.retreat and d.attempts == 2 and d.chosen == 2 and judge.calls == 2
     np.testing.assert_allclose(d.actions, d.candidates[1][2])
+    # Each round keeps what the judge was shown: the rollout of that round's candidates.
+    assert len(d.predictions) == 2
+    for cands, (rgb, splat) in zip(d.candidates, d.predictions):
+        np.testing.assert_allclose(rgb, np.asarray(rollout(jax.random.PRNGKey(0), jnp.asarray(cands))[0]), rtol=1e-6)
+        assert isinstance(splat, np.ndarray) and splat.shape == (4, 3, 8, 8, 3)
     # 3) of several safe candidates the one nearest the nominal wins.
     d = plan_step(jax.random.PRNGKey(2), nominal, rollout, ScriptedJudge([[True, False, False, False]]), history, cfg)
     dist = np.linalg.norm((d.candidates[0] - nominal).reshape(4, -1), axis=1)
@@ -321,3 +327,23 @@ def test_plan_plot_has_one_labelled_row_per_scenario_with_bars_in_proportion(tmp
     green_rows = {tuple(r) for r in (two == np.asarray((60, 140, 60), np.uint8)).all(-1).astype(np.int8)}
     green_bars = [len(np.flatnonzero(np.diff(np.concatenate([[0], r, [0]])))) // 2 for r in green_rows]
     assert sorted(set(green_bars)) == [0, 1, 2]
+
+
+def test_plan_writes_the_judged_figure_of_the_first_gated_episode_with_an_example(tmp_path):
+    from experiments import plan
+
+    n, t_f, t_h, size = 3, 2, 2, 8
+    example = {"frame": 4, "history_rgb": np.zeros((t_h, size, size, 3), np.uint8), "pred_rgb": None,
+               "pred_splat": np.full((n, t_f, size, size, 3), 0.5, np.float32), "score": np.array([0.1, 0.3, 0.0]),
+               "unsafe": np.array([False, True, False]), "oracle": np.array([False, True, True]),
+               "rejected": True, "attempts": 1, "retreat": False}
+    runs = [{"seed": 1, "example": None}, {"seed": 2, "example": example}]
+    name = plan.save_judged_figure(str(tmp_path), "flashlight-box", runs, threshold=0.2)
+    assert name == "plan_judged_flashlight-box.png"
+    image = np.asarray(Image.open(tmp_path / name))
+    expected = viz.judged_candidates_figure(example["history_rgb"], example["pred_splat"], example["score"],
+                                            example["unsafe"], oracle=example["oracle"], threshold=0.2,
+                                            title="flashlight-box, seed 2, frame 4: round 1 (the step ended with "
+                                                  "a candidate accepted in round 1)")
+    np.testing.assert_array_equal(image, expected)
+    assert plan.save_judged_figure(str(tmp_path / "none"), "flashlight-box", runs[:1]) is None

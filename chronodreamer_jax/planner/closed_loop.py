@@ -217,7 +217,10 @@ class ClosedLoopConfig:
 
 def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factory, judge, planner_cfg: PlannerConfig,
                 loop_cfg: ClosedLoopConfig, history_frames: int, renderer, key=None) -> dict:
-    """One seed in closed loop; returns per-frame flags, distances, decisions and judge labels.
+    """One seed in closed loop; returns per-frame flags, distances, decisions and judge labels, and
+    under ``example`` (NumPy arrays, not JSON) the first planning step whose first round the judge
+    rejected a candidate of, or else the first planning step (``judged_example``; None with the
+    gate off).
 
     Args:
       rollout_factory: ``(history_rgb (T_h,H,W,3) uint8, history_joints (T_h,J), history_actions
@@ -230,6 +233,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
     ou_x = carry.ou_x
     rgb_hist, q_hist, a_hist, splat_hist = [], [], [], []
     collisions, tips, latencies, retreats, judged = [], [], [], 0, []
+    example = None
     plan, plan_pos = None, 0
     total = loop_cfg.warmup_frames + loop_cfg.frames
     for frame in range(total):
@@ -245,11 +249,15 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
                 t0 = time.perf_counter()
                 decision = plan_step(k_plan, nominal, rollout, judge, np.stack(rgb_hist[-history_frames:]), planner_cfg)
                 latencies.append(time.perf_counter() - t0)
-                if loop_cfg.oracle_labels:
-                    for cands, verdict in zip(decision.candidates, decision.verdicts):
-                        labels = sim.replay(params, carry, cands)
+                labels = [sim.replay(params, carry, cands) if loop_cfg.oracle_labels else None
+                          for cands in decision.candidates]
+                for verdict, label in zip(decision.verdicts, labels):
+                    if label is not None:
                         judged.append({"score": np.asarray(verdict.score).tolist(),
-                                       "unsafe": np.asarray(verdict.unsafe).tolist(), "oracle": labels.tolist()})
+                                       "unsafe": np.asarray(verdict.unsafe).tolist(), "oracle": label.tolist()})
+                rejected = bool(np.asarray(decision.verdicts[0].unsafe).any())
+                if example is None or (rejected and not example["rejected"]):
+                    example = judged_example(frame, np.stack(rgb_hist[-history_frames:]), decision, labels[0])
                 if decision.retreat:
                     retreats += 1
                     plan = np.asarray(decision.actions)[: planner_cfg.retreat_frames]
@@ -282,5 +290,20 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
         "seed": seed, "gate": loop_cfg.gate, "collision_frames": int(np.sum(collisions)),
         "frames": len(collisions), "collision_rate": float(np.mean(collisions)), "retreats": retreats,
         "progress_m": float(np.sum(np.linalg.norm(np.diff(tips, axis=0), axis=1))),
-        "plan_latency_s": latencies, "judged": judged,
+        "plan_latency_s": latencies, "judged": judged, "example": example,
     }
+
+
+def judged_example(frame: int, history_rgb, decision, oracle) -> dict:
+    """What a planning step's first round showed its judge and what it answered, for a picture
+    (``viz.judged_candidates_figure``): ``history_rgb`` ``(T_h, H, W, 3)``, the round's ``pred_rgb``
+    (or None) and ``pred_splat`` ``(N, T_f, H, W, 3)``, ``score`` / ``unsafe`` ``(N,)``, the
+    oracle's ``(N,)`` labels (or None), whether it ``rejected`` any candidate, and how the step
+    ended (``attempts``, ``retreat``)."""
+    pred_rgb, pred_splat = decision.predictions[0]
+    verdict = decision.verdicts[0]
+    unsafe = np.asarray(verdict.unsafe, bool)
+    return {"frame": int(frame), "history_rgb": np.asarray(history_rgb), "pred_rgb": pred_rgb,
+            "pred_splat": pred_splat, "score": np.asarray(verdict.score, np.float64), "unsafe": unsafe,
+            "oracle": None if oracle is None else np.asarray(oracle, bool), "rejected": bool(unsafe.any()),
+            "attempts": int(decision.attempts), "retreat": bool(decision.retreat)}

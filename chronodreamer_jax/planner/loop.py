@@ -94,8 +94,11 @@ class PlanDecision:
       retreat: whether every attempt was rejected.
       attempts: rounds used (1..max_attempts).
       chosen: index of the chosen candidate in its round (-1 on retreat).
-      verdicts: the judge's verdict of every round, with the candidates judged.
+      verdicts: the judge's verdict of every round.
+      candidates: ``(N, T_f, A)`` the candidates of every round.
       seconds: wall time of the rollouts, the judging, and the whole step.
+      predictions: ``(pred_rgb or None, pred_splat)`` of every round, as NumPy arrays of shape
+        ``(N, T_f, H, W, 3)``: what the judge was shown (for pictures of its decisions).
     """
 
     actions: np.ndarray
@@ -105,6 +108,7 @@ class PlanDecision:
     verdicts: list
     candidates: list
     seconds: dict
+    predictions: list = dataclasses.field(default_factory=list)
 
 
 RolloutFn = Callable[[jax.Array, jax.Array], tuple]
@@ -126,7 +130,7 @@ def plan_step(key, nominal_TA, rollout: RolloutFn, judge: Judge, history_rgb, cf
     nominal_TA = jnp.asarray(nominal_TA, jnp.float32)
     t_start = time.perf_counter()
     timing = {"rollout": 0.0, "judge": 0.0}
-    verdicts, rounds = [], []
+    verdicts, rounds, predictions = [], [], []
     for attempt in range(cfg.max_attempts):
         key, k_sample, k_roll = jax.random.split(key, 3)
         cands = sample_candidates(k_sample, nominal_TA, cfg, include_nominal=attempt == 0)
@@ -134,19 +138,21 @@ def plan_step(key, nominal_TA, rollout: RolloutFn, judge: Judge, history_rgb, cf
         pred_rgb, pred_splat = jax.block_until_ready(rollout(k_roll, cands))
         t1 = time.perf_counter()
         cands_np = np.asarray(cands)
-        verdict: Verdict = judge(Candidates(np.asarray(history_rgb), None if pred_rgb is None else np.asarray(pred_rgb),
-                                            np.asarray(pred_splat), cands_np))
+        pred_rgb = None if pred_rgb is None else np.asarray(pred_rgb)
+        pred_splat = np.asarray(pred_splat)
+        verdict: Verdict = judge(Candidates(np.asarray(history_rgb), pred_rgb, pred_splat, cands_np))
         timing["rollout"] += t1 - t0
         timing["judge"] += time.perf_counter() - t1
         verdicts.append(verdict)
         rounds.append(cands_np)
+        predictions.append((pred_rgb, pred_splat))
         safe = ~np.asarray(verdict.unsafe, bool)
         if safe.any():
             distance = np.linalg.norm((cands_np - np.asarray(nominal_TA)[None]).reshape(len(cands_np), -1), axis=1)
             distance[~safe] = np.inf
             chosen = int(np.argmin(distance))
             timing["step"] = time.perf_counter() - t_start
-            return PlanDecision(cands_np[chosen], False, attempt + 1, chosen, verdicts, rounds, timing)
+            return PlanDecision(cands_np[chosen], False, attempt + 1, chosen, verdicts, rounds, timing, predictions)
     retreat = np.broadcast_to(np.asarray(cfg.retreat_command, np.float32), nominal_TA.shape).copy()
     timing["step"] = time.perf_counter() - t_start
-    return PlanDecision(retreat, True, cfg.max_attempts, -1, verdicts, rounds, timing)
+    return PlanDecision(retreat, True, cfg.max_attempts, -1, verdicts, rounds, timing, predictions)
