@@ -401,6 +401,16 @@ def first_contact_split(collision_BT) -> np.ndarray:
     return np.cumsum(c, axis=1) > 0
 
 
+def contact_onsets(collision_BT, history_frames: int) -> np.ndarray:
+    """``(B, T)`` collision flags of whole windows -> ``(B,)`` bool: a contact starts in the future
+    frames (``t >= history_frames``: a frame with contact after one without, the last history
+    frame counting as the one before the first future frame)."""
+    c = np.asarray(collision_BT, bool)
+    if c.ndim != 2 or not 1 <= history_frames < c.shape[1]:
+        raise ValueError(f"need (B, T) flags with 1 <= history_frames < T, got {c.shape} and {history_frames}")
+    return (c[:, history_frames:] & ~c[:, history_frames - 1 : -1]).any(axis=1)
+
+
 def contact_example_window(collision_BT, history_frames: int) -> int | None:
     """The window to draw as the contact example: ``(B, T)`` collision flags of whole windows -> an index.
 
@@ -410,9 +420,7 @@ def contact_example_window(collision_BT, history_frames: int) -> int | None:
     The paper's figures of contact cases are of such windows: a contact starting is where a world
     model is tested, and the first window of a scenario often has none."""
     c = np.asarray(collision_BT, bool)
-    if c.ndim != 2 or not 1 <= history_frames < c.shape[1]:
-        raise ValueError(f"need (B, T) flags with 1 <= history_frames < T, got {c.shape} and {history_frames}")
-    onset = (c[:, history_frames:] & ~c[:, history_frames - 1 : -1]).any(axis=1)
+    onset = contact_onsets(c, history_frames)
     for candidates in (onset, c[:, history_frames:].any(axis=1)):
         if candidates.any():
             return int(np.argmax(candidates))

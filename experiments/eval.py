@@ -394,7 +394,8 @@ def save_rollout_figures(out_dir: str, scenario: str, rows, archive_names, colli
     a contact starting in the future frames (``{scenario}_rollout_contact.*``; see
     ``evaluation.contact_example_window``), if that is another window. ``frames``: the six
     ``(n, T_h or T_f, H, W, 3)`` stacks of ``viz.rollout_figure``; ``collision`` ``(n, T)``. Returns
-    the written names, one dict per example (window, file names)."""
+    one dict per example: its window, archive, first frame, file names, and whether its future
+    frames hold a contact and a contact onset."""
     examples = [("", 0)]
     contact = ev.contact_example_window(collision, t_h)
     if contact not in (None, 0):
@@ -409,7 +410,8 @@ def save_rollout_figures(out_dir: str, scenario: str, rows, archive_names, colli
         viz.save_png(os.path.join(out_dir, png), viz.rollout_figure(*example, title=title))
         viz.save_gif(os.path.join(out_dir, gif), viz.rollout_gif_frames(*example, title=title), fps=4)
         written.append({"window": i, "archive": archive_names[s], "start_frame": int(t), "png": png, "gif": gif,
-                        "contact_onset_example": bool(suffix)})
+                        "future_contact": bool(collision[i, t_h:].any()),
+                        "contact_onset": bool(ev.contact_onsets(collision[i : i + 1], t_h)[0])})
     return written
 
 

@@ -343,6 +343,8 @@ def test_contact_example_window_prefers_an_onset_in_the_future_frames():
     assert ev.contact_example_window(c[[0, 3]], 2) is None
     # The last history frame counts as the frame before the first future frame.
     assert ev.contact_example_window(np.array([[0, 1, 1, 1], [1, 0, 1, 1]], bool), 2) == 1
+    assert ev.contact_onsets(c, 2).tolist() == [False, False, True, False]
     for bad, t_h in [(c[0], 2), (c, 0), (c, 4)]:
-        with pytest.raises(ValueError, match="need \\(B, T\\) flags"):
-            ev.contact_example_window(bad, t_h)
+        for fn in (ev.contact_example_window, ev.contact_onsets):
+            with pytest.raises(ValueError, match="need \\(B, T\\) flags"):
+                fn(bad, t_h)

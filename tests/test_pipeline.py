@@ -138,6 +138,7 @@ def test_train_on_token_files_then_evaluate(pipeline, caplog):
         assert (run / "eval" / name).exists()
     figures = r["figures"]
     assert figures[0]["png"] == "flashlight-box_rollout.png" and figures[0]["window"] == 0
+    assert all(f["future_contact"] for f in figures[1:])  # a second figure only for a contact example
     for fig in figures:
         png = np.asarray(Image.open(run / "eval" / fig["png"]))
         assert png.ndim == 3 and png.shape[1] > png.shape[0]  # 4 rows of T frames, time left to right
