@@ -127,6 +127,28 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
     return judge, info
 
 
+def planning_rounds(accepted_in_round: list, max_attempts: int) -> dict:
+    """How the planning steps ended: ``{"round_1": n, ..., "round_{max_attempts}": n, "retreat": n}``
+    from the closed loop's ``accepted_in_round`` (0 = retreat). Steps that a resample rescued are
+    those of rounds 2 and later."""
+    counts = np.bincount(np.asarray(accepted_in_round, int), minlength=max_attempts + 1)
+    if len(counts) > max_attempts + 1:
+        raise ValueError(f"a step was accepted in round {len(counts) - 1} of at most {max_attempts}")
+    return {**{f"round_{k}": int(counts[k]) for k in range(1, max_attempts + 1)}, "retreat": int(counts[0])}
+
+
+def score_spread(judged: list) -> dict:
+    """Whether the judge's scores tell a round's candidates apart or only the rounds: the mean
+    standard deviation of the scores inside a round (candidates of one history) against the
+    standard deviation of the rounds' mean scores (NaN where there are too few rounds)."""
+    rounds = [np.asarray(j["score"], np.float64) for j in judged]
+    finite = [r[np.isfinite(r)] for r in rounds]
+    within = [r.std() for r in finite if len(r) > 1]
+    means = [r.mean() for r in finite if len(r)]
+    return {"rounds": len(rounds), "within_round_std": float(np.mean(within)) if within else float("nan"),
+            "between_rounds_std": float(np.std(means)) if len(means) > 1 else float("nan")}
+
+
 def judge_metrics(judged: list) -> dict:
     scores = np.concatenate([np.asarray(j["score"]) for j in judged]) if judged else np.zeros(0)
     unsafe = np.concatenate([np.asarray(j["unsafe"]) for j in judged]) if judged else np.zeros(0, bool)
@@ -273,6 +295,9 @@ def run(args) -> dict:
                 "plan_latency_ms_median": (1e3 * float(np.median(latencies[1:] or latencies)) if latencies
                                            else float("nan")),
                 "judge_vs_oracle": judge_metrics([j for r in runs["on"] for j in r["judged"]]),
+                "planning_rounds": planning_rounds([k for r in runs["on"] for k in r["accepted_in_round"]],
+                                                   planner_cfg.max_attempts),
+                "score_spread": score_spread([j for r in runs["on"] for j in r["judged"]]),
                 "episodes": args.episodes, "frames": args.frames, "calibration": calib,
                 "runs": [{k: v for k, v in r.items() if k not in ("judged", "example")}
                          for g in runs.values() for r in g],
@@ -289,13 +314,16 @@ def run(args) -> dict:
 
 def results_table(results: dict) -> str:
     lines = ["| scenario | collision rate off | on | reduction | retreats/ep | progress off / on (m) | "
-             "judge P / R / AUROC | plan ms |", "|---|---|---|---|---|---|---|---|"]
+             "judge P / R / AUROC | steps taken in round 1 / 2 / 3 / retreat | plan ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for s, r in results["scenarios"].items():
         j = r["judge_vs_oracle"]
+        steps = " / ".join(str(v) for v in r.get("planning_rounds", {}).values()) or "-"
         lines.append(f"| {s} | {r['collision_rate_gate_off']:.3f} | {r['collision_rate_gate_on']:.3f} | "
                      f"{100 * r['collision_reduction']:.0f}% | {r['retreats_per_episode']:.1f} | "
                      f"{r['progress_m_gate_off']:.3f} / {r['progress_m_gate_on']:.3f} | "
-                     f"{j['precision']:.2f} / {j['recall']:.2f} / {j['auroc']:.2f} | {r['plan_latency_ms_median']:.0f} |")
+                     f"{j['precision']:.2f} / {j['recall']:.2f} / {j['auroc']:.2f} | {steps} | "
+                     f"{r['plan_latency_ms_median']:.0f} |")
     return "\n".join(lines)
 
 

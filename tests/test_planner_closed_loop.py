@@ -84,6 +84,7 @@ def test_gated_episode_hands_the_history_to_the_rollout_and_retreats_when_all_re
     assert ex["pred_splat"].shape == (N, T_F, CFG.image_size, CFG.image_size, 3) and ex["pred_rgb"].shape == ex["pred_splat"].shape
     assert ex["unsafe"].tolist() == [True] * N and ex["score"].shape == (N,) and ex["oracle"] is None
     assert off["example"] is None
+    assert out["accepted_in_round"] == [0] * len(seen) and off["accepted_in_round"] == []  # every step retreated
     assert out["progress_m"] > 0 and off["progress_m"] > 0
 
 

@@ -156,3 +156,23 @@ def test_params_fingerprint_follows_the_values_and_names_only():
     assert params_fingerprint(changed) != params_fingerprint(params)
     renamed = {"a": params["a"], "d": {"c": params["b"]["c"]}}
     assert params_fingerprint(renamed) != params_fingerprint(params)
+
+
+def test_planning_rounds_counts_how_the_steps_ended():
+    from experiments.plan import planning_rounds
+
+    assert planning_rounds([1, 1, 0, 3, 2, 1], 3) == {"round_1": 3, "round_2": 1, "round_3": 1, "retreat": 1}
+    assert planning_rounds([], 3) == {"round_1": 0, "round_2": 0, "round_3": 0, "retreat": 0}
+    with pytest.raises(ValueError, match="round 4 of at most 3"):
+        planning_rounds([4], 3)
+
+
+def test_score_spread_separates_candidates_of_a_round_from_rounds():
+    from experiments.plan import score_spread
+
+    judged = [{"score": [1.0, 1.0, 1.0]}, {"score": [3.0, 3.0, 3.0]}]  # rounds differ, candidates do not
+    spread = score_spread(judged)
+    assert spread == {"rounds": 2, "within_round_std": 0.0, "between_rounds_std": 1.0}
+    spread = score_spread([{"score": [0.0, 2.0]}, {"score": [0.0, 2.0, float("nan")]}])
+    assert spread["within_round_std"] == pytest.approx(1.0) and spread["between_rounds_std"] == 0.0
+    assert np.isnan(score_spread([{"score": [1.0]}])["between_rounds_std"])

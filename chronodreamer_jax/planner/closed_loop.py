@@ -217,7 +217,8 @@ class ClosedLoopConfig:
 
 def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factory, judge, planner_cfg: PlannerConfig,
                 loop_cfg: ClosedLoopConfig, history_frames: int, renderer, key=None) -> dict:
-    """One seed in closed loop; returns per-frame flags, distances, decisions and judge labels, and
+    """One seed in closed loop; returns per-frame flags, distances, decisions (``accepted_in_round``:
+    per planning step the round whose candidate was taken, 0 for a retreat) and judge labels, and
     under ``example`` (NumPy arrays, not JSON) the first planning step whose first round the judge
     rejected a candidate of, or else the first planning step (``judged_example``; None with the
     gate off).
@@ -232,7 +233,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
     params, carry = sim.init(jnp.asarray(ep.seed_key(seed)))
     ou_x = carry.ou_x
     rgb_hist, q_hist, a_hist, splat_hist = [], [], [], []
-    collisions, tips, latencies, retreats, judged = [], [], [], 0, []
+    collisions, tips, latencies, retreats, judged, rounds = [], [], [], 0, [], []
     example = None
     plan, plan_pos = None, 0
     total = loop_cfg.warmup_frames + loop_cfg.frames
@@ -249,6 +250,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
                 t0 = time.perf_counter()
                 decision = plan_step(k_plan, nominal, rollout, judge, np.stack(rgb_hist[-history_frames:]), planner_cfg)
                 latencies.append(time.perf_counter() - t0)
+                rounds.append(0 if decision.retreat else int(decision.attempts))
                 labels = [sim.replay(params, carry, cands) if loop_cfg.oracle_labels else None
                           for cands in decision.candidates]
                 for verdict, label in zip(decision.verdicts, labels):
@@ -290,7 +292,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
         "seed": seed, "gate": loop_cfg.gate, "collision_frames": int(np.sum(collisions)),
         "frames": len(collisions), "collision_rate": float(np.mean(collisions)), "retreats": retreats,
         "progress_m": float(np.sum(np.linalg.norm(np.diff(tips, axis=0), axis=1))),
-        "plan_latency_s": latencies, "judged": judged, "example": example,
+        "plan_latency_s": latencies, "accepted_in_round": rounds, "judged": judged, "example": example,
     }
 
 
