@@ -15,7 +15,9 @@ each number beside its copy-last-frame baseline (two of them where it matters: s
   tokenizer decodes them, i.e. passed through the same decoder as the predictions; the earlier
   red-mass threshold beside it) against the simulator's arm-object contact flag, and the same
   rule on the true future tokens (the most a model can get through tokenizer and rule);
-  joint-angle RMSE;
+  joint-angle RMSE; and the rollouts' dependence on the commands (``action_sensitivity``: the
+  fraction of predicted future tokens that change when the same prompts get the opposite future
+  commands, beside the fraction of true future tokens that differ from the last prompt frame's);
 * figures: per scenario a labelled PNG grid, time left to right (the simulator's ego RGB, prompt
   then future, over the predicted RGB, then the simulator's contact splats over the predicted
   ones) and a GIF of the same, one frame per step, of the first rollout (``{scenario}_rollout.*``)
@@ -315,11 +317,16 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
         # Rollouts.
         key, sub = jax.random.split(key)
         compiled(_call_name("generate", b))
-        gen = jax.device_get(wm.generate(params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h],
-                                         b["actions"], sub, num_frames=t_f, maskgit_steps=maskgit_steps,
-                                         temperature=0.0, cached=True,
-                                         prompt_contact=b["contact_tokens"][:, :t_h]))
+        rollout_of = lambda actions: jax.device_get(wm.generate(  # noqa: E731
+            params, cfg, b["video_tokens"][:, :t_h], b["joints"][:, :t_h], actions, sub, num_frames=t_f,
+            maskgit_steps=maskgit_steps, temperature=0.0, cached=True, prompt_contact=b["contact_tokens"][:, :t_h]))
+        gen = rollout_of(b["actions"])
         n = len(rows)
+        # The same prompts under the opposite future commands (the same compiled call): how much the
+        # model's future depends on the actions, which the planner's candidates differ in.
+        reversed_actions = np.asarray(b["actions"]).copy()
+        reversed_actions[:, t_h:] *= -1.0
+        sensitivity = action_sensitivity(gen, rollout_of(reversed_actions), b, n, t_h)
         pred_rgb = decoded(gen["video_tokens"][:n].reshape(n * t_f, h, w))
         pred_rgb = pred_rgb.reshape((n, t_f) + pred_rgb.shape[1:])
         pred_splat = decoded(gen["contact_tokens"][:n].reshape(n * t_f, h, w)).reshape(pred_rgb.shape)
@@ -378,6 +385,7 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
             "contact_event_red_mass": ev.precision_recall_f1(pred_events_red, future_collision),
             "contact_event_copy_last_tokens_red_mass": ev.precision_recall_f1(copy_tok_events_red, future_collision),
             "joint_rmse": rmse, "joint_rmse_copy_last": rmse_copy, "contact_threshold": threshold,
+            "action_sensitivity": sensitivity,
             "contact_detector": detector_summary(detector),
         }
         results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout,
@@ -387,6 +395,22 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
             out_dir, scenario, rows, [a.path.name for a in archives], true_collision, t_h,
             (prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat))
     return results
+
+
+def action_sensitivity(gen: dict, gen_reversed: dict, batch: dict, n: int, t_h: int) -> dict:
+    """How much a rollout depends on its future commands: the fraction of the ``n`` rollouts'
+    future video and contact tokens that change when those commands are reversed (``gen`` /
+    ``gen_reversed``: ``generate``'s outputs for the recorded and the negated future actions, same
+    prompts and key), and the RMS difference of the predicted joints. Beside them, for scale, the
+    fraction of the true future tokens that differ from the last prompt frame's."""
+    changed = lambda k: float(np.mean(np.asarray(gen[k][:n]) != np.asarray(gen_reversed[k][:n])))  # noqa: E731
+    true_changed = lambda k: float(np.mean(np.asarray(batch[k][:n, t_h:])  # noqa: E731
+                                           != np.asarray(batch[k][:n, t_h - 1 : t_h])))
+    return {"video_tokens_changed": changed("video_tokens"), "contact_tokens_changed": changed("contact_tokens"),
+            "joints_rms_difference": float(np.sqrt(np.mean((np.asarray(gen["joints"][:n])
+                                                            - np.asarray(gen_reversed["joints"][:n])) ** 2))),
+            "true_video_tokens_changed_from_last": true_changed("video_tokens"),
+            "true_contact_tokens_changed_from_last": true_changed("contact_tokens")}
 
 
 def save_rollout_figures(out_dir: str, scenario: str, rows, archive_names, collision, t_h: int, frames) -> list:

@@ -136,6 +136,9 @@ def test_train_on_token_files_then_evaluate(pipeline, caplog):
         assert roll[key]["frames"] == roll["contact_event"]["frames"] == 2 * 2
     for name in ("eval.json", "flashlight-box_rollout.png", "flashlight-box_rollout.gif"):
         assert (run / "eval" / name).exists()
+    sens = roll["action_sensitivity"]
+    assert all(0.0 <= sens[k] <= 1.0 for k in sens if k.endswith("changed") or k.endswith("_from_last"))
+    assert np.isfinite(sens["joints_rms_difference"])
     figures = r["figures"]
     assert figures[0]["png"] == "flashlight-box_rollout.png" and figures[0]["window"] == 0
     assert all(f["future_contact"] for f in figures[1:])  # a second figure only for a contact example

@@ -176,3 +176,20 @@ def test_score_spread_separates_candidates_of_a_round_from_rounds():
     spread = score_spread([{"score": [0.0, 2.0]}, {"score": [0.0, 2.0, float("nan")]}])
     assert spread["within_round_std"] == pytest.approx(1.0) and spread["between_rounds_std"] == 0.0
     assert np.isnan(score_spread([{"score": [1.0]}])["between_rounds_std"])
+
+
+def test_action_sensitivity_counts_the_tokens_that_reversed_commands_change():
+    from experiments.eval import action_sensitivity
+
+    t_h = 2
+    gen = {"video_tokens": np.array([[[1, 2], [3, 4]], [[5, 6], [7, 8]], [[0, 0], [0, 0]]]),
+           "contact_tokens": np.zeros((3, 2, 2), int), "joints": np.zeros((3, 2, 4))}
+    rev = {"video_tokens": gen["video_tokens"].copy(), "contact_tokens": gen["contact_tokens"].copy(),
+           "joints": np.full((3, 2, 4), 0.5)}
+    rev["video_tokens"][0, 1, 1] = 9   # one of the first two rollouts' 8 future tokens
+    rev["video_tokens"][2] = 1          # the third row is padding: not counted
+    batch = {"video_tokens": np.array([[[1, 1], [1, 1], [1, 2], [1, 1]]] * 3),  # (n, T, S): 1 of 4 changed
+             "contact_tokens": np.zeros((3, 4, 2), int)}
+    got = action_sensitivity(gen, rev, batch, n=2, t_h=t_h)
+    assert got == {"video_tokens_changed": 1 / 8, "contact_tokens_changed": 0.0, "joints_rms_difference": 0.5,
+                   "true_video_tokens_changed_from_last": 1 / 4, "true_contact_tokens_changed_from_last": 0.0}
