@@ -388,11 +388,11 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
             "action_sensitivity": sensitivity,
             "contact_detector": detector_summary(detector),
         }
-        results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout,
-                                          "archives": [a.path.name for a in archives]}
+        archive_names = [a.path.name for a in archives]
+        results["scenarios"][scenario] = {"teacher_forced": teacher, "rollout": rollout, "archives": archive_names}
 
         results["scenarios"][scenario]["figures"] = save_rollout_figures(
-            out_dir, scenario, rows, [a.path.name for a in archives], true_collision, t_h,
+            out_dir, scenario, rows, archive_names, true_collision, t_h,
             (prompt_rgb, prompt_splat, true_rgb, pred_rgb, true_splat, pred_splat))
     return results
 

@@ -32,7 +32,6 @@ import time
 
 import jax
 import numpy as np
-from PIL import Image
 
 from chronodreamer_jax import evaluation, viz
 from chronodreamer_jax.viz import to_float01
@@ -197,7 +196,7 @@ def scenario_table(scenarios: dict) -> str:
 
 def save_png(path: str, originals: dict, recons: dict, count: int, title: str = "") -> None:
     """Originals over their reconstructions, ``count`` frames of each kind (``viz.reconstruction_grid``)."""
-    Image.fromarray(viz.reconstruction_grid(originals, recons, count, title=title)).save(path)
+    viz.save_png(path, viz.reconstruction_grid(originals, recons, count, title=title))
 
 
 def main_dataset(args) -> dict:

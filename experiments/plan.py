@@ -211,8 +211,7 @@ def save_judged_figure(out_dir: str, scenario: str, gated_runs: list, threshold=
                                              oracle=ex["oracle"], pred_rgb=ex["pred_rgb"], threshold=threshold,
                                              title=title)
         name = f"plan_judged_{scenario}.png"
-        os.makedirs(out_dir, exist_ok=True)
-        viz.save_png(os.path.join(out_dir, name), image)
+        viz.save_png(os.path.join(out_dir, name), image)  # creates out_dir
         return name
     return None
 

@@ -245,10 +245,11 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
             if isinstance(judge, OracleJudge):
                 judge.state = (params, carry)
             if loop_cfg.gate and frame >= loop_cfg.warmup_frames:
-                rollout = rollout_factory(np.stack(rgb_hist[-history_frames:]), np.stack(q_hist[-history_frames:]),
+                history_rgb = np.stack(rgb_hist[-history_frames:])
+                rollout = rollout_factory(history_rgb, np.stack(q_hist[-history_frames:]),
                                           np.stack(a_hist[-history_frames:]), np.stack(splat_hist[-history_frames:]))
                 t0 = time.perf_counter()
-                decision = plan_step(k_plan, nominal, rollout, judge, np.stack(rgb_hist[-history_frames:]), planner_cfg)
+                decision = plan_step(k_plan, nominal, rollout, judge, history_rgb, planner_cfg)
                 latencies.append(time.perf_counter() - t0)
                 rounds.append(0 if decision.retreat else int(decision.attempts))
                 labels = [sim.replay(params, carry, cands) if loop_cfg.oracle_labels else None
@@ -259,7 +260,7 @@ def run_episode(sim: SimFunctions, sim_cfg: SimConfig, seed: int, rollout_factor
                                        "unsafe": np.asarray(verdict.unsafe).tolist(), "oracle": label.tolist()})
                 rejected = bool(np.asarray(decision.verdicts[0].unsafe).any())
                 if example is None or (rejected and not example["rejected"]):
-                    example = judged_example(frame, np.stack(rgb_hist[-history_frames:]), decision, labels[0])
+                    example = judged_example(frame, history_rgb, decision, labels[0])
                 if decision.retreat:
                     retreats += 1
                     plan = np.asarray(decision.actions)[: planner_cfg.retreat_frames]
