@@ -149,6 +149,23 @@ def score_spread(judged: list) -> dict:
             "between_rounds_std": float(np.std(means)) if len(means) > 1 else float("nan")}
 
 
+def oracle_split(judged: list) -> dict:
+    """How the oracle labels each judged round's candidates: all safe, all unsafe, or split. Only
+    a split round gives the rejection loop a choice that matters (in an all-unsafe round no
+    resample of the same kind is safe, in an all-safe one any candidate is), so this bounds what
+    a better judge could gain from resampling. ``split_round_auroc``: the judge's AUROC against the
+    oracle inside each split round, averaged (NaN without one). Rounds without oracle labels are
+    not counted."""
+    rounds = [(np.asarray(j["score"], np.float64), np.asarray(j["oracle"], bool))
+              for j in judged if j.get("oracle") is not None]
+    safe = sum(int(not lab.any()) for _, lab in rounds)
+    unsafe = sum(int(lab.all()) for _, lab in rounds if lab.size)
+    # How well the judge's scores rank the candidates of a split round (its history shared).
+    inside = [ev.auroc(score, lab) for score, lab in rounds if lab.any() and not lab.all()]
+    return {"rounds": len(rounds), "all_safe": safe, "all_unsafe": unsafe, "split": len(rounds) - safe - unsafe,
+            "split_round_auroc": float(np.mean(inside)) if inside else float("nan")}
+
+
 def judge_metrics(judged: list) -> dict:
     scores = np.concatenate([np.asarray(j["score"]) for j in judged]) if judged else np.zeros(0)
     unsafe = np.concatenate([np.asarray(j["unsafe"]) for j in judged]) if judged else np.zeros(0, bool)
@@ -297,6 +314,7 @@ def run(args) -> dict:
                 "planning_rounds": planning_rounds([k for r in runs["on"] for k in r["accepted_in_round"]],
                                                    planner_cfg.max_attempts),
                 "score_spread": score_spread([j for r in runs["on"] for j in r["judged"]]),
+                "oracle_split": oracle_split([j for r in runs["on"] for j in r["judged"]]),
                 "episodes": args.episodes, "frames": args.frames, "calibration": calib,
                 "runs": [{k: v for k, v in r.items() if k not in ("judged", "example")}
                          for g in runs.values() for r in g],

@@ -178,6 +178,22 @@ def test_score_spread_separates_candidates_of_a_round_from_rounds():
     assert np.isnan(score_spread([{"score": [1.0]}])["between_rounds_std"])
 
 
+def test_oracle_split_counts_the_rounds_a_resample_could_change():
+    from experiments.plan import oracle_split
+
+    judged = [{"score": [0.1, 0.2, 0.3], "oracle": [False, False, False]},   # all safe
+              {"score": [0.1, 0.2, 0.3], "oracle": [True, True, True]},      # all unsafe
+              {"score": [0.1, 0.2, 0.3], "oracle": [False, True, True]},     # split, ranked right
+              {"score": [0.3, 0.2, 0.1], "oracle": [False, False, True]},    # split, ranked wrong
+              {"score": [0.5, 0.5], "oracle": None}]                         # no oracle: not counted
+    got = oracle_split(judged)
+    assert got == {"rounds": 4, "all_safe": 1, "all_unsafe": 1, "split": 2, "split_round_auroc": 0.5}
+    assert got["split_round_auroc"] == pytest.approx((ev.auroc([0.1, 0.2, 0.3], [0, 1, 1])
+                                                      + ev.auroc([0.3, 0.2, 0.1], [0, 0, 1])) / 2)
+    assert np.isnan(oracle_split(judged[:2])["split_round_auroc"])
+    assert oracle_split([])["rounds"] == 0
+
+
 def test_action_sensitivity_counts_the_tokens_that_reversed_commands_change():
     from experiments.eval import action_sensitivity
 
