@@ -302,6 +302,7 @@ def run(args) -> dict:
             off_rate = float(np.mean([r["collision_rate"] for r in runs["off"]]))
             on_rate = float(np.mean([r["collision_rate"] for r in runs["on"]]))
             latencies = [x for r in runs["on"] for x in r["plan_latency_s"]]
+            judged = [j for r in runs["on"] for j in r["judged"]]
             results["scenarios"][scenario] = {
                 "collision_rate_gate_off": off_rate, "collision_rate_gate_on": on_rate,
                 "collision_reduction": (1 - on_rate / off_rate) if off_rate > 0 else float("nan"),
@@ -310,11 +311,11 @@ def run(args) -> dict:
                 "progress_m_gate_on": float(np.mean([r["progress_m"] for r in runs["on"]])),
                 "plan_latency_ms_median": (1e3 * float(np.median(latencies[1:] or latencies)) if latencies
                                            else float("nan")),
-                "judge_vs_oracle": judge_metrics([j for r in runs["on"] for j in r["judged"]]),
+                "judge_vs_oracle": judge_metrics(judged),
                 "planning_rounds": planning_rounds([k for r in runs["on"] for k in r["accepted_in_round"]],
                                                    planner_cfg.max_attempts),
-                "score_spread": score_spread([j for r in runs["on"] for j in r["judged"]]),
-                "oracle_split": oracle_split([j for r in runs["on"] for j in r["judged"]]),
+                "score_spread": score_spread(judged),
+                "oracle_split": oracle_split(judged),
                 "episodes": args.episodes, "frames": args.frames, "calibration": calib,
                 "runs": [{k: v for k, v in r.items() if k not in ("judged", "example")}
                          for g in runs.values() for r in g],

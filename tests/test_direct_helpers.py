@@ -21,23 +21,22 @@ from chronodreamer_jax.model.maskgit import check_batch
 from chronodreamer_jax.sim import SimConfig, scenes
 from chronodreamer_jax.sim.episode import workspace_box
 from experiments.train import maybe_initialize_distributed, param_sharding_spec
+from tests.test_model_core import _np_attention
 
 CFG = WorldModelConfig.tiny()
 
 
 def _np_causal_attention(q, k, v, q_time, k_time, scale):
-    """(B, Q, P, H, d) x (B, K, P, H, d) -> (B, Q, P, H, d), one softmax per (b, p, h, query)."""
-    q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
-    out = np.zeros(q.shape)
-    for b in range(q.shape[0]):
-        for p in range(q.shape[2]):
-            for h in range(q.shape[3]):
-                for i in range(q.shape[1]):
-                    keys = [j for j in range(k.shape[1]) if k_time[j] <= q_time[i]]
-                    logits = np.array([q[b, i, p, h] @ k[b, j, p, h] for j in keys]) * scale
-                    w = np.exp(logits - logits.max())
-                    out[b, i, p, h] = (w / w.sum()) @ v[b, keys, p, h]
-    return out
+    """(B, Q, P, H, d) x (B, K, P, H, d) -> (B, Q, P, H, d): the model tests' NumPy attention at
+    each (b, p) over time, keys at times <= the query's."""
+    B, Q, P_, H, d = q.shape
+
+    def per_position(x):  # (B, T, P, H, d) -> (B * P, T, H, d)
+        return np.asarray(x, np.float64).transpose(0, 2, 1, 3, 4).reshape(B * P_, x.shape[1], H, d)
+
+    allowed = np.asarray(k_time)[None, :] <= np.asarray(q_time)[:, None]
+    out = _np_attention(per_position(q), per_position(k), per_position(v), scale, allowed)
+    return out.reshape(B, P_, Q, H, d).transpose(0, 2, 1, 3, 4)
 
 
 def test_temporal_attention_matches_a_loop_reference_with_absolute_times():
