@@ -5,6 +5,8 @@
   ``restore_or_initialize``: one orbax ``CheckpointManager`` holding a ``TrainState``-like pytree
   ``{"params", "opt_state", "step", "extra"}`` (``extra``: any pytree of arrays, e.g. a data
   iterator's position or a PRNG key as raw uint32) plus a JSON ``meta`` item.
+- ``initial_state_spec``: the abstract (shape, dtype, placement) state ``restore_or_initialize``
+  returns, for compiling a train step ahead of time (``precompile`` of both trainers).
 - ``progress_bar``: a tqdm bar that can resume at a step and is quiet off a terminal if asked.
 - ``save_config`` / ``load_config``: the run's config as JSON beside the weights.
 - ``build_optimizer``: AdamW with linear warmup, cosine decay and global-norm clipping.
@@ -206,6 +208,18 @@ def restore_or_initialize(manager: ocp.CheckpointManager, init_fn: Callable[[], 
         restored, meta = restore_checkpoint(manager, state)
         return restored, meta, True
     return state, {}, False
+
+
+def initial_state_spec(init_fn: Callable[..., Mapping[str, Any]], *args, device=None) -> dict:
+    """The ``jax.ShapeDtypeStruct`` tree of the state ``init_fn(*args)`` returns (``args`` may be
+    abstract, e.g. parameter shapes), committed to ``device`` (default: the first device) as
+    ``restore_or_initialize`` commits it, without computing it.
+
+    A jitted step lowered on this tree compiles the executable that a call on the real state
+    finds in JAX's cache: a spec without the placement would compile another one."""
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0] if device is None else device)
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                                  jax.eval_shape(lambda *a: dict(init_fn(*a)), *args))
 
 
 def progress_bar(total: int, initial: int = 0, desc: str = "train", disable: Optional[bool] = None, **kwargs):

@@ -6,7 +6,9 @@ Stages (each writes under the run folder, default ``runs/demo``):
   3. the ``small`` FSQ tokenizer trained on its ego RGB and contact splats, then the token files;
   4. the demo world model trained on the tokens, and its evaluation against copy-last-frame;
   5. a short closed-loop planner evaluation (contact judge, gate on and off on the same seeds).
-A ``summary.json`` gathers every stage's numbers; the paths of the pictures are printed.
+A ``summary.json`` gathers every stage's numbers; the paths of the pictures are printed. While the
+data stage simulates, a background thread compiles the later stages' train steps and the planner's
+MJX step (``start_compiles_ahead``; ``--no-compile-ahead`` turns it off).
 ``--stages`` runs a subset (e.g. ``--stages splats``), ``--quick`` shrinks every stage further.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import threading
 import time
 
 import chronodreamer_jax  # noqa: F401  (sets the CPU XLA flag before jax starts)
@@ -104,26 +107,120 @@ def _timed(summary: dict, name: str, fn):
     return result
 
 
-def run_pipeline(out: str, stages, quick: bool = False) -> dict:
-    summary: dict = {}
+def _stage_settings(out: str, quick: bool) -> dict:
+    """Every stage's arguments, built once: the stages run with them, and the compiles ahead
+    (``start_compiles_ahead``) compile for them."""
     data_root = os.path.join(out, "data")
     tok_run = os.path.join(out, "tokenizer")
     wm_run = os.path.join(out, "world_model")
+    episodes = 4 if quick else 32  # the demo config's make data (its step prior overfits fewer)
+    # make data's episodes, at 48 frames instead of its 300: the demo's 15-minute budget.
+    data_argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
+                 "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}",
+                 "--set", f"sim.frames_per_episode={DEMO_FRAMES_PER_EPISODE}"]
+    tok_argv = ["--config", "small", "--out", tok_run, "--set", "data.source=dataset",
+                "--set", f"data.root={data_root}", "--set", f"train.steps={200 if quick else DEMO_TOKENIZER_STEPS}",
+                "--set", "train.eval_every=0"]
+    # The step prior's 12 passes over the 48-frame data's triples (make train's config has 4 for
+    # its 6.5x as many in 300-frame episodes).
+    wm_overrides = [f"data.root={data_root}", f"train.steps={120 if quick else 300}",
+                    f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"]
+    if quick:  # 2 archives per scenario: hold out every 2nd (the default every 4th holds out none)
+        wm_overrides.append("data.holdout_every=2")
+    plan_argv = ["--checkpoint", wm_run, "--tokenizer", tok_run, "--scenario", "flashlight-box",
+                 "--episodes", "1" if quick else "2", "--frames", "12" if quick else "20",
+                 "--out", os.path.join(out, "plan")]
+    return dict(data_root=data_root, tok_run=tok_run, wm_run=wm_run, data_argv=data_argv, tok_argv=tok_argv,
+                wm_overrides=wm_overrides, plan_argv=plan_argv)
+
+
+def start_compiles_ahead(settings: dict, stages) -> dict:
+    """Compiles the biggest programs of the later stages in one background thread while the data
+    stage simulates: the tokenizer's and the world model's train steps and the planner's MJX
+    pieces. Their shapes come from the configs alone, and each stage then finds its executable
+    in JAX's cache (the same program, so the same results). The simulation leaves part of the
+    second core idle; the thread runs at a lower priority so that it takes only that.
+
+    Returns ``{stage: future}``; ``await_compile_ahead`` before a stage waits for its compile.
+    """
+    import concurrent.futures
+
+    from data_gen import generate as data_generate
+    from data_gen.__main__ import build_parser as data_parser
+    from experiments import plan as plan_mod
+    from experiments import train as train_mod
+    from experiments import train_tokenizer
+
+    jobs = {}
+    if "tokenizer" in stages:
+        tok_args = train_tokenizer.parse_args(settings["tok_argv"])
+        tok_config = train_tokenizer.build_config(tok_args.config, tok_args.set or [])
+        jobs["tokenizer"] = lambda: train_tokenizer.precompile(tok_config)
+    if "world_model" in stages or "plan" in stages:
+        wm_config = train_mod.build_config("demo", settings["wm_overrides"])
+    if "world_model" in stages:
+        jobs["world_model"] = lambda: train_mod.precompile(wm_config)
+    if "plan" in stages:
+        from chronodreamer_jax.planner.closed_loop import sim_functions
+        from chronodreamer_jax.sim import SCENARIOS
+
+        plan_args = plan_mod.parse_args(settings["plan_argv"])
+        data_args = data_parser().parse_args(settings["data_argv"])
+        # The closed loop's SimConfig is the one the dataset records (experiments.plan.sim_config_of):
+        # the data stage's, which its config gives before a frame is simulated.
+        sim_cfg = data_generate.build_sim_config(data_generate.load_config(data_args.config, data_args.overrides))
+        model_cfg = train_mod.build_model_config(wm_config)
+        horizon = model_cfg.T - model_cfg.num_history_frames
+        scenarios = [s for s in plan_args.scenarios.split(",") if s] or list(SCENARIOS)
+        jobs["plan"] = lambda: [sim_functions(s, sim_cfg, horizon, plan_args.candidates).precompile()
+                                for s in scenarios]
+
+    def lowered_priority(job):
+        def run():
+            try:  # Linux: the nice value of this thread only
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+            except (AttributeError, OSError):
+                pass
+            return job()
+        return run
+
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="demo-compile")
+    futures = {name: pool.submit(lowered_priority(job)) for name, job in jobs.items()}
+    pool.shutdown(wait=False)
+    return futures
+
+
+def await_compile_ahead(futures: dict, stage: str) -> None:
+    """Waits for ``stage``'s compile ahead if it has started (cancels it if not: the stage compiles
+    its programs itself); a failed compile is reported, and the stage then compiles them itself."""
+    future = futures.pop(stage, None)
+    if future is None or future.cancel():
+        return
+    t0 = time.perf_counter()
+    try:
+        future.result()
+    except Exception as err:  # the stage compiles the same programs itself, and fails there if it must
+        print(f"(compiling ahead for the {stage} stage failed: {type(err).__name__}: {err})", flush=True)
+    waited = time.perf_counter() - t0
+    if waited > 1.0:
+        print(f"(waited {waited:.1f} s for the {stage} stage's compile ahead)", flush=True)
+
+
+def run_pipeline(out: str, stages, quick: bool = False, compile_ahead: bool = True) -> dict:
+    summary: dict = {}
+    settings = _stage_settings(out, quick)
+    data_root, tok_run, wm_run = settings["data_root"], settings["tok_run"], settings["wm_run"]
     if "splats" in stages:
         _timed(summary, "splats", lambda: run_splat_demo(out))
+    # Only behind a data stage: that is where a core is left idle.
+    compiles = start_compiles_ahead(settings, stages) if compile_ahead and "data" in stages else {}
     if "data" in stages:
         import data_gen.__main__ as data_cli
-
-        episodes = 4 if quick else 32  # the demo config's make data (its step prior overfits fewer)
-        # make data's episodes, at 48 frames instead of its 300: the demo's 15-minute budget.
-        argv = ["--config", "demo", "--out", data_root, "--set", f"episodes_per_scenario={episodes}",
-                "--set", "episodes_per_archive=2", "--set", f"batch_size={min(episodes, 8)}",
-                "--set", f"sim.frames_per_episode={DEMO_FRAMES_PER_EPISODE}"]
 
         def data_stage():
             # The demo data config validates every archive at the end (exit 0 only if all agree
             # with their metadata), so the stage does not read them a second time.
-            code = data_cli.main(argv)
+            code = data_cli.main(settings["data_argv"])
             if code != 0:
                 raise RuntimeError(f"data generation or its validation failed (exit {code})")
             return {"root": data_root, "ok": True}
@@ -132,13 +229,9 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
     if "tokenizer" in stages:
         from experiments import eval_tokenizer, make_tokens, train_tokenizer
 
-        steps = 200 if quick else DEMO_TOKENIZER_STEPS
-
         def tokenizer_stage():
-            args = train_tokenizer.parse_args(["--config", "small", "--out", tok_run, "--set", "data.source=dataset",
-                                               "--set", f"data.root={data_root}", "--set", f"train.steps={steps}",
-                                               "--set", "train.eval_every=0"])
-            result = train_tokenizer.main(args)
+            await_compile_ahead(compiles, "tokenizer")
+            result = train_tokenizer.main(train_tokenizer.parse_args(settings["tok_argv"]))
             tokens = make_tokens.tokenize_dataset(data_root, tok_run)
             return {"train": result, "archives_tokenized": len(tokens)}
 
@@ -147,13 +240,9 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         from experiments import eval as eval_mod
         from experiments import train as train_mod
 
-        steps = 120 if quick else 300
-
         def world_model_stage():
-            # The step prior's 12 passes over the 48-frame data's triples (make train's config has
-            # 4 for its 6.5x as many in 300-frame episodes).
-            config = train_mod.build_config("demo", [f"data.root={data_root}", f"train.steps={steps}",
-                                                     f"train.step_prior_epochs={DEMO_STEP_PRIOR_EPOCHS}"])
+            await_compile_ahead(compiles, "world_model")
+            config = train_mod.build_config("demo", settings["wm_overrides"])
             result = train_mod.train(config, wm_run)
             # 8 rollouts and 64 teacher-forced windows per scenario (make train's evaluation: 64
             # and 128) for the demo's 15-minute budget.
@@ -169,14 +258,14 @@ def run_pipeline(out: str, stages, quick: bool = False) -> dict:
         from experiments import plan as plan_mod
 
         def plan_stage():
-            args = plan_mod.parse_args(["--checkpoint", wm_run, "--tokenizer", tok_run, "--scenario", "flashlight-box",
-                                        "--episodes", "1" if quick else "2", "--frames", "12" if quick else "20",
-                                        "--out", os.path.join(out, "plan")])
-            results = plan_mod.run(args)
+            await_compile_ahead(compiles, "plan")
+            results = plan_mod.run(plan_mod.parse_args(settings["plan_argv"]))
             print(plan_mod.results_table(results))
             return results
 
         _timed(summary, "plan", plan_stage)
+    for stage in list(compiles):  # a stage that failed before its wait
+        compiles.pop(stage).cancel()
     return summary
 
 
@@ -185,6 +274,8 @@ def main(argv=None):
     parser.add_argument("--out", default="runs/demo", help="run folder")
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma list of {', '.join(STAGES)}")
     parser.add_argument("--quick", action="store_true", help="smaller data and fewer steps")
+    parser.add_argument("--no-compile-ahead", dest="compile_ahead", action="store_false",
+                        help="compile each stage's programs in that stage, not while the data stage simulates")
     args = parser.parse_args(argv)
     stages = [s for s in args.stages.split(",") if s]
     unknown = sorted(set(stages) - set(STAGES))
@@ -192,7 +283,7 @@ def main(argv=None):
         parser.error(f"unknown stages {unknown}; known: {', '.join(STAGES)}")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
-    summary = run_pipeline(args.out, stages, args.quick)
+    summary = run_pipeline(args.out, stages, args.quick, args.compile_ahead)
     summary["total_seconds"] = round(time.perf_counter() - t0, 1)
     path = os.path.join(args.out, "summary.json")
     with open(path, "w") as fh:

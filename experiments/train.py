@@ -183,6 +183,44 @@ def maybe_initialize_distributed() -> None:
         jax.distributed.initialize()
 
 
+def _step_cache_key(config: dict, model_cfg: wm.WorldModelConfig, mesh: Mesh):
+    return (model_cfg, json.dumps(config["optim"], sort_keys=True), config["train"]["steps"], mesh,
+            bool(config["mesh"]["param_sharding"]))
+
+
+def _initial_state(params, optimizer) -> dict:
+    """A fresh run's state: ``params``, their optimizer state, step 0 and the data position."""
+    return train_utils.make_state(params, optimizer.init(params), 0, {"next_batch": np.asarray(0, np.int64)})
+
+
+def precompile(config: dict, devices=None):
+    """Compiles ``train``'s step for ``config`` without data and without running it; returns the
+    executable.
+
+    The step comes from ``build_train_step``'s cache under the key ``train`` uses, lowered on the
+    abstract state and batch ``train`` passes it (same shapes, dtypes and shardings), so a later
+    ``train(config, ...)`` in this process finds the executable in JAX's cache and only traces.
+    Meant for a background thread (XLA compiles with the GIL released): ``make demo`` compiles it
+    while it simulates the data."""
+    model_cfg = build_model_config(config)
+    mesh = build_mesh(config["mesh"], devices)
+    optimizer = train_utils.build_optimizer(config["optim"], config["train"]["steps"])
+    state = jax.eval_shape(lambda: _initial_state(wm.init(jax.random.PRNGKey(0), model_cfg), optimizer))
+    state_shardings = build_state_shardings(state, mesh, config["mesh"]["param_sharding"])
+    batch_sharding = NamedSharding(mesh, P("data"))
+    train_step = build_train_step(model_cfg, optimizer, state_shardings, batch_sharding,
+                                  _step_cache_key(config, model_cfg, mesh))
+    state = jax.tree_util.tree_map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+                                   state, state_shardings)
+    B, T, S = config["train"]["batch_size"], model_cfg.T, model_cfg.S
+    spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)  # noqa: E731
+    batch = {"video_tokens": spec((B, T, S), jnp.int32), "contact_tokens": spec((B, T, S), jnp.int32),
+             "actions": spec((B, T, model_cfg.action_dim), jnp.float32),
+             "joints": spec((B, T, model_cfg.num_joints), jnp.float32)}  # data.windows.window_batch
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)  # jax.random.fold_in of a raw PRNGKey
+    return train_step.lower(state, batch, key).compile()
+
+
 def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, stop_after: int | None = None,
           progress: bool | None = None) -> dict:
     """Runs training; returns the summary dict (also written to ``out_dir/summary.json``).
@@ -213,7 +251,7 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
             prior_info.update(epochs=epochs, triples=len(video), seconds=time.perf_counter() - t0, losses=prior_losses)
             print(f"step prior: {epochs} epochs over {len(video):,} triples in {prior_info['seconds']:.1f} s, "
                   f"loss {prior_losses[0]:.3f} -> {prior_losses[-1]:.3f}", flush=True)
-        return train_utils.make_state(params, optimizer.init(params), 0, {"next_batch": np.asarray(0, np.int64)})
+        return _initial_state(params, optimizer)
 
     manager = train_utils.build_checkpoint_manager(os.path.join(out_dir, "checkpoints"),
                                                    max_to_keep=config["train"]["max_to_keep"])
@@ -224,9 +262,8 @@ def train(config: dict, out_dir: str, *, resume: bool = False, devices=None, sto
     state_shardings = build_state_shardings(state, mesh, config["mesh"]["param_sharding"])
     state = jax.device_put(state, state_shardings)
     batch_sharding = NamedSharding(mesh, P("data"))
-    cache_key = (model_cfg, json.dumps(config["optim"], sort_keys=True), total_steps, mesh,
-                 bool(config["mesh"]["param_sharding"]))
-    train_step = build_train_step(model_cfg, optimizer, state_shardings, batch_sharding, cache_key)
+    train_step = build_train_step(model_cfg, optimizer, state_shardings, batch_sharding,
+                                  _step_cache_key(config, model_cfg, mesh))
     num_params = wm.count_params(state["params"])
     tokens_per_step = config["train"]["batch_size"] * model_cfg.T * model_cfg.S
     base_key = jax.random.PRNGKey(seed + 1)

@@ -158,6 +158,27 @@ def _build_train_step(cfg, loss_cfg, optim_items, total_steps):
     return optimizer, jax.jit(train_step, donate_argnums=(0, 1))
 
 
+def precompile(config: dict):
+    """Compiles the train step of ``config`` (a ``build_config`` dict) for its batch without data
+    and without running it; returns the executable.
+
+    ``build_train_step`` caches the jitted step, and the spec is the state ``main`` starts from
+    (``train_utils.initial_state_spec``), so a later ``main`` with this config in the same process
+    finds the executable in JAX's cache and only traces. Meant for a background thread (XLA
+    compiles with the GIL released): ``make demo`` compiles it while it simulates the data."""
+    cfg = tok.TokenizerConfig.from_dict(config["model"])
+    loss_cfg = LossConfig.from_dict(config["loss"])
+    tr, crop = config["train"], int(config["data"]["crop"])
+    optimizer, train_step = build_train_step(cfg, loss_cfg, config["optim"], tr["steps"])
+
+    # (tok.init draws with numpy, so the spec starts from the parameter shapes)
+    state = train_utils.initial_state_spec(lambda p: train_utils.make_state(p, optimizer.init(p), 0),
+                                           tok.param_shapes(cfg))
+    side = crop if 0 < crop < cfg.image_size else cfg.image_size  # FrameData.batch's windows
+    images = jax.ShapeDtypeStruct((tr["batch_size"], side, side, 3), jnp.float32)
+    return train_step.lower(state["params"], state["opt_state"], images).compile()
+
+
 def evaluate_psnr(params, cfg: tok.TokenizerConfig, data: FrameData, batch_size: int = 32) -> dict:
     """Mean PSNR (dB) of decode(encode(x)) on the held-out frames of each kind."""
     out = {}

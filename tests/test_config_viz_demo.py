@@ -216,3 +216,54 @@ def test_judged_candidates_figure_has_the_history_then_one_row_per_candidate():
         viz.judged_candidates_figure(history, splats, score[:3], unsafe)
     with pytest.raises(ValueError, match="2 oracle labels"):
         viz.judged_candidates_figure(history, splats, score, unsafe, oracle=[True, False])
+
+
+def test_demo_compile_ahead_waits_cancels_and_reports(capsys):
+    """``await_compile_ahead``: waits for a started compile, cancels one not started (the stage
+    compiles itself), and reports a failed one instead of failing the stage."""
+    import concurrent.futures
+    import threading
+
+    from experiments.demo import await_compile_ahead
+
+    release = threading.Event()
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    done = []
+    futures = {"tokenizer": pool.submit(lambda: (release.wait(5), done.append("tokenizer"))),
+               "world_model": pool.submit(lambda: done.append("world_model"))}
+    await_compile_ahead(futures, "world_model")  # queued behind the tokenizer's: cancelled
+    release.set()
+    await_compile_ahead(futures, "tokenizer")
+    assert done == ["tokenizer"] and futures == {}
+    futures = {"plan": pool.submit(lambda: 1 / 0)}
+    concurrent.futures.wait(futures.values())  # started (and failed): not cancellable
+    await_compile_ahead(futures, "plan")
+    assert "compiling ahead for the plan stage failed: ZeroDivisionError" in capsys.readouterr().out
+    await_compile_ahead(futures, "plan")  # nothing left: a no-op
+    pool.shutdown()
+
+
+def test_demo_compiles_the_closed_loop_for_the_sim_config_the_dataset_records():
+    """The compile ahead's SimConfig comes from the data stage's config; the planner's comes back
+    from the archives' metadata (``experiments.plan.sim_config_of``). They must be equal for the
+    planner to find the compiled pieces (``sim_functions`` is cached on it)."""
+    import dataclasses
+
+    from chronodreamer_jax.data.writer import to_json
+    from data_gen import generate as gen
+    from data_gen.__main__ import build_parser
+    from experiments import demo
+    from experiments.plan import sim_config_of
+
+    for quick in (False, True):
+        args = build_parser().parse_args(demo._stage_settings("runs/x", quick)["data_argv"])
+        sim_cfg = gen.build_sim_config(gen.load_config(args.config, args.overrides))
+        meta = {"sim": json.loads(json.dumps(to_json(dataclasses.asdict(sim_cfg))))}  # as archived
+
+        class Dataset:
+            def archives_of(self, scenario):
+                return [type("Archive", (), {"metadata": meta})()]
+
+        restored = sim_config_of(Dataset(), "flashlight-box")
+        assert restored == sim_cfg and hash(restored) == hash(sim_cfg)
+        assert sim_cfg.frames_per_episode == demo.DEMO_FRAMES_PER_EPISODE

@@ -312,3 +312,41 @@ def test_image_gradient_l1_matches_numpy_reference():
     # Invariant to a constant offset (only edges count); zero for identical images.
     assert float(image_gradient_l1(recon + 0.25, recon)) == pytest.approx(0.0, abs=1e-6)
 
+
+
+def test_precompile_leaves_the_train_script_nothing_to_compile(tmp_path, caplog):
+    """``train_tokenizer.precompile`` compiles the step ``main`` then only finds in JAX's cache:
+    for whole frames and for crops (step counts no other test trains: fresh steps)."""
+    import logging
+
+    from experiments import train_tokenizer as tt
+    sets = TINY_SET + ["train.batch_size=3", "train.log_every=1", "train.eval_every=0", "data.num_rgb=4",
+                       "data.num_splat=4", "data.num_eval=2"]
+    for extra in (["train.steps=2"], ["train.steps=3", "data.crop=8"]):
+        with caplog.at_level(logging.WARNING), jax.log_compiles():
+            tt.precompile(tt.build_config("small", sets + extra))
+        assert "Compiling jit(train_step)" in caplog.text
+        caplog.clear()
+        argv = ["--config", "small", "--out", str(tmp_path / extra[-1])] + sum([["--set", s] for s in sets + extra], [])
+        with caplog.at_level(logging.WARNING), jax.log_compiles():
+            summary = tt.main(tt.parse_args(argv))
+        assert summary["steps"] == int(extra[0].split("=")[1])
+        assert "Compiling jit(train_step)" not in caplog.text, extra
+        caplog.clear()
+
+
+def test_initial_state_spec_is_the_restored_state_abstractly(tmp_path):
+    """``train_utils.initial_state_spec``: the shapes, dtypes and placement of
+    ``restore_or_initialize``'s fresh state (the int64 step as jax holds it)."""
+    optimizer = optax.adamw(1e-3)
+    init_state = lambda: train_utils.make_state(init(jax.random.PRNGKey(0), TINY), optimizer.init(  # noqa: E731
+        init(jax.random.PRNGKey(0), TINY)), 0)
+    manager = train_utils.build_checkpoint_manager(str(tmp_path / "ckpt"))
+    state, _, resumed = train_utils.restore_or_initialize(manager, init_state, resume=False)
+    manager.close()
+    from chronodreamer_jax.tokenizer.model import param_shapes
+    spec = train_utils.initial_state_spec(lambda p: train_utils.make_state(p, optimizer.init(p), 0), param_shapes(TINY))
+    assert not resumed
+    assert jax.tree_util.tree_structure(spec) == jax.tree_util.tree_structure(state)
+    for s, x in zip(jax.tree_util.tree_leaves(spec), jax.tree_util.tree_leaves(state)):
+        assert (s.shape, s.dtype, s.sharding) == (x.shape, x.dtype, x.sharding)

@@ -345,3 +345,21 @@ def test_train_step_with_the_cpu_fusion_emitters_matches_the_step_without(monkey
     assert metrics[True]["loss"] > 0 and metrics[True].keys() == metrics[False].keys()
     for k in metrics[True]:
         np.testing.assert_allclose(metrics[True][k], metrics[False][k], rtol=1e-5, atol=1e-7, err_msg=k)
+
+
+def test_precompile_leaves_train_nothing_to_compile(tmp_path, caplog):
+    """``precompile`` lowers the step on the state and batch ``train`` passes it: ``train`` then
+    finds the executable in JAX's cache (a step count no other test trains: a fresh step)."""
+    import logging
+
+    import jax
+
+    config = _tiny_config(steps=7)
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        executable = train_mod.precompile(config)
+    assert "Compiling jit(step)" in caplog.text and executable.cost_analysis() is not None
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        summary = train_mod.train(config, str(tmp_path / "run"), progress=False)
+    assert summary["status"] == "finished" and summary["step"] == 7
+    assert "Compiling jit(step)" not in caplog.text
