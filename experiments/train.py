@@ -37,7 +37,7 @@ from chronodreamer_jax import train_utils
 from chronodreamer_jax.config import apply_overrides
 from chronodreamer_jax.model.step_prior import pretrain_step_prior, step_prior_triples
 from chronodreamer_jax.data.windows import (
-    LoaderConfig, WindowLoader, split_archives, streams_from_dataset, synthetic_streams,
+    LoaderConfig, WindowLoader, split_archives, streams_from_dataset, synthetic_streams, window_batch_shapes,
 )
 from experiments.configs.world_model import get_config
 
@@ -212,11 +212,9 @@ def precompile(config: dict, devices=None):
                                   _step_cache_key(config, model_cfg, mesh))
     state = jax.tree_util.tree_map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
                                    state, state_shardings)
-    B, T, S = config["train"]["batch_size"], model_cfg.T, model_cfg.S
-    spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)  # noqa: E731
-    batch = {"video_tokens": spec((B, T, S), jnp.int32), "contact_tokens": spec((B, T, S), jnp.int32),
-             "actions": spec((B, T, model_cfg.action_dim), jnp.float32),
-             "joints": spec((B, T, model_cfg.num_joints), jnp.float32)}  # data.windows.window_batch
+    shapes = window_batch_shapes(config["train"]["batch_size"], model_cfg.T, model_cfg.S, model_cfg.action_dim,
+                                 model_cfg.num_joints)
+    batch = {k: jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding) for k, (shape, dtype) in shapes.items()}
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)  # jax.random.fold_in of a raw PRNGKey
     return train_step.lower(state, batch, key).compile()
 

@@ -313,7 +313,6 @@ def test_image_gradient_l1_matches_numpy_reference():
     assert float(image_gradient_l1(recon + 0.25, recon)) == pytest.approx(0.0, abs=1e-6)
 
 
-
 def test_precompile_leaves_the_train_script_nothing_to_compile(tmp_path, caplog):
     """``train_tokenizer.precompile`` compiles the step ``main`` then only finds in JAX's cache:
     for whole frames and for crops (step counts no other test trains: fresh steps)."""
@@ -339,8 +338,8 @@ def test_initial_state_spec_is_the_restored_state_abstractly(tmp_path):
     """``train_utils.initial_state_spec``: the shapes, dtypes and placement of
     ``restore_or_initialize``'s fresh state (the int64 step as jax holds it)."""
     optimizer = optax.adamw(1e-3)
-    init_state = lambda: train_utils.make_state(init(jax.random.PRNGKey(0), TINY), optimizer.init(  # noqa: E731
-        init(jax.random.PRNGKey(0), TINY)), 0)
+    params = init(jax.random.PRNGKey(0), TINY)
+    init_state = lambda: train_utils.make_state(params, optimizer.init(params), 0)  # noqa: E731
     manager = train_utils.build_checkpoint_manager(str(tmp_path / "ckpt"))
     state, _, resumed = train_utils.restore_or_initialize(manager, init_state, resume=False)
     manager.close()

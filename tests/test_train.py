@@ -10,7 +10,7 @@ import pytest
 
 from chronodreamer_jax.data.windows import (
     LoaderConfig, TokenDataError, TokenStream, WindowLoader, evenly_spaced, non_overlapping_windows,
-    synthetic_streams, window_batch, window_starts,
+    synthetic_streams, window_batch, window_batch_shapes, window_starts,
 )
 from chronodreamer_jax import model as wm
 from experiments import train as train_mod
@@ -61,6 +61,8 @@ def test_window_batch_stacks_the_windows_and_the_loader_uses_it():
     got, want = loader.make_batch(1), window_batch(streams, loader.batch_windows(1), 3)
     for key in want:
         np.testing.assert_array_equal(got[key], want[key])
+    # The layout a step compiled ahead of the data is lowered on (train.precompile).
+    assert {k: (v.shape, v.dtype) for k, v in batch.items()} == window_batch_shapes(2, 3, 4, 3, streams[0].joints.shape[1])
 
 
 def test_window_starts_never_cross_an_episode_boundary():

@@ -132,6 +132,16 @@ def window_batch(streams: Sequence, rows, num_frames: int) -> dict:
     return {key: np.stack(v) for key, v in out.items()}
 
 
+def window_batch_shapes(batch_size: int, num_frames: int, tokens_per_frame: int, action_dim: int,
+                        num_joints: int) -> dict:
+    """``{key: (shape, dtype)}`` of the batch dict ``window_batch`` stacks for ``batch_size``
+    windows: what a train step compiled ahead of the data is lowered on."""
+    tokens = ((batch_size, num_frames, tokens_per_frame), np.dtype(np.int32))
+    return {"video_tokens": tokens, "contact_tokens": tokens,
+            "actions": ((batch_size, num_frames, action_dim), np.dtype(np.float32)),
+            "joints": ((batch_size, num_frames, num_joints), np.dtype(np.float32))}
+
+
 @dataclasses.dataclass(frozen=True)
 class LoaderConfig:
     """Window loader settings.
