@@ -7,7 +7,8 @@ the device-to-device copy bandwidth measured in the same run (bytes read + writt
 ``--methods`` times the renderer's methods side by side in the same run: ``auto`` (the public
 call, the backend's default), ``loops`` (the CPU method), ``scatter`` (the GPU method; on the
 CPU in chunks of 1 frame, its previous CPU default), ``tiles`` and ``pallas`` (the Pallas/Triton
-kernel; ``pallas-16x64-w8`` names another block and warp count). Every method's images of the
+kernel; ``pallas-16x64-w8`` names another block and warp count, ``pallas-unbanded`` the kernel
+whose programs walk all N contacts instead of their band of rows). Every method's images of the
 reference's frames are checked against the NumPy reference (``max err`` column). ``--rounds R`` alternates the methods R times
 per configuration and keeps each one's median, so that a varying load on the machine hits all
 of them alike.
@@ -82,6 +83,8 @@ def renderer(method: str, cfg: SplatConfig):
     """The jitted ``(points, forces, valid, camera) -> images`` call of one method."""
     if method == "auto":
         return jax.jit(lambda p, f, v, c: render_contact_splat(p, f, v, c, cfg))
+    if method == "pallas-unbanded":  # every program walks all N contacts (the fourteenth session's kernel)
+        return jax.jit(lambda p, f, v, c: splat._render_pallas(p, f, v, c, cfg, row_bands=False))
     if method.startswith("pallas-"):  # a block (and warps) other than the default's
         rows, cols, warps, stages = pallas_variant(method)
         if stages is not None:
@@ -132,7 +135,7 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=256, help="image height = width")
     parser.add_argument("--ref-frames", type=int, default=2, help="frames the NumPy reference renders per N")
     parser.add_argument("--copy-mib", type=int, default=1024, help="buffer size of the bandwidth probe")
-    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter, tiles, pallas[-RxC[-wW]]")
+    parser.add_argument("--methods", default="auto", help="renderer methods: auto, loops, scatter, tiles, pallas[-RxC[-wW]], pallas-unbanded")
     parser.add_argument("--rounds", type=int, default=1, help="alternating timing rounds per configuration")
     args = parser.parse_args(argv)
 

@@ -548,24 +548,51 @@ def _largest_power_of_two_dividing(n: int, cap: int) -> int:
     return block
 
 
+def _row_band_ranges(v_BN, depth_weight_BN, height: int, block_rows: int, reach: float):
+    """The contacts' order by row and, per band of ``block_rows`` output rows, the range of that
+    order whose centres lie within ``reach`` rows of the band.
+
+    Returns ``order`` ``(B, N)`` int32 (a stable argsort of the centre rows, contacts with zero
+    depth weight last) and ``ranges`` ``(B, H / block_rows, 2)`` int32 ``[start, end)``: a contact
+    outside a band's range has its centre more than ``reach`` rows above or below the band, so no
+    disc of radius ``<= reach`` reaches it. The sorted rows make each range contiguous; counting
+    (not a search) finds its ends, ``B x bands x N`` comparisons.
+    """
+    key = jnp.where(depth_weight_BN > 0, v_BN.astype(jnp.float32), jnp.inf)
+    order = jnp.argsort(key, axis=-1, stable=True).astype(jnp.int32)
+    key = jnp.take_along_axis(key, order, axis=-1)
+    row_lo = jnp.arange(0, height, block_rows, dtype=jnp.float32)  # (bands,)
+    row_hi = row_lo + (block_rows - 1)
+    start = jnp.sum(key[:, None, :] < (row_lo - reach)[None, :, None], axis=-1)
+    end = jnp.sum(key[:, None, :] <= (row_hi + reach)[None, :, None], axis=-1)
+    return order, jnp.stack([start, end], axis=-1).astype(jnp.int32)
+
+
 def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatConfig, block=None,
-                   warps: int = _PALLAS_WARPS, interpret: bool | None = None):
+                   warps: int = _PALLAS_WARPS, interpret: bool | None = None, row_bands: bool = True):
     """Renders ``B`` frames with a Pallas kernel that writes each pixel once: ``(B, H, W, 3)``.
 
     One program per ``(frame, rows, flat columns)`` block of the output viewed as ``(B, H, 3 W)``
-    (channels interleaved, so the result is a free reshape): it walks the frame's ``N`` contacts,
-    skips (a scalar branch) those whose disc of radius ``r`` cannot reach its block, and adds the
-    others' weights ``w = exp(-4.5 dv^2 / r^2) * depth weight * exp(-4.5 du^2 / r^2)`` inside the disc
-    (as in :func:`_windows`) and colour-weighted weights into two accumulators held in registers;
-    then writes ``sum w c / max(sum w, tiny)`` once. No accumulator in memory, no zero-fill, no
-    atomics, no normalisation pass: the memory traffic is the output's write and the contacts' small
-    attribute table. Each flat element computes its own pixel's weight, so a pixel's weight is
-    evaluated three times (once per channel); the arithmetic is cheap next to the write.
+    (channels interleaved, so the result is a free reshape). It walks the frame's contacts, skips
+    (a scalar branch) those whose disc of radius ``r`` cannot reach its block, and adds the others'
+    weights ``w = exp(-4.5 dv^2 / r^2) * depth weight * exp(-4.5 du^2 / r^2)`` inside the disc (as
+    in :func:`_windows`) and colour-weighted weights into two accumulators held in registers; then
+    it writes ``sum w c / max(sum w, tiny)`` once. No accumulator in memory, no zero-fill, no
+    atomics, no normalisation pass: the memory traffic is the output's write and the contacts'
+    small attribute table. Each flat element computes its own pixel's weight, so a pixel's weight
+    is evaluated three times (once per channel).
 
-    Exact: the paper's sums, added in contact order (float32 round-off only). On a CPU the kernel
-    runs in Pallas' interpreter (slow; for tests). ``block`` is ``(rows, flat columns)``, powers of
-    two dividing ``H`` and ``3 W`` (default: the largest such up to :data:`_PALLAS_BLOCK`), ``warps``
-    the Triton warps per program; ``interpret`` defaults to whether the backend is the CPU.
+    Which contacts a program walks: with ``row_bands`` (the default) only those whose centres lie
+    within ``r_max`` rows of its band of rows. The contacts are sorted by row and each band gets
+    one contiguous range (:func:`_row_band_ranges`). Without, all ``N``. That version took an
+    H200 4.9 ms per 1,024 frames at N = 256, against 1.9 ms for the scatter method, its time
+    linear in the contacts walked (docs/benchmarks.md).
+
+    Exact: the paper's sums, added in row order (contact order with ``row_bands=False``; float32
+    round-off only). On a CPU the kernel runs in Pallas' interpreter (slow; for tests). ``block``
+    is ``(rows, flat columns)``, powers of two dividing ``H`` and ``3 W`` (default: the largest
+    such up to :data:`_PALLAS_BLOCK`); ``warps`` the Triton warps per program; ``interpret``
+    defaults to whether the backend is the CPU.
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pl_triton
@@ -583,11 +610,19 @@ def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatC
     # (B, 8, N): the scalars each program reads per contact, one row per attribute.
     table = jnp.stack([u.astype(jnp.float32), v.astype(jnp.float32), radius, radius * radius, depth_weight,
                        colour[..., 0], colour[..., 1], colour[..., 2]], axis=1)
+    bands = height // block_rows
+    if row_bands:
+        # A radius is r_max at most, up to float32 round-off in its affine formula; centres and
+        # rows are integers, so this reach keeps every row a disc can touch.
+        order, ranges = _row_band_ranges(v, depth_weight, height, block_rows, float(cfg.r_max) * (1 + 1e-5))
+        table = jnp.take_along_axis(table, order[:, None, :], axis=-1)
+    else:
+        ranges = jnp.broadcast_to(jnp.array([0, n], jnp.int32), (batch, bands, 2))
     flat_index = np.arange(flat)
     pixel_col = jnp.asarray(flat_index // 3, jnp.float32)  # (3 W,) pixel column of each flat column
     channel = jnp.asarray(flat_index % 3, jnp.int32)  # (3 W,) its channel
 
-    def kernel(table_ref, pixel_col_ref, channel_ref, out_ref):
+    def kernel(table_ref, ranges_ref, pixel_col_ref, channel_ref, out_ref):
         row_lo = (pl.program_id(1) * block_rows).astype(jnp.float32)
         col_start = pl.program_id(2) * block_cols
         col_lo = (col_start // 3).astype(jnp.float32)
@@ -617,15 +652,16 @@ def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatC
             return jax.lax.cond(reaches, add, lambda sums: sums, sums)
 
         zeros = jnp.zeros((block_rows, block_cols), jnp.float32)
-        painted, total = jax.lax.fori_loop(0, n, add_contact, (zeros, zeros))
+        painted, total = jax.lax.fori_loop(ranges_ref[0], ranges_ref[1], add_contact, (zeros, zeros))
         out_ref[...] = painted / jnp.maximum(total, jnp.finfo(jnp.float32).tiny)
 
-    grid = (batch, height // block_rows, flat // block_cols)
+    grid = (batch, bands, flat // block_cols)
     image = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct((batch, height, flat), jnp.float32),
         grid=grid,
         in_specs=[pl.BlockSpec((None, 8, n), lambda b, i, j: (b, 0, 0)),
+                  pl.BlockSpec((None, None, 2), lambda b, i, j: (b, i, 0)),
                   pl.BlockSpec((block_cols,), lambda b, i, j: (j,)),
                   pl.BlockSpec((block_cols,), lambda b, i, j: (j,))],
         out_specs=pl.BlockSpec((None, block_rows, block_cols), lambda b, i, j: (b, i, j)),
@@ -633,7 +669,7 @@ def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatC
         # The Triton backend (newer jax picks Mosaic GPU for a call without compiler parameters).
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="render_contact_splat",
-    )(table, pixel_col, channel)
+    )(table, ranges, pixel_col, channel)
     return image.reshape(batch, height, width, 3)
 
 
@@ -688,8 +724,10 @@ def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig
       a 4-channel accumulator and one fused normalisation pass, which parallelises over all
       frames and contacts. :func:`_render_tiles` (a gather per 16x16 pixel tile, no accumulator
       and no atomics) lost to it on an H100. :func:`_render_pallas` (a Pallas/Triton kernel that
-      writes each pixel once from registers) is the candidate to replace it there once measured on
-      a GPU (``bench/bench_splat.py --methods auto,pallas``).
+      writes each pixel once from registers) beat it at N = 8 on an H200 and lost at N = 64 and
+      256, when each of its programs walked all N contacts. It now walks only the contacts near
+      its rows, and is the candidate to replace scatter there once that is measured
+      (``bench/bench_splat.py --methods auto,pallas,pallas-unbanded``).
 
     Args:
       points: ``(..., N, 3)`` world contact positions (m).

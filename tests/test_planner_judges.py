@@ -256,6 +256,49 @@ def test_rejection_loop_resamples_then_retreats_upward_with_one_compile():
     assert calls["traces"] == 1  # the candidate batch compiled once for every step and attempt
 
 
+def test_contact_judge_scores_device_splats_where_they_lie_and_plan_step_hands_them_over():
+    """Splats given as a jax.Array get the same red mass as NumPy ones (float32 summation order
+    aside), and plan_step gives the contact judge the rollout's device arrays (only the scores
+    cross to the host), a judge that does not say it reads them NumPy arrays; the verdicts agree."""
+    rng = np.random.default_rng(4)
+    splat = rng.uniform(0, 1, (3, 2, 8, 8, 3)).astype(np.float32)
+    on_device = contact_scores(jnp.asarray(splat))
+    assert isinstance(on_device, np.ndarray) and on_device.shape == (3,)
+    np.testing.assert_allclose(on_device, contact_scores(splat), rtol=1e-5)
+    as_uint8 = (splat * 255).astype(np.uint8)
+    np.testing.assert_allclose(contact_scores(jnp.asarray(as_uint8)), contact_scores(as_uint8), rtol=1e-5)
+
+    seen = []
+
+    @dataclasses.dataclass
+    class SeeingJudge(ContactJudge):
+        def __call__(self, candidates):
+            seen.append(type(candidates.pred_splat))
+            return super().__call__(candidates)
+
+    @dataclasses.dataclass
+    class HostJudge(SeeingJudge):
+        reads_device_arrays = False
+
+    @jax.jit
+    def rollout(key, cands):
+        n, t_f = cands.shape[:2]
+        red = jnp.broadcast_to(jax.nn.sigmoid(cands.sum(-1))[..., None, None, None], (n, t_f, 8, 8, 1))
+        return None, jnp.concatenate([red, jnp.zeros((n, t_f, 8, 8, 2))], axis=-1)
+
+    cfg = PlannerConfig(num_candidates=6, horizon=3, max_attempts=1)
+    history = np.zeros((2, 8, 8, 3), np.uint8)
+    nominal = np.full((3, 3), 0.1, np.float32)
+    device_step = plan_step(jax.random.PRNGKey(9), nominal, rollout, SeeingJudge(threshold=0.55), history, cfg)
+    host_step = plan_step(jax.random.PRNGKey(9), nominal, rollout, HostJudge(threshold=0.55), history, cfg)
+    assert issubclass(seen[0], jax.Array) and seen[1] is np.ndarray
+    assert isinstance(device_step.predictions[0][1], jax.Array)
+    np.testing.assert_allclose(device_step.verdicts[0].score, host_step.verdicts[0].score, rtol=1e-5)
+    np.testing.assert_array_equal(device_step.verdicts[0].unsafe, host_step.verdicts[0].unsafe)
+    assert 0 < device_step.verdicts[0].unsafe.sum() < 6  # the threshold splits the candidates
+    assert (device_step.retreat, device_step.chosen) == (host_step.retreat, host_step.chosen)
+
+
 @pytest.mark.parametrize("sampler", ["gaussian", "ou"])
 def test_candidate_sampling_shapes_clipping_and_nominal(sampler):
     cfg = PlannerConfig(num_candidates=64, horizon=5, sampler=sampler, noise_scale=0.5)

@@ -279,17 +279,22 @@ def test_vmapped_and_batched_output_equals_per_frame_output():
     np.testing.assert_allclose(np.asarray(grid[1, 0]), per_frame[0], atol=1e-6)
 
 
+def _device_scenes(rng, frames, n, cfg):
+    """``frames`` random scenes of ``n`` contacts as float32 device arrays ``(points, forces, valid,
+    camera)``, plus the per-frame NumPy cameras (for the reference)."""
+    cams = [_camera(rng, cfg) for _ in range(frames)]
+    scenes = [_random_scene(rng, n, c, cfg) for c in cams]
+    points, forces, valid = (jnp.asarray(np.stack([s[i] for s in scenes])) for i in range(3))
+    cam = Camera(*(jnp.asarray(np.asarray(leaf), jnp.float32) for leaf in _stack_cameras(cams)))
+    return points.astype(jnp.float32), forces.astype(jnp.float32), valid, cam, cams
+
+
 def test_pallas_method_under_vmap_and_with_other_blocks_equals_its_batched_call():
     """The Pallas kernel (in the interpreter on a CPU) vmapped over frames, and with a smaller block
     than its default (more programs, each skipping more contacts), gives the batched call's images;
     a block that does not divide the image view is refused."""
     cfg = dataclasses.replace(CFG, height=16, width=32)  # few programs: the interpreter runs them one by one
-    rng = np.random.default_rng(8)
-    cams = [_camera(rng, cfg) for _ in range(3)]
-    scenes = [_random_scene(rng, 24, c, cfg) for c in cams]
-    points, forces, valid = (jnp.asarray(np.stack([s[i] for s in scenes])) for i in range(3))
-    cam = Camera(*(jnp.asarray(np.asarray(leaf), jnp.float32) for leaf in _stack_cameras(cams)))
-    points, forces = points.astype(jnp.float32), forces.astype(jnp.float32)
+    points, forces, valid, cam, _ = _device_scenes(np.random.default_rng(8), 3, 24, cfg)
     # Under jit: the interpreter's kernel run op by op is slower than its compile.
     batched = np.asarray(jax.jit(lambda *a: splat_module._render_pallas(*a, cfg))(points, forces, valid, cam))
     one = lambda p, f, v, c: splat_module._render_pallas(p[None], f[None], v[None], jax.tree_util.tree_map(
@@ -300,6 +305,60 @@ def test_pallas_method_under_vmap_and_with_other_blocks_equals_its_batched_call(
     assert (batched > 0).any(axis=-1).sum() > 40
     with pytest.raises(ValueError, match="must divide"):
         splat_module._render_pallas(points, forces, valid, cam, cfg, block=(16, 64))
+
+
+def test_row_band_ranges_hold_every_contact_that_reaches_a_band_and_only_a_contiguous_run():
+    """``_row_band_ranges`` against a brute force: per band of rows, the contacts (in row order)
+    whose centre is within ``reach`` rows of it are exactly ``order[start:end]``; masked contacts
+    (zero depth weight) come last and fall in no range."""
+    rng = np.random.default_rng(3)
+    batch, n, height, block_rows, reach = 5, 40, 32, 8, 5.5
+    v = rng.integers(-12, height + 12, size=(batch, n)).astype(np.int32)
+    depth_weight = np.where(rng.uniform(size=(batch, n)) < 0.8, rng.uniform(0.1, 1.0, (batch, n)), 0.0)
+    order, ranges = (np.asarray(x) for x in splat_module._row_band_ranges(
+        jnp.asarray(v), jnp.asarray(depth_weight, jnp.float32), height, block_rows, reach))
+    assert order.shape == (batch, n) and ranges.shape == (batch, height // block_rows, 2)
+    for b in range(batch):
+        assert sorted(order[b]) == list(range(n))
+        active = depth_weight[b][order[b]] > 0
+        assert not (active[1:] & ~active[:-1]).any()  # masked ones last
+        rows = v[b][order[b]]
+        assert (np.diff(rows[active]) >= 0).all()
+        for i, (start, end) in enumerate(ranges[b]):
+            lo, hi = i * block_rows, i * block_rows + block_rows - 1
+            near = active & (rows >= lo - reach) & (rows <= hi + reach)
+            assert set(np.flatnonzero(near)) == set(range(start, end)), (b, i)
+
+
+def test_pallas_row_bands_give_the_images_of_walking_every_contact():
+    """The banded kernel (each program walks only the contacts near its rows) renders the same
+    images as the kernel that walks all N, on dense scenes where most contacts miss most bands, and
+    with every contact masked (empty ranges)."""
+    cfg = dataclasses.replace(CFG, height=32, width=16)
+    points, forces, valid, cam, cams = _device_scenes(np.random.default_rng(21), 2, 64, cfg)
+    render = jax.jit(lambda p, f, v, c, bands: splat_module._render_pallas(p, f, v, c, cfg, block=(8, 16),
+                                                                             row_bands=bands), static_argnums=4)
+    banded, flat = (np.asarray(render(points, forces, valid, cam, bands)) for bands in (True, False))
+    assert (banded > 0).any(axis=-1).sum() > 60
+    np.testing.assert_allclose(banded, flat, atol=1e-6)
+    for i in range(2):
+        expected = _reference(np.asarray(points[i]), np.asarray(forces[i]), np.asarray(valid[i]), cams[i], cfg)
+        np.testing.assert_allclose(banded[i], expected, atol=1e-5, rtol=0)
+    empty = np.asarray(render(points, forces, jnp.zeros_like(valid), cam, True))
+    assert not empty.any()
+
+
+def test_pallas_kernel_lowers_to_triton_for_a_gpu():
+    """The kernel's dynamic loop bounds (the band ranges) lower through Pallas' Triton backend:
+    lowering for CUDA on any machine emits the Triton custom call (Triton compiles it on a GPU)."""
+    cfg = dataclasses.replace(CFG, height=32, width=32)
+    points = jax.ShapeDtypeStruct((4, 16, 3), jnp.float32)
+    valid = jax.ShapeDtypeStruct((4, 16), jnp.bool_)
+    cam = Camera(jax.ShapeDtypeStruct((4, 3), jnp.float32), jax.ShapeDtypeStruct((4, 3, 3), jnp.float32),
+                 *(jax.ShapeDtypeStruct((4,), jnp.float32) for _ in range(4)))
+    fn = jax.jit(lambda p, f, v, c: splat_module._render_pallas(p, f, v, c, cfg, interpret=False))
+    text = fn.trace(points, points, valid, cam).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
 
 
 def test_check_contacts_rejects_bad_input_with_clear_errors():

@@ -303,7 +303,9 @@ def judged_example(frame: int, history_rgb, decision, oracle) -> dict:
     (or None) and ``pred_splat`` ``(N, T_f, H, W, 3)``, ``score`` / ``unsafe`` ``(N,)``, the
     oracle's ``(N,)`` labels (or None), whether it ``rejected`` any candidate, and how the step
     ended (``attempts``, ``retreat``)."""
-    pred_rgb, pred_splat = decision.predictions[0]
+    pred_rgb, pred_splat = decision.predictions[0]  # to the host: this round is kept for a picture
+    pred_rgb = None if pred_rgb is None else np.asarray(pred_rgb)
+    pred_splat = np.asarray(pred_splat)
     verdict = decision.verdicts[0]
     unsafe = np.asarray(verdict.unsafe, bool)
     return {"frame": int(frame), "history_rgb": np.asarray(history_rgb), "pred_rgb": pred_rgb,

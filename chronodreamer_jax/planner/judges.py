@@ -26,6 +26,8 @@ import urllib.error
 import urllib.request
 from typing import Any, Protocol, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from chronodreamer_jax import viz
@@ -43,7 +45,8 @@ class Candidates:
       history_rgb: ``(T_h, H, W, 3)`` uint8 ego frames the prediction was prompted with.
       pred_rgb: ``(N, T_f, H, W, 3)`` predicted ego RGB, float in ``[0, 1]`` or uint8; or None when
         the rollout did not decode it (for a judge whose ``needs_rgb`` is False).
-      pred_splat: ``(N, T_f, H, W, 3)`` predicted contact splats, float in ``[0, 1]`` or uint8.
+      pred_splat: ``(N, T_f, H, W, 3)`` predicted contact splats, float in ``[0, 1]`` or uint8 (NumPy,
+        or the rollout's ``jax.Array`` for a judge whose ``reads_device_arrays`` is True).
       actions: ``(N, T_f, 3)`` the candidates' commands (for judges that need them, e.g. the oracle).
     """
 
@@ -96,18 +99,33 @@ def judge_needs_rgb(judge) -> bool:
     return bool(getattr(judge, "needs_rgb", True))
 
 
+@jax.jit
+def red_mass_on_device(pred_splat):
+    """``(N, T_f, H, W, 3)`` uint8 or float splats -> ``(N,)`` float32 red mass (the mean of the red
+    channel over the future frames and pixels, uint8 divided by 255), computed where the splats
+    lie: on a GPU only the N scores cross to the host, not the splats (64 frames of 256 x 256 x 3
+    float32 are 50 MB, ~30 ms of copy and NumPy per planning round on an H200)."""
+    red = pred_splat[..., 0]
+    red = red.astype(jnp.float32) / 255.0 if red.dtype == jnp.uint8 else red.astype(jnp.float32)
+    return jnp.mean(red, axis=(1, 2, 3))
+
+
 def contact_scores(pred_splat, detector: ContactEventDetector | None = None) -> np.ndarray:
     """``(N, T_f, H, W, 3)`` -> ``(N,)`` collision scores of the predicted contact splats, in [0, 1].
 
     Without a detector: the red-channel mass, the mean over the future frames and pixels of the
     red channel. Red is the clipped force magnitude, so its sum over the image is roughly "how much
-    force over how much area".
+    force over how much area". Splats given as a ``jax.Array`` are scored where they lie
+    (:func:`red_mass_on_device`, the same value up to float32 summation order); NumPy splats on
+    the host.
     With an :class:`~chronodreamer_jax.evaluation.ContactEventDetector` (the evaluation's rule,
     fitted on the scenario's training splats): the mean over the future frames of its event
     probability ``sigmoid(logit)``. Unlike the red mass it tells the arm's contacts from the
     objects' resting contacts on the table, which every splat draws.
     """
     if detector is None:
+        if isinstance(pred_splat, jax.Array):
+            return np.asarray(red_mass_on_device(pred_splat))
         return contact_event_scores(pred_splat).mean(axis=1)
     return contact_event_probabilities(detector, pred_splat).mean(axis=1)
 
@@ -126,6 +144,8 @@ class ContactJudge:
     threshold: float = 1e-3
     detector: ContactEventDetector | None = None
     needs_rgb = False  # it reads the predicted contact splats only
+    # ``plan_step`` may hand it the rollout's device arrays: it scores them where they lie.
+    reads_device_arrays = True
 
     def __call__(self, candidates: Candidates) -> Verdict:
         scores = contact_scores(candidates.pred_splat, self.detector)

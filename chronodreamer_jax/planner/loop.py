@@ -97,8 +97,10 @@ class PlanDecision:
       verdicts: the judge's verdict of every round.
       candidates: ``(N, T_f, A)`` the candidates of every round.
       seconds: wall time of the rollouts, the judging, and the whole step.
-      predictions: ``(pred_rgb or None, pred_splat)`` of every round, as NumPy arrays of shape
-        ``(N, T_f, H, W, 3)``: what the judge was shown (for pictures of its decisions).
+      predictions: ``(pred_rgb or None, pred_splat)`` of every round, arrays of shape
+        ``(N, T_f, H, W, 3)``: what the judge was shown (for pictures of its decisions). NumPy, or
+        the rollout's device arrays for a judge that reads those (``reads_device_arrays``): they
+        stay on the device unless someone looks (``np.asarray``).
     """
 
     actions: np.ndarray
@@ -138,8 +140,9 @@ def plan_step(key, nominal_TA, rollout: RolloutFn, judge: Judge, history_rgb, cf
         pred_rgb, pred_splat = jax.block_until_ready(rollout(k_roll, cands))
         t1 = time.perf_counter()
         cands_np = np.asarray(cands)
-        pred_rgb = None if pred_rgb is None else np.asarray(pred_rgb)
-        pred_splat = np.asarray(pred_splat)
+        if not getattr(judge, "reads_device_arrays", False):  # else the judge reads them where they lie
+            pred_rgb = None if pred_rgb is None else np.asarray(pred_rgb)
+            pred_splat = np.asarray(pred_splat)
         verdict: Verdict = judge(Candidates(np.asarray(history_rgb), pred_rgb, pred_splat, cands_np))
         timing["rollout"] += t1 - t0
         timing["judge"] += time.perf_counter() - t1
