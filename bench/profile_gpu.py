@@ -154,8 +154,9 @@ def part_rollout(smoke: bool = False) -> list:
 
 def time_plan_step(rollout, hist, joints, acts, candidates_shape, label: str, steps: int = 5) -> dict:
     """Wall ms of issue 7's whole planning step (``planner.plan_step``: sample the candidates, the
-    rollout, the predictions copied to the host, the contact judge's red-mass scores; one round,
-    the judge accepting every candidate), the median of ``steps`` steps after a warm-up.
+    rollout, the contact judge's red-mass scores, taken on the device since 92cab41 so that only
+    the N scores reach the host; one round, the judge accepting every candidate), the median of
+    ``steps`` steps after a warm-up.
     ``candidates_shape``: ``(N, T_f)`` of the calls the rollout was timed with (no new compile)."""
     from chronodreamer_jax.planner import ContactJudge, PlannerConfig, plan_step
 
@@ -171,8 +172,8 @@ def time_plan_step(rollout, hist, joints, acts, candidates_shape, label: str, st
         times.append(decision.seconds)
     ms = {part: round(float(np.median([1e3 * t[part] for t in times[1:]])), 3) for part in ("step", "rollout", "judge")}
     row = {"label": label, "wall_ms": ms["step"], "rollout_ms": ms["rollout"], "judge_and_copy_ms": ms["judge"]}
-    print(f"\n== {label}: {row['wall_ms']:.2f} ms per step (rollout {row['rollout_ms']:.2f} ms, copy to host "
-          f"and judge {row['judge_and_copy_ms']:.2f} ms; median of {steps})")
+    print(f"\n== {label}: {row['wall_ms']:.2f} ms per step (rollout {row['rollout_ms']:.2f} ms, judge "
+          f"and copies to the host {row['judge_and_copy_ms']:.2f} ms; median of {steps})")
     return row
 
 
