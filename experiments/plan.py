@@ -113,8 +113,9 @@ def calibrate_contact_judge(dataset, config, models: RolloutModels, rollout, fpr
         take = np.minimum(np.arange(lo, lo + chunk), len(labels) - 1)  # pads with the last window
         v, q, a, cand, c = (x[take] for x in arrays)
         _, splat, _ = rollout(sub, v, q, a, cand, c if cfg.contact_input else None)
-        # The splats as the rollout returns them: scored the way the planner's judge scores its rounds.
-        scores.extend(float(x) for x in contact_scores(splat[: min(chunk, len(labels) - lo)], detector))
+        # The whole chunk as the rollout returns it, scored as the planner's judge scores its rounds
+        # (one compiled scorer for every chunk); the padded rows' scores are dropped after.
+        scores.extend(float(x) for x in contact_scores(splat, detector)[: min(chunk, len(labels) - lo)])
     scores, labels = np.asarray(scores), np.asarray(labels)
     if (~labels).sum() == 0:
         judge = ContactJudge(threshold=float(np.max(scores)), detector=detector)
