@@ -1,6 +1,6 @@
 """Where the GPU time goes: device-kernel profiles and ablations of the project's hot paths.
 
-    python -m bench.profile_gpu --parts generate,sim,splat,train --out OUT_DIR
+    python -m bench.profile_gpu --parts generate,sim,splat,train,tokenizer --out OUT_DIR
 
 Each part runs its workload under ``jax.profiler.trace`` (a Perfetto trace), sums the device
 kernels' time by kernel name and prints the top entries with their share of the device time, next
@@ -198,6 +198,43 @@ def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:
     return [profile_call(f"train step, paper, batch {batch}, remat {remat_policy}", one, calls=2)]
 
 
+def part_tokenizer(batch: int, sides=(256, 192), smoke: bool = False) -> list:
+    """The tokenizer's train step (``experiments.train_tokenizer``'s, AdamW and the default loss) on
+    random frames of each side in ``sides`` (whole frames, crops): kernels, steps/s and the achieved
+    TFLOP/s from XLA's count of the compiled step (issue 4's paper run is bound by this step)."""
+    from chronodreamer_jax.tokenizer import model as tok
+    from experiments.configs.tokenizer import get_config
+    from experiments.train_tokenizer import build_train_step
+    from chronodreamer_jax.tokenizer.losses import LossConfig
+
+    config = get_config("small" if smoke else "paper")
+    cfg = tok.TokenizerConfig.from_dict(config["model"])
+    optimizer, train_step = build_train_step(cfg, LossConfig.from_dict(config["loss"]), config["optim"], 1000)
+    params = tok.init(jax.random.PRNGKey(0), cfg)
+    state = {"p": params, "o": optimizer.init(params)}
+    rows = []
+    for side in sides:
+        side = min(side, cfg.image_size)
+        images = jax.random.uniform(jax.random.key(side), (batch, side, side, 3), jnp.float32)
+        compiled = train_step.lower(state["p"], state["o"], images).compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops = float((cost or {}).get("flops", 0.0))
+
+        def one():
+            state["p"], state["o"], metrics = train_step(state["p"], state["o"], images)
+            return metrics["loss"]
+
+        row = profile_call(f"tokenizer train step, {'small' if smoke else 'paper'}, batch {batch}, {side}x{side}",
+                           one, calls=3)
+        row["steps_per_s"] = round(1e3 / row["wall_ms"], 2)
+        row["tflops_per_s"] = round(flops / (row["wall_ms"] / 1e3) / 1e12, 1) if flops else None
+        print(f"   {row['steps_per_s']} steps/s, {flops / 1e12:.2f} TFLOP per step (XLA's count), "
+              f"{row['tflops_per_s']} TFLOP/s")
+        rows.append(row)
+    return rows
+
+
 def part_sim(batch: int, frames: int) -> list:
     from mujoco import mjx
 
@@ -295,6 +332,9 @@ def main(argv=None):
             out["rollout"] = part_rollout(args.smoke)
         elif part == "train":
             out["train"] = part_train(2 if args.smoke else args.train_batch, args.train_remat, args.smoke)
+        elif part == "tokenizer":
+            out["tokenizer"] = part_tokenizer(2 if args.smoke else 32, (64, 32) if args.smoke else (256, 192),
+                                              args.smoke)
         elif part == "sim":
             out["sim"] = part_sim(args.sim_batch, args.sim_frames)
         elif part == "splat":

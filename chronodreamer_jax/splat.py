@@ -534,10 +534,13 @@ def _render_tiles(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
 # Pixel block of one program of the pallas method: rows x flat columns of the (H, 3 W) view of the
 # image (its three channels interleaved, as the output lies in memory). Triton blocks must be powers
 # of two, and 3 W is a multiple of 128 only where W is, so the flat view (not whole pixels) is
-# blocked; 32 x 128 keeps the per-contact check loop short (49k programs at 256x256, batch 1024)
-# while a disc of r_max = 8 overlaps only ~2 blocks.
-_PALLAS_BLOCK = (32, 128)
-_PALLAS_WARPS = 4
+# blocked. Each program walks its band's contacts one at a time, a chain of dependent scalar loads
+# and branches: latency, not arithmetic, bounds it, so small programs of one warp (many resident per
+# SM to hide it) were fastest. Measured on an H200 at batch 1024, N = 256 (thirtieth session,
+# docs/benchmarks.md): 8 x 128 with 1 warp 1.37 ms, 2 warps 1.54, 4 warps 2.06; 32 x 128 with 4
+# warps 3.06; 4 x 128 and 8 x 64 with 1 warp 1.41 and 1.44.
+_PALLAS_BLOCK = (8, 128)
+_PALLAS_WARPS = 1
 
 
 def _largest_power_of_two_dividing(n: int, cap: int) -> int:
@@ -584,9 +587,9 @@ def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatC
 
     Which contacts a program walks: with ``row_bands`` (the default) only those whose centres lie
     within ``r_max`` rows of its band of rows. The contacts are sorted by row and each band gets
-    one contiguous range (:func:`_row_band_ranges`). Without, all ``N``. That version took an
-    H200 4.9 ms per 1,024 frames at N = 256, against 1.9 ms for the scatter method, its time
-    linear in the contacts walked (docs/benchmarks.md).
+    one contiguous range (:func:`_row_band_ranges`). Without, all ``N`` (on an H200 at N = 256,
+    batch 1024, and 32 x 128 blocks of 4 warps: 7.3 ms unbanded, 3.1 ms banded; the default block
+    1.4 ms, docs/benchmarks.md).
 
     Exact: the paper's sums, added in row order (contact order with ``row_bands=False``; float32
     round-off only). On a CPU the kernel runs in Pallas' interpreter (slow; for tests). ``block``
@@ -599,6 +602,8 @@ def _render_pallas(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatC
 
     batch, n = points_BN3.shape[:2]
     height, width = cfg.height, cfg.width
+    if n == 0:  # no contacts: a zero-sized attribute table is no block Triton can load
+        return jnp.zeros((batch, height, width, 3), jnp.float32)
     flat = 3 * width
     if block is None:
         block = (_largest_power_of_two_dividing(height, _PALLAS_BLOCK[0]),
@@ -705,7 +710,21 @@ def _render_batch(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
 
 
 def _default_method():
-    return "loops" if jax.default_backend() == "cpu" else "scatter"
+    """``"loops"`` on a CPU, ``"pallas"`` on an NVIDIA GPU (the kernel is written for Triton's CUDA
+    back end), ``"scatter"`` elsewhere."""
+    backend = jax.default_backend()
+    if backend == "cpu":
+        return "loops"
+    if backend == "gpu" and _is_cuda():
+        return "pallas"
+    return "scatter"
+
+
+def _is_cuda() -> bool:
+    try:
+        return "cuda" in jax.devices()[0].client.platform_version.lower()
+    except (AttributeError, IndexError, RuntimeError):
+        return False
 
 
 def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig = SplatConfig(), *,
@@ -720,14 +739,15 @@ def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig
       anyway, and its whole-image passes with 3-4 channels innermost are what cost at small N:
       this leaves only the output's zero-fill and a one-channel plane's (measured 2x faster than
       the scatter method at N = 64, 256x256, batch 1).
-    * GPU and others: :func:`_render_scatter`, one windowed scatter-add over the whole batch into
-      a 4-channel accumulator and one fused normalisation pass, which parallelises over all
+    * NVIDIA GPU: :func:`_render_pallas`, a Pallas/Triton kernel with one program per 8 x 128
+      block of the output that walks only the contacts near its rows and writes each pixel once
+      from registers: no accumulator in memory, no atomics. On an H200 at batch 1024 it took
+      1.7x / 2.5x / 4.4x the memory floor at N = 8 / 64 / 256, against 3.8x / 4.4x / 6.4x for the
+      scatter method (``bench/bench_splat.py``, docs/benchmarks.md).
+    * Other accelerators: :func:`_render_scatter`, one windowed scatter-add over the whole batch
+      into a 4-channel accumulator and one fused normalisation pass, which parallelises over all
       frames and contacts. :func:`_render_tiles` (a gather per 16x16 pixel tile, no accumulator
-      and no atomics) lost to it on an H100. :func:`_render_pallas` (a Pallas/Triton kernel that
-      writes each pixel once from registers) beat it at N = 8 on an H200 and lost at N = 64 and
-      256, when each of its programs walked all N contacts. It now walks only the contacts near
-      its rows, and is the candidate to replace scatter there once that is measured
-      (``bench/bench_splat.py --methods auto,pallas,pallas-unbanded``).
+      and no atomics) lost to it on an H100.
 
     Args:
       points: ``(..., N, 3)`` world contact positions (m).

@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import queue
+import threading
 import time
 from typing import Optional, Sequence
 
@@ -56,6 +58,11 @@ class FrameData:
     def batch(self, step: int, batch_size: int) -> np.ndarray:
         """The batch of ``step`` (deterministic in (seed, step)), float32 in [0, 1]: whole frames
         ``(B, H, W, 3)``, or with ``crop`` one random ``crop x crop`` window of each frame."""
+        return self.batch_uint8(step, batch_size).astype(np.float32) / 255.0
+
+    def batch_uint8(self, step: int, batch_size: int) -> np.ndarray:
+        """:meth:`batch` before the conversion to float: uint8 ``(B, h, w, 3)``, a quarter of the
+        bytes to copy to the device (the train step divides by 255 there)."""
         rng = np.random.default_rng([self.seed, step, 7])
         n_splat = int(round(batch_size * self.splat_fraction)) if len(self.train.get("splat", ())) else 0
         if not len(self.train.get("rgb", ())):
@@ -68,19 +75,61 @@ class FrameData:
         x = np.concatenate(parts)
         if self.crop and self.crop < min(x.shape[1:3]):
             # The tokenizer is fully convolutional (no attention, per-image GroupNorm), so it trains
-            # on windows and encodes whole frames; a window of a quarter of the pixels costs about a
-            # quarter of the step.
+            # on windows and encodes whole frames.
             c = self.crop
             top = rng.integers(0, x.shape[1] - c + 1, size=len(x))
             left = rng.integers(0, x.shape[2] - c + 1, size=len(x))
-            rows = top[:, None] + np.arange(c)
-            cols = left[:, None] + np.arange(c)
-            x = x[np.arange(len(x))[:, None, None], rows[:, :, None], cols[:, None, :]]
-        x = x.astype(np.float32) / 255.0
+            x = np.stack([frame[t:t + c, l:l + c] for frame, t, l in zip(x, top, left)])
         if self.flip:
             flips = rng.uniform(size=len(x)) < 0.5
             x[flips] = x[flips, :, ::-1]
         return x
+
+    def device_batches(self, start: int, stop: int, batch_size: int, prefetch: int = 2):
+        """The uint8 batches of steps ``start .. stop - 1`` on the default device, in order.
+
+        A background thread prepares (:meth:`batch_uint8`) and copies ``prefetch`` batches ahead,
+        so the accelerator does not wait on NumPy (on an H200 the paper tokenizer's step took
+        26-33 ms, while the loop that prepared each batch in line ran 13-15 steps/s). Yields
+        ``(images, wait_s)``: ``wait_s`` is the time the consumer waited for that batch. With
+        ``prefetch=0`` the batches are made in line. The thread stops when the generator is closed.
+        """
+        if prefetch <= 0:
+            for step in range(start, stop):
+                t = time.perf_counter()
+                images = jax.device_put(self.batch_uint8(step, batch_size))
+                yield images, time.perf_counter() - t
+            return
+        ready: queue.Queue = queue.Queue(maxsize=prefetch)
+        stop_event = threading.Event()
+
+        def produce():
+            try:
+                for step in range(start, stop):
+                    item = jax.device_put(self.batch_uint8(step, batch_size))
+                    while not stop_event.is_set():
+                        try:
+                            ready.put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            pass
+                    if stop_event.is_set():
+                        return
+            except BaseException as exc:  # handed to the consumer, which raises it
+                ready.put(exc)
+
+        thread = threading.Thread(target=produce, name="tokenizer-batches", daemon=True)
+        thread.start()
+        try:
+            for _ in range(start, stop):
+                t = time.perf_counter()
+                item = ready.get()
+                if isinstance(item, BaseException):
+                    raise RuntimeError("preparing a tokenizer batch failed") from item
+                yield item, time.perf_counter() - t
+        finally:
+            stop_event.set()
+            thread.join(timeout=5)
 
 
 def dataset_frames(root: str, holdout_every: int, num_eval: int, seed: int):
@@ -151,6 +200,8 @@ def _build_train_step(cfg, loss_cfg, optim_items, total_steps):
     optimizer = train_utils.build_optimizer(dict(optim_items), total_steps)
 
     def train_step(params, opt_state, images):
+        if images.dtype == jnp.uint8:  # FrameData.batch_uint8's frames: converted here, on the device
+            images = images.astype(jnp.float32) / 255.0
         (_, metrics), grads = jax.value_and_grad(tokenizer_loss, has_aux=True)(params, cfg, loss_cfg, images)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics["grad_norm"] = optax.tree.norm(grads)
@@ -175,7 +226,7 @@ def precompile(config: dict):
     state = train_utils.initial_state_spec(lambda p: train_utils.make_state(p, optimizer.init(p), 0),
                                            tok.param_shapes(cfg))
     side = crop if 0 < crop < cfg.image_size else cfg.image_size  # FrameData.batch's windows
-    images = jax.ShapeDtypeStruct((tr["batch_size"], side, side, 3), jnp.float32)
+    images = jax.ShapeDtypeStruct((tr["batch_size"], side, side, 3), jnp.uint8)  # device_batches' frames
     return train_step.lower(state["params"], state["opt_state"], images).compile()
 
 
@@ -239,15 +290,20 @@ def main(args) -> dict:
           f"{'resumed at step ' + str(start) if resumed else 'from scratch'}; out {out}", flush=True)
     logger = train_utils.MetricsLogger(os.path.join(out, "metrics.jsonl"))
     bar = train_utils.progress_bar(tr["steps"], initial=start, desc=f"tokenizer/{args.config}")
-    t0, step, last = time.time(), start, {}
+    t0, step, last, waited_s, waited_steps = time.time(), start, {}, 0.0, 0
+    batches = data.device_batches(start, tr["steps"], tr["batch_size"], prefetch=int(tr["prefetch"]))
     try:
-        while step < tr["steps"]:
-            params, opt_state, metrics = train_step(params, opt_state, jnp.asarray(data.batch(step, tr["batch_size"])))
+        for images, wait_s in batches:
+            params, opt_state, metrics = train_step(params, opt_state, images)
             step += 1
+            waited_s, waited_steps = waited_s + wait_s, waited_steps + 1
             bar.update(1)
             done = step == tr["steps"] or (tr["time_limit_s"] > 0 and time.time() - t0 >= tr["time_limit_s"])
             if step % tr["log_every"] == 0 or done:
                 last = {k: float(v) for k, v in metrics.items()}
+                # Time the loop waited for the batch thread, per step since the last log line.
+                last["data_wait_ms"] = 1e3 * waited_s / waited_steps
+                waited_s, waited_steps = 0.0, 0
                 if tr["eval_every"] and (step % tr["eval_every"] == 0 or done):
                     last.update(evaluate_psnr(params, cfg, data))
                 last["elapsed_s"] = time.time() - t0
@@ -259,6 +315,7 @@ def main(args) -> dict:
             if done:
                 break
     finally:
+        batches.close()
         bar.close()
         logger.close()
         manager.wait_until_finished()

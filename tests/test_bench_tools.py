@@ -82,3 +82,21 @@ def test_bench_generate_with_a_shared_prompt_times_both_prefills():
     assert not np.array_equal(rows[0]["_tokens"][0], rows[0]["_tokens"][1])  # the rows' futures differ
     distinct = bench_generate(cfg, 3, 2, 2, 2, True, 0, 1)
     assert "prefill" not in distinct and distinct["status"] == "ok"
+
+
+def test_bench_tokenizer_loop_parses_variants_and_rates_between_log_lines():
+    import pytest
+
+    from bench.bench_tokenizer_loop import loop_rate, parse_variant
+
+    assert parse_variant("crop192:data.crop=192 train.prefetch=0") == (
+        "crop192", "experiments.train_tokenizer", ["data.crop=192", "train.prefetch=0"])
+    assert parse_variant("old@bench.old_trainer:") == ("old", "bench.old_trainer", [])
+    with pytest.raises(ValueError, match="no label"):
+        parse_variant(":data.crop=8")
+    # The first line comes after compilation: 200 steps in the 4 s between the lines.
+    lines = [{"step": 100, "elapsed_s": 30.0, "loss": 0.9, "data_wait_ms": 9.0},
+             {"step": 200, "elapsed_s": 32.0, "loss": 0.8, "data_wait_ms": 0.2},
+             {"step": 300, "elapsed_s": 34.0, "loss": 0.7, "data_wait_ms": 0.4}]
+    assert loop_rate(lines) == {"steps_per_s": 50.0, "steps": 300, "data_wait_ms": 0.3, "final_loss": 0.7}
+    assert loop_rate(lines[:1])["steps_per_s"] is None

@@ -359,6 +359,33 @@ def test_pallas_kernel_lowers_to_triton_for_a_gpu():
     fn = jax.jit(lambda p, f, v, c: splat_module._render_pallas(p, f, v, c, cfg, interpret=False))
     text = fn.trace(points, points, valid, cam).lower(lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
+    # Under vmap, as the simulator's recording step calls it per environment (the batching rule
+    # adds a grid axis in front of the kernel's own).
+    one = lambda p, f, v, c: splat_module._render_pallas(  # noqa: E731
+        p[None], f[None], v[None], jax.tree_util.tree_map(lambda x: x[None], c), cfg, interpret=False)[0]
+    text = jax.jit(jax.vmap(one)).trace(points, points, valid, cam).lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text
+
+
+def test_pallas_method_with_no_contacts_renders_black():
+    cfg = dataclasses.replace(CFG, height=16, width=16)
+    empty = np.zeros((2, 0, 3), np.float32)
+    cam = _stack_cameras([_camera(np.random.default_rng(0))] * 2)
+    got = np.asarray(splat_module._render_pallas(empty, empty, np.zeros((2, 0), bool),
+                                                 Camera(*(jnp.asarray(x, jnp.float32) for x in cam)), cfg))
+    assert got.shape == (2, 16, 16, 3) and not got.any()
+
+
+def test_default_method_follows_the_backend(monkeypatch):
+    if jax.default_backend() == "cpu":
+        assert splat_module._default_method() == "loops"
+    monkeypatch.setattr(splat_module.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(splat_module, "_is_cuda", lambda: True)
+    assert splat_module._default_method() == "pallas"
+    monkeypatch.setattr(splat_module, "_is_cuda", lambda: False)
+    assert splat_module._default_method() == "scatter"
+    monkeypatch.setattr(splat_module.jax, "default_backend", lambda: "tpu")
+    assert splat_module._default_method() == "scatter"
 
 
 def test_check_contacts_rejects_bad_input_with_clear_errors():

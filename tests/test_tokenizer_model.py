@@ -231,6 +231,56 @@ def test_training_crops_are_windows_of_the_frames():
             tt.FrameData({"rgb": frames}, {"rgb": frames[:1]}, 0.0, False, 0, crop=bad)
 
 
+def test_device_batches_are_the_steps_batches_in_order_with_or_without_the_thread():
+    """``FrameData.device_batches``: the uint8 batches of steps start..stop-1 (the float batch
+    times 255), the same with the background thread as in line; closing it early stops the
+    thread; a failure while preparing a batch is raised in the consumer, naming the cause."""
+    import threading
+    from experiments import train_tokenizer as tt
+    frames = _images(10, 32, seed=5)
+    data = tt.FrameData({"rgb": frames}, {"rgb": frames[:1]}, 0.0, True, 3, crop=16)
+    ahead = [np.asarray(x) for x, _ in data.device_batches(4, 9, 3, prefetch=2)]
+    inline = [np.asarray(x) for x, _ in data.device_batches(4, 9, 3, prefetch=0)]
+    assert len(ahead) == 5
+    for step, a, b in zip(range(4, 9), ahead, inline):
+        assert a.dtype == np.uint8 and a.shape == (3, 16, 16, 3)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a.astype(np.float32) / 255.0, data.batch(step, 3))
+    gen = data.device_batches(0, 1000, 2, prefetch=2)
+    next(gen)
+    gen.close()
+    assert not any(t.name == "tokenizer-batches" and t.is_alive() for t in threading.enumerate())
+
+    class Broken(tt.FrameData):
+        def batch_uint8(self, step, batch_size):
+            if step == 2:
+                raise OSError("archive went away")
+            return super().batch_uint8(step, batch_size)
+
+    broken = Broken({"rgb": frames}, {"rgb": frames[:1]}, 0.0, False, 0)
+    got = []
+    with pytest.raises(RuntimeError, match="preparing a tokenizer batch") as info:
+        for x, _ in broken.device_batches(0, 5, 2, prefetch=2):
+            got.append(x)
+    assert len(got) == 2 and isinstance(info.value.__cause__, OSError)
+
+
+def test_train_step_takes_uint8_frames_as_their_float_values():
+    """The train step converts uint8 batches on the device: the same loss and update as the float
+    batch divided by 255 on the host."""
+    from experiments import train_tokenizer as tt
+    config = tt.build_config("small", TINY_SET)
+    optimizer, step = tt.build_train_step(TINY, LossConfig.from_dict(config["loss"]), config["optim"], 10)
+    x = _images(2, 16, seed=6)
+    outs = []
+    for images in (jnp.asarray(x), jnp.asarray(x.astype(np.float32) / 255.0)):
+        params = init(jax.random.PRNGKey(0), TINY)
+        new_params, _, metrics = step(params, optimizer.init(params), images)
+        outs.append((float(metrics["loss"]), jax.tree_util.tree_leaves(new_params)[0]))
+    np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(outs[0][1]), np.asarray(outs[1][1]), rtol=1e-5, atol=1e-7)
+
+
 def test_fg_weight_loss_matches_numpy_reference(monkeypatch):
     """``loss.fg_weight``: per-image weighted means of L1 / L2, w = 1 + fg_weight·[target > 0]."""
     from chronodreamer_jax.tokenizer import losses

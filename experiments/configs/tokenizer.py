@@ -18,7 +18,9 @@ Sections:
   train: ``steps`` (total optimizer steps), ``batch_size``, ``seed`` (parameter init),
          ``log_every`` (JSONL + progress bar), ``eval_every`` (held-out PSNR, 0 = off),
          ``ckpt_every`` and ``max_to_keep`` (orbax), ``time_limit_s`` (stop, save and exit after
-         this much training time; 0 = no limit).
+         this much training time; 0 = no limit), ``prefetch`` (batches a background thread
+         prepares and copies to the device ahead of the step; 0 = in line; the wait per step is
+         logged as ``data_wait_ms``).
   data:  ``source`` "synthetic" (``chronodreamer_jax.tokenizer.synthetic``), "npy" (``--data``) or
          "dataset" (ego RGB and contact splats of the DreamerBench archives under ``root``;
          every ``holdout_every``-th archive of a scenario is held out for evaluation),
@@ -48,7 +50,7 @@ SMALL = {
     "optim": {"lr": 2e-3, "warmup_steps": 100, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
               "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
     "train": {"steps": 800, "batch_size": 16, "seed": 0, "log_every": 20, "eval_every": 200,
-              "ckpt_every": 200, "max_to_keep": 2, "time_limit_s": 0.0},
+              "ckpt_every": 200, "max_to_keep": 2, "time_limit_s": 0.0, "prefetch": 2},
     "data": {"source": "synthetic", "num_rgb": 2048, "num_splat": 2048, "seed": 0, "eval_seed": 1000,
              "num_eval": 64, "splat_fraction": 0.5, "flip": True, "crop": 0,
              "root": "data/dreamerbench", "holdout_every": 4},
@@ -60,7 +62,7 @@ PAPER = {
     "optim": {"lr": 2e-4, "warmup_steps": 1000, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
               "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
     "train": {"steps": 100_000, "batch_size": 16, "seed": 0, "log_every": 50, "eval_every": 2000,
-              "ckpt_every": 2000, "max_to_keep": 3, "time_limit_s": 0.0},
+              "ckpt_every": 2000, "max_to_keep": 3, "time_limit_s": 0.0, "prefetch": 2},
     "data": {"source": "synthetic", "num_rgb": 4096, "num_splat": 4096, "seed": 0, "eval_seed": 1000,
              "num_eval": 64, "splat_fraction": 0.5, "flip": True, "crop": 0,
              "root": "data/dreamerbench", "holdout_every": 5},
