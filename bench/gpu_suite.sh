@@ -24,13 +24,13 @@ install_wheels
 log="$out/suite.log"
 run() { echo "### $*" | tee -a "$log"; "$@" 2>&1 | quiet | tee -a "$log" | grep -v "^[a-z_]*[0-9]* *[0-9.]* *[0-9.]* *[0-9.]*%$" | tail -"${TAIL:-10}"; }
 wm() { timeout "$1" python3 -m bench.bench_world_model "${@:2}"; }
-# 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2). First: the
-#    last figure issue 2 waits for.
-#    The Pallas/Triton kernel (one program per output block, each pixel written once, walking the
-#    contacts near its band of rows) beside the scatter default, with 16- and 8-row bands, and the
-#    kernel that walks all N contacts (pallas-unbanded: 15x the floor at N = 256 on an H200).
+# 1. Contact splats: frames/s vs the NumPy reference, and the memory floor (issue 2). `auto` is
+#    the Pallas/Triton kernel on NVIDIA GPUs (8 x 128 blocks of one warp, each walking the
+#    contacts near its band of rows: 2.0x / 2.7x / 4.6x the floor at N = 8 / 64 / 256 on an
+#    H200), beside the scatter method, the kernel's earlier 32 x 128 block of 4 warps and the
+#    kernel that walks all N contacts.
 want splat && TAIL=40 run timeout 300 python3 -m bench.bench_splat --rounds 2 \
-  --methods auto,pallas,pallas-16x128,pallas-8x128,pallas-unbanded --out "$out/splat.json"
+  --methods auto,scatter,pallas-32x128-w4,pallas-unbanded --out "$out/splat.json"
 # 0. The planner's generate call (one history, 8 candidates): the cached call prefilling every row
 #    against the default, which finds the rows equal and prefills one (issue 7; not in the default
 #    PARTS: name wm_shared).
