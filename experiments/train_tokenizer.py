@@ -195,13 +195,24 @@ def build_train_step(cfg: tok.TokenizerConfig, loss_cfg: LossConfig, optim: dict
     return _build_train_step(cfg, loss_cfg, tuple(sorted(optim.items())), total_steps)
 
 
+# NumPy's correctly rounded v / 255 for every byte: XLA computes x / 255 as a product with the
+# reciprocal on the CPU (1 ulp off for a third of the values), so a table keeps the device's
+# conversion bit-identical to FrameData.batch's.
+_UNIT_OF_BYTE = np.arange(256, dtype=np.float32) / np.float32(255.0)
+
+
+def uint8_to_unit(images):
+    """uint8 images -> float32 in [0, 1], equal bit for bit to NumPy's ``x.astype(float32) / 255``."""
+    return jnp.asarray(_UNIT_OF_BYTE)[images.astype(jnp.int32)]
+
+
 @functools.lru_cache(maxsize=8)
 def _build_train_step(cfg, loss_cfg, optim_items, total_steps):
     optimizer = train_utils.build_optimizer(dict(optim_items), total_steps)
 
     def train_step(params, opt_state, images):
         if images.dtype == jnp.uint8:  # FrameData.batch_uint8's frames: converted here, on the device
-            images = images.astype(jnp.float32) / 255.0
+            images = uint8_to_unit(images)
         (_, metrics), grads = jax.value_and_grad(tokenizer_loss, has_aux=True)(params, cfg, loss_cfg, images)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics["grad_norm"] = optax.tree.norm(grads)

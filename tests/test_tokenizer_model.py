@@ -266,8 +266,8 @@ def test_device_batches_are_the_steps_batches_in_order_with_or_without_the_threa
 
 
 def test_train_step_takes_uint8_frames_as_their_float_values():
-    """The train step converts uint8 batches on the device: the same loss and update as the float
-    batch divided by 255 on the host."""
+    """The train step converts uint8 batches on the device: the same loss and update, bit for bit,
+    as the float batch divided by 255 on the host."""
     from experiments import train_tokenizer as tt
     config = tt.build_config("small", TINY_SET)
     optimizer, step = tt.build_train_step(TINY, LossConfig.from_dict(config["loss"]), config["optim"], 10)
@@ -277,8 +277,11 @@ def test_train_step_takes_uint8_frames_as_their_float_values():
         params = init(jax.random.PRNGKey(0), TINY)
         new_params, _, metrics = step(params, optimizer.init(params), images)
         outs.append((float(metrics["loss"]), jax.tree_util.tree_leaves(new_params)[0]))
-    np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(outs[0][1]), np.asarray(outs[1][1]), rtol=1e-5, atol=1e-7)
+    assert outs[0][0] == outs[1][0]
+    np.testing.assert_array_equal(np.asarray(outs[0][1]), np.asarray(outs[1][1]))
+    every_byte = np.arange(256, dtype=np.uint8).reshape(1, 16, 16, 1).repeat(3, axis=-1)
+    np.testing.assert_array_equal(np.asarray(jax.jit(tt.uint8_to_unit)(every_byte)),
+                                  every_byte.astype(np.float32) / 255.0)
 
 
 def test_fg_weight_loss_matches_numpy_reference(monkeypatch):
