@@ -103,20 +103,22 @@ class FrameData:
         ready: queue.Queue = queue.Queue(maxsize=prefetch)
         stop_event = threading.Event()
 
+        def hand_over(item) -> bool:  # False once the consumer has gone
+            while not stop_event.is_set():
+                try:
+                    ready.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    pass
+            return False
+
         def produce():
             try:
                 for step in range(start, stop):
-                    item = jax.device_put(self.batch_uint8(step, batch_size))
-                    while not stop_event.is_set():
-                        try:
-                            ready.put(item, timeout=0.1)
-                            break
-                        except queue.Full:
-                            pass
-                    if stop_event.is_set():
+                    if not hand_over(jax.device_put(self.batch_uint8(step, batch_size))):
                         return
             except BaseException as exc:  # handed to the consumer, which raises it
-                ready.put(exc)
+                hand_over(exc)
 
         thread = threading.Thread(target=produce, name="tokenizer-batches", daemon=True)
         thread.start()
