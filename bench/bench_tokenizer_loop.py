@@ -58,7 +58,6 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/bench_tokenizer_loop.json")
     args = ap.parse_args(argv)
 
-    sys.path.insert(0, os.getcwd())
     from experiments.configs.tokenizer import get_config
 
     size = get_config(args.config)["model"]["image_size"]

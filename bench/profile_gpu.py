@@ -200,8 +200,9 @@ def part_train(batch: int, remat_policy: str, smoke: bool = False) -> list:
 
 def part_tokenizer(batch: int, sides=(256, 192), smoke: bool = False) -> list:
     """The tokenizer's train step (``experiments.train_tokenizer``'s, AdamW and the default loss) on
-    random frames of each side in ``sides`` (whole frames, crops): kernels, steps/s and the achieved
-    TFLOP/s from XLA's count of the compiled step (issue 4's paper run is bound by this step)."""
+    random frames of each side in ``sides`` (whole frames, crops): kernels and steps/s (issue 4's
+    paper run is bound by this step). No FLOP rate: XLA's count of the compiled step leaves out
+    cuDNN's convolutions, most of its work (docs/benchmarks.md has the model's own count)."""
     from chronodreamer_jax.tokenizer import model as tok
     from experiments.configs.tokenizer import get_config
     from experiments.train_tokenizer import build_train_step
@@ -216,10 +217,6 @@ def part_tokenizer(batch: int, sides=(256, 192), smoke: bool = False) -> list:
     for side in sides:
         side = min(side, cfg.image_size)
         images = jax.random.uniform(jax.random.key(side), (batch, side, side, 3), jnp.float32)
-        compiled = train_step.lower(state["p"], state["o"], images).compile()
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        flops = float((cost or {}).get("flops", 0.0))
 
         def one():
             state["p"], state["o"], metrics = train_step(state["p"], state["o"], images)
@@ -228,9 +225,7 @@ def part_tokenizer(batch: int, sides=(256, 192), smoke: bool = False) -> list:
         row = profile_call(f"tokenizer train step, {'small' if smoke else 'paper'}, batch {batch}, {side}x{side}",
                            one, calls=3)
         row["steps_per_s"] = round(1e3 / row["wall_ms"], 2)
-        row["tflops_per_s"] = round(flops / (row["wall_ms"] / 1e3) / 1e12, 1) if flops else None
-        print(f"   {row['steps_per_s']} steps/s, {flops / 1e12:.2f} TFLOP per step (XLA's count), "
-              f"{row['tflops_per_s']} TFLOP/s")
+        print(f"   {row['steps_per_s']} steps/s")
         rows.append(row)
     return rows
 

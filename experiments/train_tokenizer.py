@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import queue
-import threading
 import time
 from typing import Optional, Sequence
 
@@ -29,6 +27,7 @@ import optax
 
 from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.config import apply_overrides
+from chronodreamer_jax.data.prefetch import prefetched
 from chronodreamer_jax.tokenizer import model as tok
 from chronodreamer_jax.tokenizer import synthetic
 from chronodreamer_jax.tokenizer.checkpoint import CHECKPOINT_DIR
@@ -62,7 +61,7 @@ class FrameData:
 
     def batch_uint8(self, step: int, batch_size: int) -> np.ndarray:
         """:meth:`batch` before the conversion to float: uint8 ``(B, h, w, 3)``, a quarter of the
-        bytes to copy to the device (the train step divides by 255 there)."""
+        bytes to copy to the device (the train step converts them there, :func:`uint8_to_unit`)."""
         rng = np.random.default_rng([self.seed, step, 7])
         n_splat = int(round(batch_size * self.splat_fraction)) if len(self.train.get("splat", ())) else 0
         if not len(self.train.get("rgb", ())):
@@ -92,46 +91,16 @@ class FrameData:
         so the accelerator does not wait on NumPy (on an H200 the paper tokenizer's step took
         26-33 ms, while the loop that prepared each batch in line ran 13-15 steps/s). Yields
         ``(images, wait_s)``: ``wait_s`` is the time the consumer waited for that batch. With
-        ``prefetch=0`` the batches are made in line. The thread stops when the generator is closed.
+        ``prefetch=0`` the batches are made in line. The thread stops when the generator is closed
+        (:func:`chronodreamer_jax.data.prefetch.prefetched`).
         """
-        if prefetch <= 0:
-            for step in range(start, stop):
-                t = time.perf_counter()
-                images = jax.device_put(self.batch_uint8(step, batch_size))
-                yield images, time.perf_counter() - t
-            return
-        ready: queue.Queue = queue.Queue(maxsize=prefetch)
-        stop_event = threading.Event()
-
-        def hand_over(item) -> bool:  # False once the consumer has gone
-            while not stop_event.is_set():
-                try:
-                    ready.put(item, timeout=0.1)
-                    return True
-                except queue.Full:
-                    pass
-            return False
-
-        def produce():
-            try:
-                for step in range(start, stop):
-                    if not hand_over(jax.device_put(self.batch_uint8(step, batch_size))):
-                        return
-            except BaseException as exc:  # handed to the consumer, which raises it
-                hand_over(exc)
-
-        thread = threading.Thread(target=produce, name="tokenizer-batches", daemon=True)
-        thread.start()
+        batches = prefetched(lambda step: jax.device_put(self.batch_uint8(step, batch_size)), start, stop,
+                             depth=prefetch, what="a tokenizer batch", name="tokenizer-batches")
         try:
-            for _ in range(start, stop):
-                t = time.perf_counter()
-                item = ready.get()
-                if isinstance(item, BaseException):
-                    raise RuntimeError("preparing a tokenizer batch failed") from item
-                yield item, time.perf_counter() - t
+            for _, images, wait_s in batches:
+                yield images, wait_s
         finally:
-            stop_event.set()
-            thread.join(timeout=5)
+            batches.close()
 
 
 def dataset_frames(root: str, holdout_every: int, num_eval: int, seed: int):

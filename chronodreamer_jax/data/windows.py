@@ -11,8 +11,10 @@ tokens as memory maps, actions, joint angles, segment ids, per-frame contact fla
 * Contact-aware sampling (``contact_oversample = w > 1``): each epoch draws its M windows with
   replacement, a window whose future frames hold a contact ``w`` times as likely as one without
   (the paper blames its post-contact blur on contact being scarce in its data).
-* Background prefetch: a thread keeps ``prefetch`` batches ready; the time the consumer spends
-  blocked waiting is accumulated in ``wait_seconds`` (logged by the trainer per step).
+* Background prefetch (:func:`~chronodreamer_jax.data.prefetch.prefetched`): a thread keeps
+  ``prefetch`` batches ready; the time the consumer spends blocked waiting is accumulated in
+  ``wait_seconds`` (logged by the trainer per step). A batch that fails to build is raised in the
+  consumer.
 * Multi-host: process ``i`` of ``n`` takes rows ``i::n`` of every global batch.
 
 Dimension keys: F = frames of a stream, S = tokens per frame, T = window frames, B = batch,
@@ -22,12 +24,11 @@ J = joint channels, M = windows.
 from __future__ import annotations
 
 import dataclasses
-import queue
-import threading
-import time
 from typing import Iterator, Sequence
 
 import numpy as np
+
+from chronodreamer_jax.data.prefetch import prefetched
 
 
 class TokenDataError(ValueError):
@@ -197,9 +198,7 @@ class WindowLoader:
         ])
         self.next_batch = 0
         self.wait_seconds = 0.0
-        self._queue: queue.Queue | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._batches: Iterator | None = None  # prefetched(...) from next_batch on, once iterated
         self._epoch_cache: dict[int, np.ndarray] = {}
 
     @property
@@ -247,47 +246,23 @@ class WindowLoader:
         self.close()
         self.next_batch = int(state["next_batch"])
 
-    def _producer(self, first: int) -> None:
-        k = first
-        while not self._stop.is_set():
-            batch = self.make_batch(k)
-            while not self._stop.is_set():
-                try:
-                    self._queue.put((k, batch), timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            k += 1
-
     def __iter__(self) -> Iterator[dict]:
         return self
 
     def __next__(self) -> dict:
-        if self.cfg.prefetch <= 0:
-            t0 = time.perf_counter()
-            batch = self.make_batch(self.next_batch)
-            self.wait_seconds += time.perf_counter() - t0
-            self.next_batch += 1
-            return batch
-        if self._thread is None:
-            self._stop.clear()
-            self._queue = queue.Queue(maxsize=self.cfg.prefetch)
-            self._thread = threading.Thread(target=self._producer, args=(self.next_batch,), daemon=True)
-            self._thread.start()
-        t0 = time.perf_counter()
-        k, batch = self._queue.get()
-        self.wait_seconds += time.perf_counter() - t0
+        if self._batches is None:
+            self._batches = prefetched(self.make_batch, self.next_batch, depth=self.cfg.prefetch,
+                                       what="a training batch", name="window-batches")
+        k, batch, wait_s = next(self._batches)
+        self.wait_seconds += wait_s
         assert k == self.next_batch, (k, self.next_batch)
         self.next_batch += 1
         return batch
 
     def close(self) -> None:
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=5)
-            self._thread = None
-            self._queue = None
-
+        if self._batches is not None:
+            self._batches.close()
+            self._batches = None
 
 def split_archives(dataset, holdout_every: int, scenarios: Sequence[str] | None = None):
     """``(train, held_out)`` archives: every ``holdout_every``-th archive of each scenario (by index
