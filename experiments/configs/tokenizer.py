@@ -56,17 +56,18 @@ SMALL = {
              "root": "data/dreamerbench", "holdout_every": 4},
 }
 
-# The paper config's settings are those of its GPU runs (docs/results.md: 31.45 dB held-out RGB
-# after 37,000 steps of batch 32 on 192-pixel crops at lr 6e-4), with an L2-weighted loss for the
-# PSNR target: on the small config, L1 + 16 L2 without the gradient term reached ~2.1 dB more
-# held-out RGB PSNR than the shared weights in equal steps (docs/tokenizer.md), and 10% splat
-# frames (the splats sit ~5 dB above their target).
+# The paper config's settings are those of its GPU run that met the targets (docs/results.md:
+# 38.15 dB held-out RGB and 41.29 dB on non-empty splats after 35,000 steps of batch 32 on
+# 192-pixel crops at lr 6e-4, one H200). Its L2-weighted loss (L1 + 16 L2, no gradient term)
+# trains for PSNR: the presets' L1-dominated loss reached 31.45 dB after 37,000 steps; on the
+# small config the L2-weighted one gained ~2.1 dB in equal steps (docs/tokenizer.md). 10% splat
+# frames are enough for the splats.
 PAPER = {
     "model": TokenizerConfig.paper().to_dict(),
     "loss": dict(_LOSS) | {"l2": 16.0, "grad": 0.0},
     "optim": {"lr": 6e-4, "warmup_steps": 200, "min_lr_ratio": 0.05, "weight_decay": 1e-4,
               "b1": 0.9, "b2": 0.99, "grad_clip": 1.0},
-    "train": {"steps": 45_000, "batch_size": 32, "seed": 0, "log_every": 500, "eval_every": 0,
+    "train": {"steps": 35_000, "batch_size": 32, "seed": 0, "log_every": 500, "eval_every": 0,
               "ckpt_every": 4000, "max_to_keep": 3, "time_limit_s": 0.0, "prefetch": 2},
     "data": {"source": "synthetic", "num_rgb": 4096, "num_splat": 4096, "seed": 0, "eval_seed": 1000,
              "num_eval": 64, "splat_fraction": 0.1, "flip": True, "crop": 192,
