@@ -480,6 +480,15 @@ def main(argv=None):
         ap.error("--hlo writes into --out: give --out")
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}", flush=True)
     out = {}
+
+    def save():
+        # After every part and every world-model variant: a call cut off by its time limit still
+        # returns what it measured before the cut.
+        if args.out:
+            os.makedirs(args.out, exist_ok=True)
+            with open(os.path.join(args.out, "profile.json"), "w") as f:
+                json.dump(out, f, indent=1)
+
     for part in args.parts.split(","):
         if part == "generate":
             out["generate"] = part_generate(True, args.smoke) + (
@@ -489,6 +498,7 @@ def main(argv=None):
             for label, overrides in (parse_wm_variants(args.wm_variants) if args.wm_variants else [("", {})]):
                 out["rollout"] += part_rollout(args.smoke, tuple(args.rollout_variants.split(",")), args.instances,
                                                args.out if args.hlo else None, overrides, label)
+                save()
         elif part == "train":
             out["train"] = part_train(2 if args.smoke else args.train_batch, args.train_remat, args.smoke)
         elif part == "tokenizer":
@@ -501,10 +511,7 @@ def main(argv=None):
             out["splat"] = part_splat(256, b) + part_splat(64, b)
         else:
             raise SystemExit(f"unknown part {part!r}")
-        if args.out:
-            os.makedirs(args.out, exist_ok=True)
-            with open(os.path.join(args.out, "profile.json"), "w") as f:
-                json.dump(out, f, indent=1)
+        save()
     return out
 
 

@@ -92,6 +92,28 @@ def test_parse_wm_variants_reads_labels_and_typed_fields():
         parse_wm_variants("x:lean_activations=3")
 
 
+def test_profile_gpu_saves_each_variant_before_the_next(tmp_path, monkeypatch):
+    """A call cut off mid-way (the device's time limit) keeps the variants measured before the cut."""
+    import pytest
+
+    import bench.profile_gpu as profile_gpu
+
+    def fake_rollout(smoke, variants, top_instances, hlo_dir, overrides, label):
+        if label == "pallas":
+            # What the written file holds when the second variant starts.
+            saved = json.load(open(tmp_path / "profile.json"))
+            assert [r["label"] for r in saved["rollout"]] == ["base"]
+            raise KeyboardInterrupt("cut off")
+        return [{"label": label, "overrides": overrides, "plan_step_ms": 1.0}]
+
+    monkeypatch.setattr(profile_gpu, "part_rollout", fake_rollout)
+    with pytest.raises(KeyboardInterrupt):
+        profile_gpu.main(["--parts", "rollout", "--smoke", "--out", str(tmp_path),
+                          "--wm-variants", "base:;pallas:cached_temporal_impl=pallas"])
+    saved = json.load(open(tmp_path / "profile.json"))
+    assert saved == {"rollout": [{"label": "base", "overrides": {}, "plan_step_ms": 1.0}]}
+
+
 def test_the_cached_temporal_kernel_check_compares_and_times_both_forms():
     from bench.profile_gpu import check_cached_temporal_kernel
 
