@@ -329,7 +329,8 @@ def main(args) -> dict:
                            scan_layers=None if args.scan_layers is None else bool(args.scan_layers),
                            remat=None if args.remat is None else bool(args.remat), remat_policy=args.remat_policy,
                            attn_pad_multiple=args.attn_pad,
-                           lean_activations=None if args.lean_activations is None else bool(args.lean_activations))
+                           lean_activations=None if args.lean_activations is None else bool(args.lean_activations),
+                           decode_cache=args.decode_cache)
         n_params = count_params(jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0)))
         result["num_params"] = n_params
         print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}, "
@@ -353,6 +354,7 @@ def main(args) -> dict:
                 row = bench_generate(cfg, prompts, Th, Tf, args.maskgit_steps, cached, warmup, repeats,
                                      shared_prompt=shared)
                 row["variant"] = variant
+                row["decode_cache"] = cfg.decode_cache if cached else None
                 result["generate"].append(row)
                 prefill = "" if shared is None else " prefill " + row["prefill"]
                 print(f"  generate cached={cached}{prefill}: {row.get('ms', '-')} ms/call, {row['status']}", flush=True)
@@ -409,6 +411,9 @@ def parse_args(argv=None):
                    help="LayerNorm/GELU keeping only their inputs for the backward pass (default: the config's)")
     p.add_argument("--attn-pad", type=int, default=None,
                    help="pad the spatial sequence to a multiple of this for cuDNN (0: unpadded; default 64)")
+    p.add_argument("--decode-cache", choices=("exact", "last_step"), default=None,
+                   help="cached generate's decode_cache (default: the config's, 'exact'); 'last_step' runs "
+                        "one frame-pass fewer per frame, an approximation")
     p.add_argument("--remat-policy", choices=("nothing", "dots"), default=None,
                    help="what a remat block keeps (default: the config's, 'nothing')")
     p.add_argument("--warmup", type=int, default=None, help="untimed calls after compiling (default 3; tiny: 1)")

@@ -90,11 +90,15 @@ def _summ(values) -> float:
     return float(values.mean()) if values.size else float("nan")
 
 
-def override_margins(cfg, copy_margin: float | None = None, contact_copy_margin: float | None = None):
-    """``cfg`` with the decision margins that are not None replaced (``experiments.eval`` and
-    ``experiments.plan``'s ``--copy-margin`` / ``--contact-copy-margin``); validated by the config."""
+def override_decoding(cfg, copy_margin: float | None = None, contact_copy_margin: float | None = None,
+                      decode_cache: str | None = None):
+    """``cfg`` with the decoding choices that are not None replaced: the decision margins and the
+    cached decoding's ``decode_cache`` (``experiments.eval`` and ``experiments.plan``'s
+    ``--copy-margin`` / ``--contact-copy-margin`` / ``--decode-cache``); validated by the config."""
     changes = {name: float(value) for name, value in
                (("copy_margin", copy_margin), ("contact_copy_margin", contact_copy_margin)) if value is not None}
+    if decode_cache is not None:
+        changes["decode_cache"] = decode_cache
     return cfg.replace(**changes) if changes else cfg
 
 
@@ -143,9 +147,11 @@ def detector_summary(detector: ev.ContactEventDetector) -> dict:
 
 def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: int = 64, max_windows: int = 128,
              batch_size: int = 8, maskgit_steps: int = 2, seed: int = 0, copy_margin: float | None = None,
-             contact_copy_margin: float | None = None, split: str = "held_out", compile_ahead: bool = True) -> dict:
+             contact_copy_margin: float | None = None, split: str = "held_out", compile_ahead: bool = True,
+             decode_cache: str | None = None) -> dict:
     """Evaluates the run's checkpoint on its held-out archives (see the module docstring);
-    ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins (None: the run's own).
+    ``copy_margin`` / ``contact_copy_margin`` override the model's decision margins and
+    ``decode_cache`` its rollouts' cache (None: the run's own).
     ``split="train"`` scores its training archives instead, to choose a decoding rule such as a
     margin without looking at the held-out ones (the contact-event rules are fitted on the first
     training archives either way).
@@ -162,7 +168,7 @@ def evaluate(run_dir: str, tokenizer_run: str, out_dir: str, *, max_rollouts: in
     if split not in ("held_out", "train"):
         raise ValueError(f"split must be 'held_out' or 'train', got {split!r}")
     params, cfg, config, step = load_world_model(run_dir)
-    cfg = override_margins(cfg, copy_margin, contact_copy_margin)
+    cfg = override_decoding(cfg, copy_margin, contact_copy_margin, decode_cache)
     tok_params, tok_cfg, tok_step = load_tokenizer(tokenizer_run)
     dataset = open_dataset(config["data"]["root"])
     train_archives, held_archives = split_archives(dataset, config)
@@ -271,7 +277,8 @@ def _evaluate_scenarios(params, cfg, decode, dataset, train_archives, scenario_p
     results = {"checkpoint_step": step, "tokenizer_step": tok_step,
                "contact_detector": {k: detector_summary(d) for k, d in detectors.items()},
                "contact_threshold": thresholds,
-               "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin, "split": split,
+               "copy_margin": cfg.copy_margin, "contact_copy_margin": cfg.contact_copy_margin,
+               "decode_cache": cfg.decode_cache, "split": split,
                "scenarios": {}}
     os.makedirs(out_dir, exist_ok=True)
     for scenario, archives, streams, windows, windows_held_out, rows, b in scenario_plans:
@@ -488,11 +495,15 @@ def main(argv=None):
                         help="the video decision margin to evaluate at (default: the model's copy_margin)")
     parser.add_argument("--contact-copy-margin", type=float, default=None,
                         help="the contact decision margin (default: the model's contact_copy_margin)")
+    parser.add_argument("--decode-cache", default=None, choices=("exact", "last_step"),
+                        help="the rollouts' cache (default: the model's decode_cache): 'last_step' keeps each "
+                             "frame's keys/values from its last MaskGIT step, one model pass fewer per frame")
     args = parser.parse_args(argv)
     out_dir = args.out or os.path.join(args.checkpoint, "eval")
     results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,
                        max_windows=args.max_windows, maskgit_steps=args.maskgit_steps, copy_margin=args.copy_margin,
-                       contact_copy_margin=args.contact_copy_margin, split=args.split)
+                       contact_copy_margin=args.contact_copy_margin, split=args.split,
+                       decode_cache=args.decode_cache)
     print(results_table(results))
     print(f"(model / copy-last-frame) written to {os.path.join(out_dir, 'eval.json')}")
     return results

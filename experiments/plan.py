@@ -41,7 +41,7 @@ from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
 from chronodreamer_jax.sim.render import EpisodeRenderer
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
-from experiments.eval import _episode_frames, contact_event_rules, load_world_model, override_margins, split_archives
+from experiments.eval import _episode_frames, contact_event_rules, load_world_model, override_decoding, split_archives
 
 
 def sim_config_of(dataset, scenario: str) -> SimConfig:
@@ -237,7 +237,8 @@ def save_judged_figure(out_dir: str, scenario: str, gated_runs: list, threshold=
 
 def run(args) -> dict:
     params, wm_cfg, config, step = load_world_model(args.checkpoint)
-    wm_cfg = override_margins(wm_cfg, args.copy_margin, args.contact_copy_margin)  # the rollouts' decisions
+    wm_cfg = override_decoding(wm_cfg, args.copy_margin, args.contact_copy_margin,  # the rollouts' decisions
+                               args.decode_cache)
     tok_params, tok_cfg, _ = load_tokenizer(args.tokenizer)
     models = RolloutModels(params, wm_cfg, tok_params, tok_cfg)
     t_h, t_f = wm_cfg.num_history_frames, wm_cfg.T - wm_cfg.num_history_frames
@@ -257,7 +258,7 @@ def run(args) -> dict:
     results = {"checkpoint_step": step, "judge": args.judge, "judge_score": args.judge_score,
                "planner": dataclasses.asdict(planner_cfg),
                "copy_margin": wm_cfg.copy_margin, "contact_copy_margin": wm_cfg.contact_copy_margin,
-               "scenarios": {}}
+               "decode_cache": wm_cfg.decode_cache, "scenarios": {}}
     if args.judge == "vlm":
         judge = VLMJudge(url=args.judge_url, model=args.judge_model)
 
@@ -377,6 +378,9 @@ def parse_args(argv=None):
                         help="the rollouts' video decision margin (default: the model's copy_margin)")
     parser.add_argument("--contact-copy-margin", type=float, default=None,
                         help="the rollouts' contact decision margin (default: the model's contact_copy_margin)")
+    parser.add_argument("--decode-cache", default=None, choices=("exact", "last_step"),
+                        help="the rollouts' cache (default: the model's decode_cache): 'last_step' keeps each "
+                             "frame's keys/values from its last MaskGIT step, one model pass fewer per frame")
     parser.add_argument("--out", default="runs/plan")
     args = parser.parse_args(argv)
     if args.judge == "vlm" and not (args.judge_url and args.judge_model):

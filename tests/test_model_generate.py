@@ -410,3 +410,61 @@ def test_decode_chunk_heads_from_gives_the_later_frames_outputs_of_the_whole_chu
         np.testing.assert_allclose(np.asarray(later[name]), np.asarray(full[name][:, 1:]), rtol=1e-5, atol=1e-5)
     for name in ("k", "v"):
         np.testing.assert_array_equal(np.asarray(kv_later[name]), np.asarray(kv_full[name]))
+
+
+def _last_step_reference(params, cfg, video_BHS, joints_BHJ, actions_BTA, key, *, num_frames, steps, temperature,
+                         mode):
+    """``decode_cache="last_step"`` without a cache: full-sequence passes in which each finished
+    future frame holds its last MaskGIT step's input (the tokens masked before that step left
+    masked), i.e. what that mode's cached keys/values were computed from."""
+    from chronodreamer_jax.model import transformer as tr
+
+    B, Th, S = video_BHS.shape
+    seq = jnp.concatenate([jnp.asarray(video_BHS), jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
+    joints = jnp.concatenate([jnp.asarray(joints_BHJ), jnp.zeros((B, num_frames, cfg.num_joints))], 1)
+    outs = []
+    for t in range(Th, Th + num_frames):
+        def logits_fn(tokens_BS, t=t):
+            x = tr.trunk(params, cfg, seq.at[:, t].set(tokens_BS), jnp.asarray(actions_BTA), joints,
+                         history_frames=Th)
+            o = tr.heads(params, cfg, x[:, t:t + 1])
+            # The aux is the step's input: the last one is what the cache keeps of frame t.
+            return (o["video_logits"][:, 0], o["contact_logits"][:, 0], o["joints"][:, 0]), tokens_BS
+
+        out = maskgit_decode_frame(logits_fn, jax.random.fold_in(key, t), cfg, B, steps=steps,
+                                   temperature=temperature, unmask_mode=mode,
+                                   aux_init=jnp.zeros((B, S), jnp.int32))
+        last_input = out.pop("aux")
+        assert int((last_input == cfg.mask_id).sum()) == B * masked_counts(S, steps)[-2]
+        seq = seq.at[:, t].set(last_input)
+        outs.append(out)
+    return {k: jnp.stack([o[k] for o in outs], 1) for k in outs[0]}
+
+
+@pytest.mark.parametrize("Th,steps,mode,temperature", [(1, 2, "random", 1.0), (2, 3, "greedy", 0.0)])
+def test_last_step_cache_equals_its_uncached_reference(params, Th, steps, mode, temperature):
+    """``decode_cache="last_step"`` keeps each finished frame's keys/values from its last MaskGIT
+    step: the same tokens and joints as full-sequence passes over those partly masked frames. Its
+    first future frame is exact (its history is the prompt), the later ones differ from "exact"."""
+    cfg = CFG.replace(decode_cache="last_step")
+    Tf = CFG.T - Th
+    v, j, a = _prompt(CFG, B=2, Th=Th, Tf=Tf, seed=10 + Th)
+    kw = dict(num_frames=Tf, maskgit_steps=steps, temperature=temperature, unmask_mode=mode)
+    got = generate(params, cfg, v, j, a, jax.random.key(5), **kw)
+    ref = _last_step_reference(params, CFG, v, j, a, jax.random.key(5), num_frames=Tf, steps=steps,
+                               temperature=temperature, mode=mode)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+    np.testing.assert_allclose(np.asarray(got["joints"]), np.asarray(ref["joints"]), atol=1e-4, rtol=0)
+    exact = generate(params, CFG, v, j, a, jax.random.key(5), **kw)
+    np.testing.assert_array_equal(np.asarray(got["video_tokens"][:, 0]), np.asarray(exact["video_tokens"][:, 0]))
+    assert not np.array_equal(np.asarray(got["video_tokens"]), np.asarray(exact["video_tokens"]))
+
+
+def test_last_step_cache_needs_two_steps_and_a_known_mode(params):
+    v, j, a = _prompt(CFG, B=1, Th=2, Tf=2)
+    with pytest.raises(ValueError, match="last_step.*maskgit_steps >= 2"):
+        generate(params, CFG.replace(decode_cache="last_step"), v, j, a, jax.random.key(0), num_frames=2,
+                 maskgit_steps=1)
+    with pytest.raises(ValueError, match="decode_cache must be one of"):
+        CFG.replace(decode_cache="approximate")

@@ -322,19 +322,25 @@ def test_plan_cli_calibration_windows_is_validated_and_passed():
         plan.parse_args(["--calibration-windows", "0"])
 
 
-def test_plan_and_eval_margin_overrides():
+def test_plan_and_eval_decoding_overrides():
     from chronodreamer_jax.model import WorldModelConfig
     from experiments import plan
-    from experiments.eval import override_margins
+    from experiments.eval import override_decoding
 
     args = plan.parse_args(["--copy-margin", "0.5", "--contact-copy-margin", "2"])
     cfg = WorldModelConfig.tiny().replace(copy_margin=1.0)
-    got = override_margins(cfg, args.copy_margin, args.contact_copy_margin)
+    got = override_decoding(cfg, args.copy_margin, args.contact_copy_margin)
     assert (got.copy_margin, got.contact_copy_margin) == (0.5, 2.0)
-    assert override_margins(cfg) is cfg and plan.parse_args([]).copy_margin is None
-    assert override_margins(cfg, contact_copy_margin=0.25).copy_margin == 1.0
+    assert override_decoding(cfg) is cfg and plan.parse_args([]).copy_margin is None
+    assert override_decoding(cfg, contact_copy_margin=0.25).copy_margin == 1.0
     with pytest.raises(ValueError, match="copy_margin must be a finite number >= 0"):
-        override_margins(cfg, copy_margin=-1)
+        override_decoding(cfg, copy_margin=-1)
+    args = plan.parse_args(["--decode-cache", "last_step"])
+    got = override_decoding(cfg, args.copy_margin, args.contact_copy_margin, args.decode_cache)
+    assert got.decode_cache == "last_step" and got.copy_margin == 1.0
+    assert plan.parse_args([]).decode_cache is None
+    with pytest.raises(SystemExit):
+        plan.parse_args(["--decode-cache", "approximate"])
 
 
 def test_plan_plot_has_one_labelled_row_per_scenario_with_bars_in_proportion(tmp_path):

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
+_DECODE_CACHES = ("exact", "last_step")
 # remat_policy name -> jax.checkpoint_policies attribute.
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable"}
 
@@ -77,6 +78,12 @@ class WorldModelConfig:
     # that reads each layer's cache once per pass, for every frame of the chunk; needs T and
     # head_dim powers of two; Pallas' interpreter on a CPU). Decoding only: the results are the same.
     cached_temporal_impl: str = "auto"
+    # What cached decoding keeps of a finished frame: "exact" (its keys/values from one more pass
+    # over its final tokens, merged with the next frame's first MaskGIT step: N + 1 frame-passes per
+    # frame) or "last_step" (those of its last MaskGIT step's pass, whose input still holds the
+    # tokens masked before that step: N frame-passes per frame, an approximation; it needs N >= 2).
+    # Decoding only; see ``generate``.
+    decode_cache: str = "exact"
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
@@ -194,6 +201,8 @@ class WorldModelConfig:
             bad("temporal_attn_impl='pallas' is not offered (it is for the long spatial axis)")
         if self.cached_temporal_impl not in _CACHED_TEMPORAL_IMPLS:
             bad(f"cached_temporal_impl must be one of {_CACHED_TEMPORAL_IMPLS}, got {self.cached_temporal_impl!r}")
+        if self.decode_cache not in _DECODE_CACHES:
+            bad(f"decode_cache must be one of {_DECODE_CACHES}, got {self.decode_cache!r}")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.copy_neighbours and not self.copy_prior:

@@ -17,8 +17,14 @@ and temporal attention is causal, so a finished frame's activations never change
 frames but the last are run once (prefill; with ``shared_prompt``, for one batch row only and its
 keys/values broadcast to all B, since the planner's N candidates share their history); then, per
 future frame t, one 2-frame pass runs frame t-1 with its final tokens (filling the cache) together
-with the all-masked frame t (step 0's logits), and steps 1..N-1 run frame t alone: N frame-passes
-per frame instead of N full sequences.
+with the all-masked frame t (step 0's logits), and steps 1..N-1 run frame t alone: N + 1
+frame-passes per frame instead of N full sequences. With ``cfg.decode_cache="last_step"`` the
+cache keeps the keys/values of frame t's last MaskGIT step instead (its input: the final tokens
+with the n_{N-2} positions still masked before that step left masked), so no pass over the final
+tokens is needed: N frame-passes per frame (2 instead of 3 for the planner's N = 2). That is an
+approximation: later frames attend to a partly masked frame t. The paper's training (its second
+masking case corrupts every frame from t* on) shows the model such histories; its cost is measured
+against "exact" in ``docs/results.md``.
 """
 
 from __future__ import annotations
@@ -59,7 +65,7 @@ def _sample(u, logits, temperature: float):
 def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, steps: int,
                          temperature: float, unmask_mode: str, return_logits: bool = False,
                          first_outputs=None, unroll_max: int = 0, copy_tokens_BS=None,
-                         copy_contact_BS=None):
+                         copy_contact_BS=None, aux_init=None):
     """Decodes one frame with ``steps`` MaskGIT iterations (``lax.scan``).
 
     ``logits_fn(tokens_BS)`` -> (video_logits (B,S,K,V), contact_logits (B,S,K,V), joints (B,J)),
@@ -70,6 +76,9 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
     replaces the copy where it is more likely by more than the margin; its unmasking score is then
     that of the token kept). ``copy_contact_BS``: the last prompt frame's contact tokens, for
     ``cfg.contact_copy_margin`` > 0 (the same rule for contact tokens).
+    ``aux_init``: a pytree; when given, ``logits_fn`` returns ``(that triple, aux)`` with ``aux``
+    shaped like it, and the result's "aux" is that of the last ``logits_fn`` call (``aux_init``
+    itself if there was none): e.g. the keys/values of the last step's pass.
     Returns a dict of video_tokens (B,S), contact_tokens (B,S), joints (B,J) and, with
     ``return_logits``, video_logits / contact_logits (B,S,K,V).
     """
@@ -83,10 +92,17 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
     if return_logits:
         state["video_logits"] = jnp.zeros((batch, S, K, Vf), f32)
         state["contact_logits"] = jnp.zeros((batch, S, K, Vf), f32)
+    if aux_init is not None:
+        state["aux"] = aux_init
 
     def step(state, xs, model_outputs=None):
         i, n_masked = xs
-        video_BSKV, contact_BSKV, joints_BJ = logits_fn(state["tokens"]) if model_outputs is None else model_outputs
+        aux = None
+        if model_outputs is None:
+            model_outputs = logits_fn(state["tokens"])
+            if aux_init is not None:
+                model_outputs, aux = model_outputs
+        video_BSKV, contact_BSKV, joints_BJ = model_outputs
         step_key = jax.random.fold_in(key, i)
         u_video = u_contact = u_order = None  # temperature 0 + greedy: no random numbers at all
         if temperature > 0:
@@ -119,6 +135,8 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
         new["contact"] = jnp.where(newly, contact_ids, state["contact"])
         new["masked"] = still_masked
         new["joints"] = joints_BJ.astype(f32)
+        if aux is not None:
+            new["aux"] = aux
         if return_logits:
             new["video_logits"] = jnp.where(newly[..., None, None], video_BSKV, state["video_logits"])
             new["contact_logits"] = jnp.where(newly[..., None, None], contact_BSKV, state["contact_logits"])
@@ -135,6 +153,8 @@ def maskgit_decode_frame(logits_fn, key, cfg: WorldModelConfig, batch: int, *, s
     out = {"video_tokens": state["tokens"], "contact_tokens": state["contact"], "joints": state["joints"]}
     if return_logits:
         out["video_logits"], out["contact_logits"] = state["video_logits"], state["contact_logits"]
+    if aux_init is not None:
+        out["aux"] = state["aux"]
     return out
 
 
@@ -216,15 +236,19 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         _, outs = jax.lax.scan(frame, video_BTS, jnp.arange(num_frames))
     else:
         cache = tr.init_cache(cfg, B, T_total)
-        if Th > 1:  # prefill: the prompt frames but the last, which the first frame step commits
+        last_step = cfg.decode_cache == "last_step"
+        # "exact" prefills the prompt frames but the last, which the first frame step commits;
+        # "last_step" has no commit pass, so it prefills them all.
+        n_prefill = Th if last_step else Th - 1
+        if n_prefill > 0:
             # A shared prompt is prefilled for one row and its keys/values broadcast: the prefill is
             # Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the planner's paper call).
             def prefill(rows):
                 _, kv = tr.decode_chunk(params, cfg, cache if rows == B else tr.init_cache(cfg, rows, T_total),
-                                        prompt_video_BHS[:rows, :-1],
-                                        actions_BTA[:rows, :Th - 1], joints_BTJ[:rows, :Th - 1], 0,
+                                        prompt_video_BHS[:rows, :n_prefill],
+                                        actions_BTA[:rows, :n_prefill], joints_BTJ[:rows, :n_prefill], 0,
                                         history_frames=Th, with_heads=False,
-                                        contact_tokens_BCS=maybe(lambda c: c[:rows, :Th - 1], contact_BTS))
+                                        contact_tokens_BCS=maybe(lambda c: c[:rows, :n_prefill], contact_BTS))
                 return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:1] + (B,) + a.shape[2:]), kv)
 
             if shared_prompt == "auto" and B > 1:  # decided on device: one compile serves both cases
@@ -250,6 +274,26 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                 sources["step_actions"] = frame_slice(step_actions_BT2A, t)
             return sources
         two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
+
+        def frame_last_step(carry, j):
+            cache, prev_BS, prev2_BS = carry
+            t = Th + j
+            copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
+            act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
+            con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
+
+            def pass_of(tokens_BS):
+                outputs, kv = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
+                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
+                return _frame_outputs(outputs), kv
+
+            masked_BS = masked_B1S[:, 0]
+            kv_init = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                             jax.eval_shape(lambda x: pass_of(x)[1], masked_BS))
+            out = decode(pass_of, jax.random.fold_in(key, t), unroll_max=2, copy_tokens_BS=prev_BS,
+                         aux_init=kv_init)
+            cache = tr.write_cache(cache, out.pop("aux"), t)
+            return (cache, out["video_tokens"], prev_BS), out
 
         def frame(carry, j):
             cache, prev_BS, prev2_BS = carry
@@ -280,7 +324,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             return (cache, out["video_tokens"], prev_BS), out
 
         prev2_BS = prompt_video_BHS[:, -2] if Th > 1 else jnp.full((B, S), -1, jnp.int32)
-        _, outs = jax.lax.scan(frame, (cache, prompt_video_BHS[:, -1], prev2_BS), jnp.arange(num_frames))
+        _, outs = jax.lax.scan(frame_last_step if last_step else frame, (cache, prompt_video_BHS[:, -1], prev2_BS),
+                               jnp.arange(num_frames))
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
 
 
@@ -296,7 +341,8 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
       key: PRNG key (same key -> same tokens, cached or not).
       num_frames: Tf, with Th + Tf <= cfg.T. maskgit_steps: N MaskGIT iterations per frame.
       temperature: 0 is greedy argmax per factor. unmask_mode: "random" or "greedy".
-      cached: temporal key/value cache (True) or full recomputation (False); same results.
+      cached: temporal key/value cache (True) or full recomputation (False); same results, unless
+        ``cfg.decode_cache="last_step"`` (an approximation of the cached form, see the module).
       return_logits: also return the factored logits of each token at its unmasking step.
       prompt_contact: (B, Th, S) contact token ids of the prompt frames; needed (only) with
         ``cfg.contact_input``.
@@ -340,6 +386,9 @@ def _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, 
         raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
     if not isinstance(maskgit_steps, int) or maskgit_steps < 1:
         raise ValueError(f"maskgit_steps must be a positive int, got {maskgit_steps!r}")
+    if cached and cfg.decode_cache == "last_step" and maskgit_steps < 2:
+        raise ValueError("decode_cache='last_step' needs maskgit_steps >= 2: with one step the cache would "
+                         "hold the all-masked frame; use decode_cache='exact'")
     temperature = float(temperature)
     if not temperature >= 0 or math.isinf(temperature):
         raise ValueError(f"temperature must be a finite number >= 0, got {temperature}")
