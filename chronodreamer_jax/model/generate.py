@@ -287,11 +287,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                                               history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
                 return _frame_outputs(outputs), kv
 
-            masked_BS = masked_B1S[:, 0]
-            kv_init = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
-                                             jax.eval_shape(lambda x: pass_of(x)[1], masked_BS))
-            out = decode(pass_of, jax.random.fold_in(key, t), unroll_max=2, copy_tokens_BS=prev_BS,
-                         aux_init=kv_init)
+            # Step 0 (the all-masked frame) outside the step loop: its keys/values are the loop's
+            # initial aux, which steps 1..N-1 (N >= 2) replace, so the cache gets the last step's.
+            first, kv_first = pass_of(masked_B1S[:, 0])
+            out = decode(pass_of, jax.random.fold_in(key, t), first_outputs=first, unroll_max=2,
+                         copy_tokens_BS=prev_BS, aux_init=kv_first)
             cache = tr.write_cache(cache, out.pop("aux"), t)
             return (cache, out["video_tokens"], prev_BS), out
 
