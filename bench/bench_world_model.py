@@ -243,12 +243,12 @@ def bench_train(cfg: WorldModelConfig, batch: int, warmup: int, repeats: int, pe
 
 def bench_generate(cfg: WorldModelConfig, prompts: int, prompt_frames: int, future_frames: int, steps: int,
                    cached: bool, warmup: int, repeats: int, shared_prompt=None) -> dict:
-    """``shared_prompt`` None: distinct random prompts; False / "auto": one prompt in every row,
-    passed to ``generate`` with that ``shared_prompt``."""
+    """``shared_prompt`` None: distinct random prompts; False / "auto" / True: one prompt in every
+    row, passed to ``generate`` with that ``shared_prompt`` (True: its keys/values kept once)."""
     row = {"kind": "generate", "cached": cached, "prompts": prompts, "prompt_frames": prompt_frames,
            "future_frames": future_frames, "maskgit_steps": steps}
     if shared_prompt is not None:
-        row["prefill"] = "once (auto)" if shared_prompt == "auto" else "every row"
+        row["prefill"] = {"auto": "once (auto)", True: "once, kept apart (True)"}.get(shared_prompt, "every row")
     try:
         params = init(jax.random.key(0), cfg)
         rng = np.random.default_rng(0)
@@ -349,7 +349,7 @@ def main(args) -> dict:
             Tf = args.future_frames or (cfg.T - Th)
             prompts = args.gen_prompts or (2 if tiny else 8)
             runs = [(False, None), (True, None)] if not args.shared_prompt else \
-                [(False, False), (True, False), (True, "auto")]
+                [(False, False), (True, False), (True, "auto"), (True, True)]
             for cached, shared in runs:
                 row = bench_generate(cfg, prompts, Th, Tf, args.maskgit_steps, cached, warmup, repeats,
                                      shared_prompt=shared)
@@ -414,7 +414,7 @@ def parse_args(argv=None):
     p.add_argument("--decode-cache", choices=("exact", "last_step"), default=None,
                    help="cached generate's decode_cache (default: the config's, 'exact'); 'last_step' runs "
                         "one frame-pass fewer per frame, an approximation")
-    p.add_argument("--remat-policy", choices=("nothing", "dots"), default=None,
+    p.add_argument("--remat-policy", choices=("nothing", "dots", "attention"), default=None,
                    help="what a remat block keeps (default: the config's, 'nothing')")
     p.add_argument("--warmup", type=int, default=None, help="untimed calls after compiling (default 3; tiny: 1)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls, median reported (default 10; tiny: 5)")

@@ -142,7 +142,7 @@ def part_generate(scan_layers: bool, smoke: bool = False) -> list:
     return [profile_call(f"generate cached, paper, 8x8->8, 2 steps, scan_layers={scan_layers}", call)]
 
 
-ROLLOUT_VARIANTS = ("splats", "cmdbuf", "rgb")
+ROLLOUT_VARIANTS = ("splats", "rows", "cmdbuf", "rgb")
 
 
 def parse_wm_variants(text: str) -> list:
@@ -209,11 +209,18 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
     # The splats only (the contact and oracle judges' call: issue 7's figure), that with the loops
     # in CUDA graphs (GPU_COMMAND_BUFFERS, for this compile only), then both decoded (the VLM
     # judge's call). Most wanted first: a call cut short by its timeout keeps the printed rows.
+    # "rows": the history broadcast to the candidates, (N, T_h, ...), as the rollout took it before
+    # the shared history's keys/values were kept once (found equal on device and prefilled once,
+    # but N copies read in every pass): the baseline of "splats".
     table = {"splats": (False, None, "decode splats only"),
+             "rows": (False, None, "decode splats only, history broadcast to the rows"),
              "cmdbuf": (False, GPU_COMMAND_BUFFERS, "decode splats only, command buffers"),
              "rgb": (True, None, "decode RGB + splats")}
+    shared_history = (hist, joints, acts)
     for variant in [v for v in ROLLOUT_VARIANTS if v in variants]:
         decode_rgb, options, what = table[variant]
+        hist, joints, acts = (shared_history if variant != "rows" else
+                              tuple(jnp.broadcast_to(x, (cands.shape[0],) + x.shape) for x in shared_history))
         label = (f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, {'tiny (smoke)' if smoke else 'paper'} "
                  f"models{f' [{wm_label}]' if wm_label else ''}")
         rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb,
@@ -239,13 +246,13 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
             profiles.append({"label": label, "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
             continue
         if not decode_rgb:
-            splats.append(np.asarray(call()[1]))
+            splats.append((variant, np.asarray(call()[1])))
             profiles.append(time_plan_step(rollout, hist, joints, acts, cands.shape[:2],
                                            f"{label}: plan_step with the contact judge"))
-    if len(splats) == 2:  # the same program either way: the graphs change launches, not results
-        diff = float(np.max(np.abs(splats[0] - splats[1])))
-        print(f"command buffers vs not: max |splat difference| {diff:.3g}")
-        profiles.append({"label": "command buffers vs not: max |splat difference|", "max_abs_splat_difference": diff})
+    for name, other in splats[1:]:  # the same function (graphs change launches; rows, the cache layout)
+        diff = float(np.max(np.abs(splats[0][1] - other)))
+        print(f"{splats[0][0]} vs {name}: max |splat difference| {diff:.3g}")
+        profiles.append({"label": f"{splats[0][0]} vs {name}: max |splat difference|", "max_abs_splat_difference": diff})
     return profiles
 
 
@@ -462,11 +469,11 @@ def main(argv=None):
     ap.add_argument("--sim-batch", type=int, default=1024)
     ap.add_argument("--train-batch", type=int, default=16)
     ap.add_argument("--generate-unrolled", action="store_true", help="also profile generate with unrolled layers")
-    ap.add_argument("--train-remat", default="nothing", choices=("off", "nothing", "dots"))
+    ap.add_argument("--train-remat", default="nothing", choices=("off", "nothing", "dots", "attention"))
     ap.add_argument("--sim-frames", type=int, default=4)
     ap.add_argument("--rollout-variants", default=",".join(ROLLOUT_VARIANTS),
-                    help="the rollout part's calls: splats (the contact judge's), cmdbuf (the same in CUDA graphs), "
-                         "rgb (RGB decoded too)")
+                    help="the rollout part's calls: splats (the contact judge's), rows (the same with the history "
+                         "broadcast to the candidates: the baseline), cmdbuf (splats in CUDA graphs), rgb (RGB decoded too)")
     ap.add_argument("--instances", type=int, default=0,
                     help="also list this many of the costliest kernels by their own names (the rollout part)")
     ap.add_argument("--hlo", action="store_true", help="write the rollout's optimized HLO into --out")

@@ -263,13 +263,22 @@ def run(args) -> dict:
         judge = VLMJudge(url=args.judge_url, model=args.judge_model)
 
     def rollout_factory(rgb_hist, q_hist, a_hist, splat_hist):
-        # One history per candidate, as the calibration's windows come: the same compiled rollout.
-        per_candidate = lambda x: jnp.broadcast_to(x, (args.candidates,) + x.shape)  # noqa: E731
-        tokens = per_candidate(encode_history(jnp.asarray(rgb_hist)))
+        # The one history, passed once: the world model keeps its keys/values once for all the
+        # candidates (the demo model's rollout on the 2-core CPU: 174 -> 151 ms). Not the
+        # calibration's compile (its windows differ per candidate): compiled beside it, below.
+        tokens = encode_history(jnp.asarray(rgb_hist))
         # The history's contact splats are tokenized only for a model that reads them.
-        contact = per_candidate(encode_history(jnp.asarray(splat_hist))) if wm_cfg.contact_input else None
-        joints, actions = (per_candidate(jnp.asarray(x, jnp.float32)) for x in (q_hist, a_hist))
+        contact = encode_history(jnp.asarray(splat_hist)) if wm_cfg.contact_input else None
+        joints, actions = (jnp.asarray(x, jnp.float32) for x in (q_hist, a_hist))
         return lambda key, cands: rollout(key, tokens, joints, actions, cands, contact)[:2]
+
+    def compile_planner_rollout():
+        """The planner's rollout (one shared history), compiled ahead: jit finds it in its cache."""
+        spec = jax.ShapeDtypeStruct
+        hist = lambda *shape, dtype=jnp.float32: spec((t_h,) + shape, dtype)  # noqa: E731
+        rollout.lower(spec((2,), jnp.uint32), hist(wm_cfg.S, dtype=jnp.int32), hist(wm_cfg.num_joints),
+                      hist(wm_cfg.action_dim), spec((args.candidates, t_f, wm_cfg.action_dim), jnp.float32),
+                      hist(wm_cfg.S, dtype=jnp.int32) if wm_cfg.contact_input else None).compile()
 
     # One background thread compiles each scenario's MJX pieces (SimFunctions.precompile).
     with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-compile") as compiler:
@@ -278,6 +287,8 @@ def run(args) -> dict:
             sim = sim_functions(scenario, sim_cfg, t_f, args.candidates)
             # The MJX step compiles on the second core while the judge's calibration compiles the rollout.
             sim_compiled = compiler.submit(sim.precompile)
+            if scenario == scenarios[0]:  # then the planner's rollout, once for every scenario
+                rollout_compiled = compiler.submit(compile_planner_rollout)
             calib = None
             if args.judge == "contact":  # calibrated on this scenario's held-out windows
                 detector = (fit_judge_detector(dataset, config, models, scenario)
@@ -288,6 +299,7 @@ def run(args) -> dict:
                 print(f"{scenario} contact judge: threshold {judge.threshold:.5f} from {calib['windows']} held-out "
                       f"windows of {', '.join(calib['scenarios'])} (AUROC {calib['auroc']:.3f})", flush=True)
             sim_compiled.result()  # re-raises a failed compile here
+            rollout_compiled.result()
             scenario_judge = OracleJudge(sim) if args.judge == "oracle" else judge
             runs = {"off": [], "on": []}
             with EpisodeRenderer(sim.scene.mj_model, sim_cfg.image_size, cameras=("ego",)) as renderer:

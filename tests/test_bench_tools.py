@@ -157,7 +157,8 @@ def test_bench_scaling_on_forced_host_devices(tmp_path):
 
 def test_bench_generate_with_a_shared_prompt_times_both_prefills():
     """bench_world_model's planner case: one prompt in every row, the cached call prefilling every
-    row and once; both give the uncached call's tokens (fp32 tiny config)."""
+    row, once, and once with its keys/values kept apart; all give the uncached call's tokens (fp32
+    tiny config)."""
     import numpy as np
 
     from bench.bench_world_model import bench_generate
@@ -165,9 +166,9 @@ def test_bench_generate_with_a_shared_prompt_times_both_prefills():
 
     cfg = WorldModelConfig.tiny()
     rows = [bench_generate(cfg, 3, 2, 2, 2, cached, 0, 1, shared_prompt=shared)
-            for cached, shared in ((False, False), (True, False), (True, "auto"))]
-    assert [r["status"] for r in rows] == ["ok"] * 3, [r["status"] for r in rows]
-    assert [r["prefill"] for r in rows] == ["every row", "every row", "once (auto)"]
+            for cached, shared in ((False, False), (True, False), (True, "auto"), (True, True))]
+    assert [r["status"] for r in rows] == ["ok"] * 4, [r["status"] for r in rows]
+    assert [r["prefill"] for r in rows] == ["every row", "every row", "once (auto)", "once, kept apart (True)"]
     assert all(r["ms"] > 0 for r in rows)
     for r in rows[1:]:
         np.testing.assert_array_equal(r["_tokens"], rows[0]["_tokens"])

@@ -165,7 +165,7 @@ def test_attention_implementations_agree(params):
         np.testing.assert_allclose(out, ref, atol=1e-5, err_msg=str(kw))
 
 
-@pytest.mark.parametrize("policy", ["nothing", "dots"])
+@pytest.mark.parametrize("policy", ["nothing", "dots", "attention"])
 def test_remat_policies_give_the_same_gradients(params, policy):
     from chronodreamer_jax.model import loss_fn
 
@@ -210,6 +210,23 @@ def test_pallas_spatial_attention_gives_the_same_outputs_and_gradients():
         dot_product_attention(q, k, w, scale=0.3, causal=True, impl="pallas")
     with pytest.raises(ValueError, match="pallas"):
         CFG.replace(temporal_attn_impl="pallas")
+
+
+def test_save_attention_outputs_keeps_only_the_cudnn_forward():
+    """The "attention" remat policy saves the outputs of the primitive cuDNN's flash forward binds
+    (the name is checked against the installed jax) and of nothing else: the block's matmuls, norms
+    and the XLA attention of a CPU are recomputed."""
+    import types
+
+    import jax._src.cudnn.fused_attention_stablehlo as cudnn_attention
+
+    from chronodreamer_jax.model.transformer import CUDNN_ATTENTION_FORWARD, save_attention_outputs
+
+    assert cudnn_attention._dot_product_attention_fwd_p_wrapper.name == CUDNN_ATTENTION_FORWARD
+    assert save_attention_outputs(cudnn_attention._dot_product_attention_fwd_p_wrapper)
+    for prim in (jax.lax.dot_general_p, jax.lax.exp_p, cudnn_attention._dot_product_attention_bwd_p_wrapper):
+        assert not save_attention_outputs(prim)
+    assert not save_attention_outputs(types.SimpleNamespace(name="dot_product_attention_fwd"))
 
 
 def test_remat_policy_is_validated():

@@ -468,3 +468,80 @@ def test_last_step_cache_needs_two_steps_and_a_known_mode(params):
                  maskgit_steps=1)
     with pytest.raises(ValueError, match="decode_cache must be one of"):
         CFG.replace(decode_cache="approximate")
+
+
+@pytest.mark.parametrize("impl", ["einsum", "reduce"])
+@pytest.mark.parametrize("prompt_rows", [1, 2])
+def test_cached_attention_with_the_prompt_kept_apart_equals_one_cache(impl, prompt_rows):
+    """Tp prompt frames held apart (batch 1, shared by the rows, or batch B) and the cache of the
+    later times: the same attention as one cache holding both, at every t0 from Tp on."""
+    from chronodreamer_jax.model.transformer import cached_temporal_attention
+
+    rng = np.random.default_rng(20 + prompt_rows)
+    B, C, P, H, T, Tp, d = 2, 2, 5, 3, 7, 3, 8
+    q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
+    kp, vp = (jnp.asarray(rng.normal(size=(prompt_rows, P, H, Tp, d)), jnp.float32) for _ in range(2))
+    kc, vc = (jnp.asarray(rng.normal(size=(B, P, H, T - Tp, d)), jnp.float32) for _ in range(2))
+    full = lambda p, c: jnp.concatenate([jnp.broadcast_to(p, (B,) + p.shape[1:]), c], axis=3)  # noqa: E731
+    for t0 in (Tp, Tp + 2, T - C):
+        ref = cached_temporal_attention(q, k, v, full(kp, kc), full(vp, vc), t0, scale=0.4, impl="einsum")
+        got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl=impl, k_prompt_BPHTd=kp,
+                                        v_prompt_BPHTd=vp)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5, err_msg=f"t0={t0}")
+    with pytest.raises(ValueError, match="both k_prompt and v_prompt"):
+        cached_temporal_attention(q, k, v, kc, vc, Tp, scale=0.4, impl=impl, k_prompt_BPHTd=kp)
+
+
+def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params):
+    """``init_cache(prompt_kv=...)`` (one row's prompt keys/values for all rows) and a cache with
+    them broadcast and written at time 0: the same outputs and chunk keys/values; ``write_cache``
+    takes absolute times in both; the Pallas form and a mismatched prompt are refused."""
+    from chronodreamer_jax.model import transformer as tr
+
+    B, Tp = 3, 2
+    v, j, a = _prompt(CFG, B=B, Th=CFG.T, Tf=0, seed=7)
+    v[:, :Tp], j[:, :Tp], a[:, :Tp] = v[:1, :Tp], j[:1, :Tp], a[:1, :Tp]
+    _, kv = tr.decode_chunk(params, CFG, tr.init_cache(CFG, 1, CFG.T), v[:1, :Tp], a[:1, :Tp], j[:1, :Tp], 0,
+                            history_frames=Tp, with_heads=False)
+    bcast = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, x.shape[:1] + (B,) + x.shape[2:]), kv)
+    one = tr.write_cache(tr.init_cache(CFG, B, CFG.T), bcast, 0)
+    apart = tr.init_cache(CFG, B, CFG.T - Tp, prompt_kv=kv)
+    assert tr.prompt_frames(apart) == Tp and apart["k_prompt"].shape[1] == 1 and apart["k"].shape[4] == CFG.T - Tp
+    chunk = lambda x, t: x[:, t:t + 1]  # noqa: E731
+    for t in range(Tp, CFG.T):
+        ref, kv_ref = tr.decode_chunk(params, CFG, one, chunk(v, t), chunk(a, t), chunk(j, t), t, history_frames=Tp)
+        got, kv_got = tr.decode_chunk(params, CFG, apart, chunk(v, t), chunk(a, t), chunk(j, t), t,
+                                      history_frames=Tp)
+        for name in ref:
+            np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-4)
+        for name in ("k", "v"):
+            np.testing.assert_allclose(np.asarray(kv_got[name]), np.asarray(kv_ref[name]), rtol=1e-5, atol=1e-4)
+        one, apart = tr.write_cache(one, kv_ref, t), tr.write_cache(apart, kv_got, t)
+        np.testing.assert_allclose(np.asarray(apart["k"][..., t - Tp, :]), np.asarray(one["k"][..., t, :]), atol=1e-4)
+    with pytest.raises(ValueError, match="pallas"):
+        tr.decode_chunk(params, CFG.replace(cached_temporal_impl="pallas"), apart, chunk(v, Tp), chunk(a, Tp),
+                        chunk(j, Tp), Tp, history_frames=Tp)
+    with pytest.raises(ValueError, match="do not fit"):
+        tr.init_cache(CFG, B, CFG.T - Tp, prompt_kv=jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x], 1), kv))
+
+
+@pytest.mark.parametrize("decode_cache", ["exact", "last_step"])
+def test_shared_prompt_true_keeps_the_prompt_apart_with_the_same_tokens(params, decode_cache):
+    """``shared_prompt=True`` runs over a cache whose prompt part has one row (seen in the jaxpr)
+    and gives per-row prefill's tokens, contact tokens and joints in both cache modes."""
+    cfg = CFG.replace(decode_cache=decode_cache)
+    Th, B = 2, 3
+    v, j, a = _prompt(CFG, B=B, Th=Th, Tf=CFG.T - Th, seed=9)
+    v[:], j[:], a[:, :Th] = v[:1], j[:1], a[:1, :Th]
+    kw = dict(num_frames=CFG.T - Th, maskgit_steps=2, temperature=0.0, unmask_mode="greedy")
+    ref = generate(params, cfg, v, j, a, jax.random.key(4), shared_prompt=False, **kw)
+    got = generate(params, cfg, v, j, a, jax.random.key(4), shared_prompt=True, **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+    np.testing.assert_allclose(np.asarray(got["joints"]), np.asarray(ref["joints"]), rtol=1e-5, atol=1e-5)
+    from chronodreamer_jax.model.generate import _generate
+    n_prefill = Th if decode_cache == "last_step" else Th - 1
+    prompt_shape = (CFG.num_layers, 1, CFG.P, CFG.num_heads, n_prefill, CFG.head_dim)
+    text = str(jax.make_jaxpr(lambda *x: _generate(params, *x, None, cfg=cfg, cached=True, return_logits=False,
+                                                   shared_prompt=True, **kw))(v, j, a, jax.random.key(4)))
+    assert f"[{','.join(map(str, prompt_shape))}]" in text.replace(" ", "")

@@ -82,8 +82,14 @@ def test_rollout_with_one_history_per_candidate_matches_shared_histories():
         np.testing.assert_allclose(np.asarray(q[i]), np.asarray(alone[2][0]), atol=1e-5)
     before = rollout._cache_size()
     shared = [jnp.broadcast_to(x[0], (3,) + x[0].shape) for x in (hists, joints, past)]
-    rollout(key, *shared, cands)
+    broadcast = rollout(key, *shared, cands)
     assert rollout._cache_size() == before
+    # The history passed once (the planner's call): its keys/values are kept once for the three
+    # candidates (another compile), with the broadcast history's results.
+    once = rollout(key, hists[0], joints[0], past[0], cands)
+    assert rollout._cache_size() == before + 1
+    for a, b in zip(once, broadcast):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
     with pytest.raises(ValueError, match="per-candidate history_tokens"):
         rollout(key, jnp.stack(hists[:2]), jnp.stack(joints[:2]), jnp.stack(past[:2]), cands)
 

@@ -15,8 +15,10 @@ import jax.numpy as jnp
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
 _DECODE_CACHES = ("exact", "last_step")
-# remat_policy name -> jax.checkpoint_policies attribute.
-REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable"}
+# remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
+# transformer.save_attention_outputs).
+REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
+                  "attention": "save_attention_outputs"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +90,10 @@ class WorldModelConfig:
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
     # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch
-    # dimensions; recompute LayerNorms, GELU and attention: most of the memory saved for little compute).
+    # dimensions; recompute LayerNorms, GELU and attention: most of the memory saved for little compute)
+    # or "attention" (keep cuDNN's flash-attention forward outputs, the attention output and its
+    # softmax statistics, so the backward pass does not run the flash forward a second time;
+    # everything else is recomputed. Off a GPU nothing matches it: the same as "nothing").
     remat_policy: str = "nothing"
     init_std: float = 0.02
     # The blocks' LayerNorms and GELU through custom VJPs that keep only their inputs (and per-row

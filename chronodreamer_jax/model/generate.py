@@ -15,7 +15,8 @@ taken at the step that unmasks it; joints come from the frame's control token at
 keeps each layer's temporal keys/values of finished frames: spatial attention stays inside a frame
 and temporal attention is causal, so a finished frame's activations never change. The prompt
 frames but the last are run once (prefill; with ``shared_prompt``, for one batch row only and its
-keys/values broadcast to all B, since the planner's N candidates share their history); then, per
+keys/values broadcast to all B, or with ``shared_prompt=True`` kept once beside the rows' cache,
+since the planner's N candidates share their history); then, per
 future frame t, one 2-frame pass runs frame t-1 with its final tokens (filling the cache) together
 with the all-masked frame t (step 0's logits), and steps 1..N-1 run frame t alone: N + 1
 frame-passes per frame instead of N full sequences. With ``cfg.decode_cache="last_step"`` the
@@ -235,28 +236,39 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
 
         _, outs = jax.lax.scan(frame, video_BTS, jnp.arange(num_frames))
     else:
-        cache = tr.init_cache(cfg, B, T_total)
         last_step = cfg.decode_cache == "last_step"
         # "exact" prefills the prompt frames but the last, which the first frame step commits;
         # "last_step" has no commit pass, so it prefills them all.
         n_prefill = Th if last_step else Th - 1
+        # A prompt known to be shared (shared_prompt=True: the planner's N candidates of one
+        # history) is prefilled for one row and its keys/values kept apart, once, for all B rows:
+        # each pass reads it once instead of B broadcast copies (the rollout's temporal attention
+        # is bound by its cache reads). The Pallas kernel takes one stacked cache only.
+        apart = (shared_prompt is True and n_prefill > 0 and B > 1
+                 and tr.resolved_cached_temporal_impl(cfg) != "pallas")
+        cache = tr.init_cache(cfg, B, T_total)
         if n_prefill > 0:
-            # A shared prompt is prefilled for one row and its keys/values broadcast: the prefill is
-            # Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the planner's paper call).
-            def prefill(rows):
+            # The prefill is Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the
+            # planner's paper call): a shared prompt runs it for one row only.
+            def prefill(rows, broadcast=True):
                 _, kv = tr.decode_chunk(params, cfg, cache if rows == B else tr.init_cache(cfg, rows, T_total),
                                         prompt_video_BHS[:rows, :n_prefill],
                                         actions_BTA[:rows, :n_prefill], joints_BTJ[:rows, :n_prefill], 0,
                                         history_frames=Th, with_heads=False,
                                         contact_tokens_BCS=maybe(lambda c: c[:rows, :n_prefill], contact_BTS))
+                if not broadcast:
+                    return kv
                 return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:1] + (B,) + a.shape[2:]), kv)
 
-            if shared_prompt == "auto" and B > 1:  # decided on device: one compile serves both cases
-                same = rows_equal(prompt_video_BHS, prompt_joints_BHJ, actions_BTA[:, :Th], prompt_contact_BHS)
-                kv = jax.lax.cond(same, lambda: prefill(1), lambda: prefill(B))
+            if apart:
+                cache = tr.init_cache(cfg, B, T_total - n_prefill, prompt_kv=prefill(1, broadcast=False))
             else:
-                kv = prefill(1 if shared_prompt is True else B)
-            cache = tr.write_cache(cache, kv, 0)
+                if shared_prompt == "auto" and B > 1:  # decided on device: one compile serves both cases
+                    same = rows_equal(prompt_video_BHS, prompt_joints_BHJ, actions_BTA[:, :Th], prompt_contact_BHS)
+                    kv = jax.lax.cond(same, lambda: prefill(1), lambda: prefill(B))
+                else:
+                    kv = prefill(1 if shared_prompt is True else B)
+                cache = tr.write_cache(cache, kv, 0)
 
         masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
         # The copy prior's sources of a future frame t: frame t-1's final tokens (always fully
@@ -351,7 +363,9 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
         prefill of the prompt then runs for one row, not B. ``"auto"`` (default) compares the rows
         on device and takes either path (one compile, with both prefills); ``True`` asserts it
         (checked when the inputs are concrete; under jit a differing row would get row 0's
-        prompt); ``False`` always prefills every row.
+        prompt) and also keeps the prompt's keys/values once, apart from the rows' cache, so that
+        every pass reads one copy of them instead of B (the same function; "auto" must keep the
+        rows' layout for both of its paths); ``False`` always prefills every row.
 
     Returns:
       {"video_tokens": (B,Tf,S) int32, "contact_tokens": (B,Tf,S) int32, "joints": (B,Tf,J) fp32}

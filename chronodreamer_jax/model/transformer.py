@@ -179,7 +179,7 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
 
 
 def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float,
-                              impl: str | None = None):
+                              impl: str | None = None, k_prompt_BPHTd=None, v_prompt_BPHTd=None):
     """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
 
     One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
@@ -194,24 +194,55 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     * ``"einsum"`` (CPU): batched matmuls, bf16/fp32 operands with fp32 accumulation (on the 2-core
       CPU the reduce form made the demo's cached ``generate`` 1.7x slower).
 
+    ``k_prompt_BPHTd`` / ``v_prompt_BPHTd`` (optional, batch 1 or B): the keys/values of Tp prompt
+    frames held apart from the cache, all of them visible; the cache then holds times Tp, Tp+1, ...
+    (its entry i is time Tp + i; entries at times >= t0 are hidden). With batch 1 the planner's N
+    candidates read their one shared history once, not N broadcast copies of it: that part's
+    bytes fall N-fold (the cache reads are what the rollout's temporal attention is bound by).
+
     A third, :func:`pallas_cached_temporal_attention`, takes every layer's cache at once; the model
     picks it with ``cached_temporal_impl="pallas"``.
     """
     impl = impl or _default_cached_temporal_impl()
     C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
-    allowed_cache = (jnp.arange(T) < t0)[None, :]
+    prompt = k_prompt_BPHTd is not None
+    if prompt != (v_prompt_BPHTd is not None):
+        raise ValueError("cached_temporal_attention: pass both k_prompt and v_prompt, or neither")
+    Tp = k_prompt_BPHTd.shape[3] if prompt else 0
+    allowed_cache = (jnp.arange(T) < t0 - Tp)[None, :]
     allowed_chunk = jnp.arange(C)[None, :] <= jnp.arange(C)[:, None]
     if impl == "einsum":
         dt = q_BCPHd.dtype
         q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
+        parts_logits, parts_values = [], []  # (B,P,H,C,K) logits and the values they weigh
+        if prompt:
+            if k_prompt_BPHTd.shape[0] == 1:  # one history: (P, H) batched products with B*C queries
+                B = q_BPHCd.shape[0]
+                q_PHNd = q_BPHCd.transpose(1, 2, 0, 3, 4).reshape(q_BPHCd.shape[1:3] + (B * C, -1))
+                lp = jnp.einsum("phqd,phkd->phqk", q_PHNd, k_prompt_BPHTd[0].astype(dt), preferred_element_type=f32)
+                lp = lp.reshape(lp.shape[:2] + (B, C, Tp)).transpose(2, 0, 1, 3, 4)
+            else:
+                lp = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_prompt_BPHTd.astype(dt), preferred_element_type=f32)
+            parts_logits.append(lp * scale)
         logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
                                   preferred_element_type=f32) * scale
         logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
-        logits = jnp.concatenate([jnp.where(allowed_cache, logits_cache, -jnp.inf),
-                                  jnp.where(allowed_chunk, logits_chunk, -jnp.inf)], axis=-1)
-        probs = jax.nn.softmax(logits, axis=-1).astype(dt)
-        out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", probs[..., :T], v_cache_BPHTd.astype(dt))
-                     + jnp.einsum("bphqk,bkphd->bphqd", probs[..., T:], v_BCPHd))
+        parts_logits += [jnp.where(allowed_cache, logits_cache, -jnp.inf),
+                         jnp.where(allowed_chunk, logits_chunk, -jnp.inf)]
+        sizes = [p.shape[-1] for p in parts_logits]
+        probs = jax.nn.softmax(jnp.concatenate(parts_logits, axis=-1), axis=-1).astype(dt)
+        bounds = np.cumsum([0] + sizes)
+        pr = [probs[..., lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
+        out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", pr[-2], v_cache_BPHTd.astype(dt))
+                     + jnp.einsum("bphqk,bkphd->bphqd", pr[-1], v_BCPHd))
+        if prompt:
+            if v_prompt_BPHTd.shape[0] == 1:
+                B = pr[0].shape[0]
+                p_PHNk = pr[0].transpose(1, 2, 0, 3, 4).reshape(pr[0].shape[1:3] + (B * C, Tp))
+                op = jnp.einsum("phqk,phkd->phqd", p_PHNk, v_prompt_BPHTd[0].astype(dt))
+                out_BPHCd = out_BPHCd + op.reshape(op.shape[:2] + (B, C, -1)).transpose(2, 0, 1, 3, 4)
+            else:
+                out_BPHCd = out_BPHCd + jnp.einsum("bphqk,bphkd->bphqd", pr[0], v_prompt_BPHTd.astype(dt))
         return out_BPHCd.transpose(0, 3, 1, 2, 4)
     if impl != "reduce":
         raise ValueError(f"cached_temporal_attention: impl must be 'einsum' or 'reduce', got {impl!r}")
@@ -226,12 +257,20 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     logits_chunk = jnp.sum(q[..., None, :] * k_BPHCd, axis=-1)  # (B,C,P,H,C)
     logits_chunk = jnp.where(allowed_chunk[:, None, None, :], logits_chunk, -jnp.inf)
     # The chunk's own diagonal is always allowed, so the maximum is finite.
-    top = jax.lax.stop_gradient(jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1)))[..., None]
+    top = jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1))
+    if prompt:  # (1 or B, 1, P, H, Tp, d): a batch-1 prompt broadcasts over B inside the fusion
+        logits_prompt = jnp.sum(q[..., None, :] * k_prompt_BPHTd.astype(f32)[:, None], axis=-1)  # (B,C,P,H,Tp)
+        top = jnp.maximum(top, logits_prompt.max(-1))
+    top = jax.lax.stop_gradient(top)[..., None]
     e_cache, e_chunk = jnp.exp(logits_cache - top), jnp.exp(logits_chunk - top)
     denom = e_cache.sum(-1) + e_chunk.sum(-1)  # (B,C,P,H)
     v_BPHCd = v_BCPHd.astype(f32).transpose(0, 2, 3, 1, 4)[:, None]  # (B,1,P,H,C,d)
-    out = (jnp.sum(e_cache[..., None] * v_cache, axis=-2)
-           + jnp.sum(e_chunk[..., None] * v_BPHCd, axis=-2)) / denom[..., None]  # (B,C,P,H,d)
+    num = jnp.sum(e_cache[..., None] * v_cache, axis=-2) + jnp.sum(e_chunk[..., None] * v_BPHCd, axis=-2)
+    if prompt:
+        e_prompt = jnp.exp(logits_prompt - top)
+        denom = denom + e_prompt.sum(-1)
+        num = num + jnp.sum(e_prompt[..., None] * v_prompt_BPHTd.astype(f32)[:, None], axis=-2)
+    out = num / denom[..., None]  # (B,C,P,H,d)
     return out.astype(q_BCPHd.dtype)
 
 
@@ -537,14 +576,15 @@ class STBlock(nn.Module):
         x_BTPD = x_BTPD + self.temporal_out(o.reshape(B, T, P, D))
         return self._ffn(x_BTPD, train)
 
-    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None):
+    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None, k_prompt=None, v_prompt=None):
         """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
 
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
         the causal mask hides them): this layer's (B, P, H, T, d), or with ``layer`` (the
-        "pallas" impl) every layer's (L, B, P, H, T, d). Returns the output (B, C, P, D) and the
-        chunk's own keys and values (B, C, P, H, d), which the caller writes into the cache once
-        the frames are final.
+        "pallas" impl) every layer's (L, B, P, H, T, d). ``k_prompt``/``v_prompt``: this layer's
+        (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`;
+        not with ``layer``). Returns the output (B, C, P, D) and the chunk's own keys and values
+        (B, C, P, H, d), which the caller writes into the cache once the frames are final.
         """
         cfg = self.cfg
         B, C, P, D = x_BCPD.shape
@@ -552,7 +592,10 @@ class STBlock(nn.Module):
         q, k, v = self._temporal_qkv(x_BCPD)
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
-                                          impl=resolved_cached_temporal_impl(cfg))
+                                          impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
+                                          v_prompt_BPHTd=v_prompt)
+        elif k_prompt is not None:
+            raise ValueError("the pallas cached temporal attention takes no separate prompt cache")
         else:
             o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale)
         x_BCPD = x_BCPD + self.temporal_out(o.reshape(B, C, P, D))
@@ -935,11 +978,32 @@ def check_inputs(cfg: WorldModelConfig, video_tokens, actions, joints, *, max_T=
     check_tokens("video_tokens", video_tokens, cfg)
 
 
+# The primitive that cuDNN's flash attention binds in its forward rule (jax._src.cudnn): its
+# outputs are the attention output and the softmax statistics its backward kernel reads.
+CUDNN_ATTENTION_FORWARD = "dot_product_attention_fwd_wrapper"
+
+
+def save_attention_outputs(prim, *_, **__) -> bool:
+    """A ``jax.checkpoint`` policy: keep the outputs of cuDNN's flash-attention forward, nothing else.
+
+    Under "nothing" a rematerialised block runs the flash forward twice per step (an H200
+    profile of the paper train step: 48 forward calls for 24 layers, 84.7 of 550 ms). Kept, its
+    backward reads them directly; the inputs (q, k, v) are recomputed with the rest of the block.
+    Memory: per layer the (B T, P, H, d) output in bf16 and (B T, H, P) float32 statistics.
+    """
+    return prim.name == CUDNN_ATTENTION_FORWARD
+
+
+def _remat_policy(cfg: WorldModelConfig):
+    if cfg.remat_policy == "attention":
+        return save_attention_outputs
+    return getattr(jax.checkpoint_policies, REMAT_POLICIES[cfg.remat_policy])
+
+
 def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
     """Applies ``body(params_l, x, extra_l, layer) -> (x, y_l)`` over the L layers; ys stacked on L."""
     if cfg.remat:
-        policy = getattr(jax.checkpoint_policies, REMAT_POLICIES[cfg.remat_policy])
-        body = jax.checkpoint(body, policy=policy)
+        body = jax.checkpoint(body, policy=_remat_policy(cfg))
     layers = jnp.arange(cfg.num_layers)
     if cfg.scan_layers:
         def scan_body(x, inp):
@@ -1044,10 +1108,29 @@ def _apply(params, video_tokens, actions, joints, key, contact_tokens, *, cfg, t
 
 
 # ----------------------------------------------------------------------------- cached decoding
-def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int):
-    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, P, H, T, d) in the compute dtype."""
+def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int, prompt_kv=None):
+    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, P, H, T, d) in the compute dtype.
+
+    ``prompt_kv``: a chunk's {"k", "v"} (L, 1 or B, Tp, P, H, d) from :func:`decode_chunk` over the
+    first Tp frames, kept apart as {"k_prompt", "v_prompt"} (L, 1 or B, P, H, Tp, d), always
+    visible; "k"/"v" then hold times Tp .. Tp + num_frames - 1 (``write_cache`` and
+    ``decode_chunk`` take absolute times either way). With batch 1 the B rows share the prompt and
+    read its one copy (the planner's candidates: :func:`cached_temporal_attention`)."""
     shape = (cfg.num_layers, batch, cfg.P, cfg.num_heads, num_frames, cfg.head_dim)
-    return {"k": jnp.zeros(shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
+    cache = {"k": jnp.zeros(shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
+    if prompt_kv is not None:
+        rows = prompt_kv["k"].shape[1]
+        if rows not in (1, batch) or prompt_kv["k"].shape[3:] != shape[2:4] + shape[5:]:
+            raise ValueError(f"init_cache: prompt keys/values {prompt_kv['k'].shape} do not fit a cache of "
+                             f"{batch} rows, (L, P, H, d) = {(shape[0],) + shape[2:4] + shape[5:]}")
+        for name in ("k", "v"):
+            cache[name + "_prompt"] = prompt_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cfg.compute_dtype)
+    return cache
+
+
+def prompt_frames(cache) -> int:
+    """How many frames a cache holds apart as its prompt (0 without one); static."""
+    return cache["k_prompt"].shape[4] if "k_prompt" in cache else 0
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
@@ -1070,20 +1153,25 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     # copied out for a custom call (see pallas_cached_temporal_attention). The other forms get the
     # layer's slice from the scan.
     stacked = resolved_cached_temporal_impl(cfg) == "pallas"
+    if stacked and prompt_frames(cache):
+        raise ValueError("cached_temporal_impl='pallas' takes no separate prompt cache (init_cache's prompt_kv)")
 
     def body(p, x, kv, layer):
-        k_cache, v_cache = (cache["k"], cache["v"]) if stacked else kv
-        return block.apply({"params": p}, x, k_cache, v_cache, t0, layer if stacked else None,
-                           method=STBlock.decode)
+        if stacked:
+            return block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, method=STBlock.decode)
+        k_cache, v_cache, k_prompt, v_prompt = kv
+        return block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt, method=STBlock.decode)
 
-    x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body,
-                                     None if stacked else (cache["k"], cache["v"]))
+    x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, None if stacked else (
+        cache["k"], cache["v"], cache.get("k_prompt"), cache.get("v_prompt")))
     outputs = heads(params, cfg, x_BCPD[:, heads_from:], copy_BCS) if with_heads else None
     return outputs, {"k": k_L, "v": v_L}
 
 
 def write_cache(cache, chunk_kv, t0):
-    """Writes a chunk's keys/values (L, B, C, P, H, d) into the (L, B, P, H, T, d) cache at [t0, t0 + C)."""
-    return {name: jax.lax.dynamic_update_slice_in_dim(
-        cache[name], chunk_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cache[name].dtype), t0, axis=4)
-        for name in ("k", "v")}
+    """Writes a chunk's keys/values (L, B, C, P, H, d) into the (L, B, P, H, T, d) cache at times
+    [t0, t0 + C) (entries [t0 - Tp, ...) of a cache that holds Tp prompt frames apart)."""
+    at = t0 - prompt_frames(cache)
+    return {**cache, **{name: jax.lax.dynamic_update_slice_in_dim(
+        cache[name], chunk_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cache[name].dtype), at, axis=4)
+        for name in ("k", "v")}}

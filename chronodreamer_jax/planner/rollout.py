@@ -51,9 +51,10 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     ``history_contact_tokens`` is needed, and read, only when the world model has ``contact_input``.
 
     The history arrays may instead carry the candidates' axis, ``(N,T_h,...)``: one history per
-    candidate. The planner passes its one history broadcast to N and the judge's calibration N
-    different dataset windows, so both are one compile (the shapes are what jit keys on); the
-    world model finds the planner's rows equal on device and runs their prompt frames once.
+    candidate. A history passed once is prefilled once and its keys/values read once by all N
+    candidates (the fastest rollout). One broadcast to N shares its compile with N different
+    dataset windows (the judge's calibration: the shapes are what jit keys on); the world model
+    then finds the rows equal on device and prefills once, but reads N copies.
 
     ``decode_rgb=False`` leaves the predicted video tokens undecoded and returns ``pred_rgb = None``:
     the contact and oracle judges never look at the predicted RGB, and its decoding is half of the
@@ -77,6 +78,12 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
         if history_tokens_HS.ndim == 3 and history_tokens_HS.shape[0] != n:
             raise ValueError(f"rollout: per-candidate history_tokens {history_tokens_HS.shape} for {n} candidates")
         # Shared (T_h, ...) or per-candidate (N, T_h, ...) histories; broadcast_to checks the shapes.
+        # A history passed once (every array (T_h, ...)) is known to be shared when tracing: the
+        # world model then keeps its keys/values once for all N (generate's shared_prompt=True);
+        # broadcast ones are compared on device ("auto": prefilled once if equal, read N times).
+        hist = [history_tokens_HS, history_joints_HJ, history_actions_HA] + (
+            [history_contact_tokens_HS] if cfg.contact_input else [])
+        shared = all(jnp.ndim(x) == 2 for x in hist)
         actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
                                    candidates_NFA], axis=1)
         out = wm.generate(models.wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
@@ -85,7 +92,7 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
                           unmask_mode=unmask_mode, cached=True,
                           prompt_contact=jnp.broadcast_to(history_contact_tokens_HS, (n, t_h, cfg.S))
                           if cfg.contact_input else None,  # a contact-blind model reads none
-                          shared_prompt="auto")  # the planner's one history is prefilled once, not N times
+                          shared_prompt=True if shared else "auto")  # one history: prefilled once, not N times
         flat = n * num_frames
         splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
         shape = (n, num_frames) + splat.shape[1:]
