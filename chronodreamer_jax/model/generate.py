@@ -202,7 +202,10 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     # No gradient flows here, and cuDNN's forward kernel takes the odd spatial length (1025) that its
     # training kernels reject: the padding to 1088 is only a cost (an H100: 203 -> 199 ms per
     # planner-sized call). Exact either way (padded keys are masked out).
-    cfg = cfg.replace(attn_pad_multiple=0)
+    # The erf GELU and the LayerNorm of lean_activations are the same functions as the defaults'
+    # (tested), with a cheaper GELU polynomial (erf, no exp): an H100 planner rollout 176.5 ->
+    # 159.7 ms. Their training-memory difference does not matter here.
+    cfg = cfg.replace(attn_pad_multiple=0, lean_activations=True)
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
     # Contact input of the prompt frames (None for a contact-blind model; future frames are never read).
@@ -260,7 +263,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                     return kv
                 return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:1] + (B,) + a.shape[2:]), kv)
 
-            if apart:
+            if apart:  # (its prompt part is loop-invariant: taken out of the frame loop's carry below)
                 cache = tr.init_cache(cfg, B, T_total - n_prefill, prompt_kv=prefill(1, broadcast=False))
             else:
                 if shared_prompt == "auto" and B > 1:  # decided on device: one compile serves both cases
@@ -270,6 +273,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                     kv = prefill(1 if shared_prompt is True else B)
                 cache = tr.write_cache(cache, kv, 0)
 
+        # The prompt part of the cache (if kept apart) never changes: closed over by the frame loop,
+        # not carried through it; the carry holds the rows' keys/values only.
+        prompt_part = {n: cache.pop(n) for n in ("k_prompt", "v_prompt") if n in cache}
+        full = lambda rows_cache: {**rows_cache, **prompt_part}  # noqa: E731
+        rows_of = lambda full_cache: {n: full_cache[n] for n in ("k", "v")}  # noqa: E731
         masked_B1S = jnp.full((B, 1, S), cfg.mask_id, jnp.int32)
         # The copy prior's sources of a future frame t: frame t-1's final tokens (always fully
         # decoded) and the last prompt frame's contact, i.e. copy_sources of the whole sequence.
@@ -295,7 +303,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
 
             def pass_of(tokens_BS):
-                outputs, kv = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
+                outputs, kv = tr.decode_chunk(params, cfg, full(cache), tokens_BS[:, None], act_B1A, jnt_B1J, t,
                                               history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
                 return _frame_outputs(outputs), kv
 
@@ -304,7 +312,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             first, kv_first = pass_of(masked_B1S[:, 0])
             out = decode(pass_of, jax.random.fold_in(key, t), first_outputs=first, unroll_max=2,
                          copy_tokens_BS=prev_BS, aux_init=kv_first)
-            cache = tr.write_cache(cache, out.pop("aux"), t)
+            cache = rows_of(tr.write_cache(full(cache), out.pop("aux"), t))
             return (cache, out["video_tokens"], prev_BS), out
 
         def frame(carry, j):
@@ -315,16 +323,16 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
             copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
             # The heads run on frame t only: frame t-1 is in the pass for its keys and values.
-            first, kv = tr.decode_chunk(params, cfg, cache, chunk_B2S, two_slice(actions_BTA, t),
+            first, kv = tr.decode_chunk(params, cfg, full(cache), chunk_B2S, two_slice(actions_BTA, t),
                                         two_slice(joints_BTJ, t), t - 1, history_frames=Th, heads_from=1,
                                         contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
                                         copy_BCS=copy_B1S)
-            cache = tr.write_cache(cache, {n: a[:, :, :1] for n, a in kv.items()}, t - 1)
+            cache = rows_of(tr.write_cache(full(cache), {n: a[:, :, :1] for n, a in kv.items()}, t - 1))
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
 
             def logits_fn(tokens_BS):
-                outputs, _ = tr.decode_chunk(params, cfg, cache, tokens_BS[:, None], act_B1A, jnt_B1J, t,
+                outputs, _ = tr.decode_chunk(params, cfg, full(cache), tokens_BS[:, None], act_B1A, jnt_B1J, t,
                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
                 return _frame_outputs(outputs)
 
