@@ -318,8 +318,8 @@ def test_generate_with_the_pallas_cached_attention_equals_the_default(params, sh
 
 def test_generate_with_lean_activations_equals_the_default(params):
     """``lean_activations`` (the erf GELU and LayerNorm of the paper training config) gives the
-    default's tokens in fp32: generate runs them whatever the config says, as the same functions
-    (its outputs against the plain full-sequence model: the last_step reference test below)."""
+    default's tokens in fp32: the same functions, which generate runs on a GPU whatever the config
+    says."""
     video, joints, actions = _prompt(CFG, B=2, Th=2, Tf=2, seed=6)
     kw = dict(num_frames=2, maskgit_steps=2, temperature=0.0, unmask_mode="greedy")
     ref = generate(params, CFG, video, joints, actions, jax.random.key(2), **kw)

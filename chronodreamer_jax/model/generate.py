@@ -203,9 +203,11 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     # training kernels reject: the padding to 1088 is only a cost (an H100: 203 -> 199 ms per
     # planner-sized call). Exact either way (padded keys are masked out).
     # The erf GELU and the LayerNorm of lean_activations are the same functions as the defaults'
-    # (tested), with a cheaper GELU polynomial (erf, no exp): an H100 planner rollout 176.5 ->
-    # 159.7 ms. Their training-memory difference does not matter here.
-    cfg = cfg.replace(attn_pad_multiple=0, lean_activations=True)
+    # (tested), with a cheaper GELU polynomial (erf, no exp): on an H100 the planner's rollout went
+    # 176.5 -> 159.7 ms; on the 2-core CPU the demo's was no faster (211-260 ms either way), so the
+    # CPU keeps the config's. Their training-memory difference does not matter here.
+    cfg = cfg.replace(attn_pad_multiple=0,
+                      lean_activations=cfg.lean_activations or jax.default_backend() != "cpu")
     prompt_video_BHS = prompt_video_BHS.astype(jnp.int32)
     video_BTS = jnp.concatenate([prompt_video_BHS, jnp.full((B, num_frames, S), cfg.mask_id, jnp.int32)], 1)
     # Contact input of the prompt frames (None for a contact-blind model; future frames are never read).
