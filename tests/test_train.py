@@ -197,7 +197,8 @@ def test_step_prior_pretraining_runs_before_the_first_step_and_resumes_exactly(t
 def test_paper_training_config_uses_lean_activations_and_the_cpu_configs_do_not():
     # The custom-VJP LayerNorm/GELU: faster on an H100 at the paper config, slower on the 2-core CPU.
     paper = train_mod.build_model_config(train_mod.build_config("paper"))
-    assert paper.lean_activations and paper.remat and paper == wm.WorldModelConfig.paper(remat=True, lean_activations=True)
+    assert paper.lean_activations and paper.remat and paper.remat_policy == "attention"
+    assert paper == wm.WorldModelConfig.paper(remat=True, lean_activations=True, remat_policy="attention")
     for name in ("demo", "tiny"):
         assert not train_mod.build_model_config(train_mod.build_config(name)).lean_activations
     assert not train_mod.build_model_config(train_mod.build_config("paper", ["model.lean_activations=false"])).lean_activations

@@ -48,8 +48,11 @@ PAPER = {
     # docs/benchmarks.md, sixth session).
     # The LayerNorms and GELU through custom VJPs that keep only their inputs (the same functions
     # and gradients): an H100, batch 16 with remat, 421k -> 459k tokens/s and 9.4 -> 8.3 GiB
-    # (docs/benchmarks.md, eleventh session).
-    "model": {"preset": "paper", **_MODEL_FIELDS_NONE, "remat": True, "lean_activations": True},
+    # (docs/benchmarks.md, eleventh session). The rematerialised blocks keep cuDNN's flash-forward
+    # outputs (remat_policy "attention"), so the backward pass does not run that forward again: an
+    # H200, lean, batch 16: 502.9 -> 464.5 ms per step, 8.8 -> 12.7 GiB (thirty-third session).
+    "model": {"preset": "paper", **_MODEL_FIELDS_NONE, "remat": True, "lean_activations": True,
+              "remat_policy": "attention"},
     "optim": {"lr": 3e-4, "warmup_steps": 500, "min_lr_ratio": 0.1, "weight_decay": 0.05, "b1": 0.9,
               "b2": 0.95, "grad_clip": 1.0},
     "train": {"steps": 20000, "batch_size": 16, "seed": 0, "log_every": 50, "ckpt_every": 1000,
