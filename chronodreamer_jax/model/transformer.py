@@ -203,7 +203,8 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
     frames held apart from the cache, all of them visible; the cache then holds times Tp, Tp+1, ...
     (its entry i is time Tp + i; entries at times >= t0 are hidden). With batch 1 the planner's N
     candidates read their one shared history once, not N broadcast copies of it: that part's
-    bytes fall N-fold (the cache reads are what the rollout's temporal attention is bound by).
+    bytes fall N-fold (its logits cost as much per logit on a GPU: their reductions, not the
+    reads, set that cost; the weighted sums gain).
 
     A third, :func:`pallas_cached_temporal_attention`, takes every layer's cache at once; the model
     picks it with ``cached_temporal_impl="pallas"``.
