@@ -276,8 +276,7 @@ def check_cached_temporal_kernel(smoke: bool = False, reps: int = 20, sweep=CACH
         row = {"label": f"cached temporal attention, C = {C}: pallas against reduce", "C": C}
         for dtype in (jnp.float32, jnp.bfloat16):
             q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), dtype) for _ in range(3))
-            kc = jnp.asarray(rng.normal(size=(L, B, P, H, d, T)), dtype)  # keys time-minor, as cached
-            vc = jnp.asarray(rng.normal(size=(L, B, P, H, T, d)), dtype)
+            kc, vc = (jnp.asarray(rng.normal(size=(L, B, P, H, T, d)), dtype) for _ in range(2))
             pallas = jax.jit(lambda q, k, v, kc, vc: tr.pallas_cached_temporal_attention(
                 q, k, v, kc, vc, layer, t0, scale=scale))
             reduce = jax.jit(lambda q, k, v, kc, vc: tr.cached_temporal_attention(

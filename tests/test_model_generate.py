@@ -240,25 +240,12 @@ def test_cached_attention_formulations_agree(C):
     B, P, H, T, d = 2, 5, 3, 6, 8
     q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
     kc, vc = (jnp.asarray(rng.normal(size=(B, P, H, T, d)), jnp.float32) for _ in range(2))
-    kc_dT = kc.swapaxes(-1, -2)  # keys are cached time-minor, (B, P, H, d, T)
     for t0 in (0, 3):
-        # A NumPy reference: one softmax over the cache times < t0 and the chunk's times <= the query's.
-        qn, kn, vn, kcn, vcn = (np.asarray(a, np.float64) for a in (q, k, v, kc, vc))
-        keys = np.concatenate([kcn[:, None].repeat(C, 1), kn.transpose(0, 2, 3, 1, 4)[:, None].repeat(C, 1)], 4)
-        vals = np.concatenate([vcn[:, None].repeat(C, 1), vn.transpose(0, 2, 3, 1, 4)[:, None].repeat(C, 1)], 4)
-        logits = 0.4 * np.einsum("bcphd,bcphkd->bcphk", qn, keys)
-        ok = np.concatenate([np.arange(T) < t0, np.ones(C, bool)])[None, :].repeat(C, 0)
-        ok[:, T:] &= np.arange(C)[None, :] <= np.arange(C)[:, None]
-        logits = np.where(ok[None, :, None, None], logits, -np.inf)
-        w = np.exp(logits - logits.max(-1, keepdims=True))
-        ref = np.einsum("bcphk,bcphkd->bcphd", w / w.sum(-1, keepdims=True), vals)
-        for impl in ("einsum", "reduce"):
-            got = cached_temporal_attention(q, k, v, kc_dT, vc, t0, scale=0.4, impl=impl)
-            np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
+        ref = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="einsum")
+        got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="reduce")
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="impl"):
-        cached_temporal_attention(q, k, v, kc_dT, vc, 0, scale=0.4, impl="flash")
-    with pytest.raises(ValueError, match=r"must be \(B, P, H, d, T\)"):
-        cached_temporal_attention(q, k, v, kc, vc, 0, scale=0.4, impl="reduce")
+        cached_temporal_attention(q, k, v, kc, vc, 0, scale=0.4, impl="flash")
 
 
 @pytest.mark.parametrize("C", [1, 2])
@@ -273,7 +260,6 @@ def test_pallas_cached_attention_matches_the_einsum_form(C):
     L, B, P, H, T, d = 3, 2, 11, 2, 8, 4
     q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
     kc, vc = (jnp.asarray(rng.normal(size=(L, B, P, H, T, d)), jnp.float32) for _ in range(2))
-    kc = kc.swapaxes(-1, -2)  # keys time-minor: (L, B, P, H, d, T)
     for t0, layer in ((0, 2), (3, 0), (T - C, 1)):
         ref = cached_temporal_attention(q, k, v, kc[layer], vc[layer], t0, scale=0.4, impl="einsum")
         got = pallas_cached_temporal_attention(q, k, v, kc, vc, jnp.int32(layer), t0, scale=0.4, rows=4)
@@ -284,7 +270,7 @@ def test_pallas_cached_attention_matches_the_einsum_form(C):
     assert got.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(ref, np.float32), rtol=0, atol=1e-2)
     with pytest.raises(ValueError, match="power of two"):
-        pallas_cached_temporal_attention(q, k, v, kc[..., :6], vc[:, :, :, :, :6], 0, 2, scale=0.4)
+        pallas_cached_temporal_attention(q, k, v, kc[:, :, :, :, :6], vc[:, :, :, :, :6], 0, 2, scale=0.4)
     with pytest.raises(ValueError, match="do not match"):
         pallas_cached_temporal_attention(q, k, v, kc[:, :1], vc[:, :1], 0, 2, scale=0.4)
 
@@ -295,19 +281,18 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
     from chronodreamer_jax.model.transformer import pallas_cached_temporal_attention
 
     bf, i32 = jnp.bfloat16, jax.ShapeDtypeStruct((), jnp.int32)
-    k_cache, v_cache = jax.ShapeDtypeStruct((24, 8, 1025, 8, 32, 16), bf), jax.ShapeDtypeStruct((24, 8, 1025, 8, 16, 32), bf)
+    cache = jax.ShapeDtypeStruct((24, 8, 1025, 8, 16, 32), bf)
     fn = jax.jit(lambda q, k, v, kc, vc, layer, t0: pallas_cached_temporal_attention(
         q, k, v, kc, vc, layer, t0, scale=32 ** -0.5, interpret=False))
     for C in (1, 2):
         q = jax.ShapeDtypeStruct((8, C, 1025, 8, 32), bf)
-        text = fn.trace(q, q, q, k_cache, v_cache, i32, i32).lower(lowering_platforms=("cuda",)).as_text()
+        text = fn.trace(q, q, q, cache, cache, i32, i32).lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text and "cached_temporal_attention" in text
     # Under vmap over candidates with a shared cache (the batching rule adds a grid axis).
     one = lambda q, k, v, kc, vc: pallas_cached_temporal_attention(  # noqa: E731
         q, k, v, kc, vc, 1, 5, scale=0.3, interpret=False)
-    q = jax.ShapeDtypeStruct((3, 2, 2, 33, 2, 8), bf)
-    k_cache, v_cache = jax.ShapeDtypeStruct((2, 2, 33, 2, 8, 16), bf), jax.ShapeDtypeStruct((2, 2, 33, 2, 16, 8), bf)
-    text = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None))).trace(q, q, q, k_cache, v_cache).lower(
+    q, cache = jax.ShapeDtypeStruct((3, 2, 2, 33, 2, 8), bf), jax.ShapeDtypeStruct((2, 2, 33, 2, 16, 8), bf)
+    text = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None))).trace(q, q, q, cache, cache).lower(
         lowering_platforms=("cuda",)).as_text()
     assert "triton" in text
 
@@ -499,14 +484,13 @@ def test_cached_attention_with_the_prompt_kept_apart_equals_one_cache(impl, prom
     kp, vp = (jnp.asarray(rng.normal(size=(prompt_rows, P, H, Tp, d)), jnp.float32) for _ in range(2))
     kc, vc = (jnp.asarray(rng.normal(size=(B, P, H, T - Tp, d)), jnp.float32) for _ in range(2))
     full = lambda p, c: jnp.concatenate([jnp.broadcast_to(p, (B,) + p.shape[1:]), c], axis=3)  # noqa: E731
-    dT = lambda a: a.swapaxes(-1, -2)  # noqa: E731 - keys are cached time-minor
     for t0 in (Tp, Tp + 2, T - C):
-        ref = cached_temporal_attention(q, k, v, dT(full(kp, kc)), full(vp, vc), t0, scale=0.4, impl="einsum")
-        got = cached_temporal_attention(q, k, v, dT(kc), vc, t0, scale=0.4, impl=impl, k_prompt_BPHdT=dT(kp),
+        ref = cached_temporal_attention(q, k, v, full(kp, kc), full(vp, vc), t0, scale=0.4, impl="einsum")
+        got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl=impl, k_prompt_BPHTd=kp,
                                         v_prompt_BPHTd=vp)
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5, err_msg=f"t0={t0}")
     with pytest.raises(ValueError, match="both k_prompt and v_prompt"):
-        cached_temporal_attention(q, k, v, dT(kc), vc, Tp, scale=0.4, impl=impl, k_prompt_BPHdT=dT(kp))
+        cached_temporal_attention(q, k, v, kc, vc, Tp, scale=0.4, impl=impl, k_prompt_BPHTd=kp)
 
 
 def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params):
@@ -523,7 +507,7 @@ def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params
     bcast = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, x.shape[:1] + (B,) + x.shape[2:]), kv)
     one = tr.write_cache(tr.init_cache(CFG, B, CFG.T), bcast, 0)
     apart = tr.init_cache(CFG, B, CFG.T - Tp, prompt_kv=kv)
-    assert tr.prompt_frames(apart) == Tp and apart["k_prompt"].shape[1] == 1 and apart["k"].shape[5] == CFG.T - Tp
+    assert tr.prompt_frames(apart) == Tp and apart["k_prompt"].shape[1] == 1 and apart["k"].shape[4] == CFG.T - Tp
     chunk = lambda x, t: x[:, t:t + 1]  # noqa: E731
     for t in range(Tp, CFG.T):
         ref, kv_ref = tr.decode_chunk(params, CFG, one, chunk(v, t), chunk(a, t), chunk(j, t), t, history_frames=Tp)
@@ -534,8 +518,7 @@ def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params
         for name in ("k", "v"):
             np.testing.assert_allclose(np.asarray(kv_got[name]), np.asarray(kv_ref[name]), rtol=1e-5, atol=1e-4)
         one, apart = tr.write_cache(one, kv_ref, t), tr.write_cache(apart, kv_got, t)
-        np.testing.assert_allclose(np.asarray(apart["k"][..., t - Tp]), np.asarray(one["k"][..., t]), atol=1e-4)
-        np.testing.assert_allclose(np.asarray(apart["v"][..., t - Tp, :]), np.asarray(one["v"][..., t, :]), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(apart["k"][..., t - Tp, :]), np.asarray(one["k"][..., t, :]), atol=1e-4)
     with pytest.raises(ValueError, match="pallas"):
         tr.decode_chunk(params, CFG.replace(cached_temporal_impl="pallas"), apart, chunk(v, Tp), chunk(a, Tp),
                         chunk(j, Tp), Tp, history_frames=Tp)

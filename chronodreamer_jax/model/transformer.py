@@ -178,19 +178,14 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
     return jnp.einsum("bphqk,bkphd->bqphd", probs, v_BKPHd)
 
 
-def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_BPHTd, t0, *, scale: float,
-                              impl: str | None = None, k_prompt_BPHdT=None, v_prompt_BPHTd=None):
+def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float,
+                              impl: str | None = None, k_prompt_BPHTd=None, v_prompt_BPHTd=None):
     """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
 
     One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
-    read, never copied with the chunk inserted. Its layouts, keys (B, P, H, d, T) with time minor and
-    values (B, P, H, T, d), make the cache part a batched product over (B, P, H) whose contractions
-    (over d for the logits, over T for the output) are both over a non-minor axis: on a GPU
-    XLA's fusions of the "reduce" form then reduce along columns, one output per thread. With
-    keys (..., T, d), the logits reduced rows of 32 (d) with a warp each (an H200 planner
-    rollout: ~19 ms of its ~150 ms, at the same cost per logit whether the keys were read once or
-    eight times). Two formulations of the same function (``impl``; default by back end, chosen by
-    measurement):
+    read, never copied with the chunk inserted, and its (B, P, H, T, d) layout makes the cache part a
+    batched product over (B, P, H). Two formulations of the same function (``impl``; default by
+    back end, chosen by measurement):
 
     * ``"reduce"`` (GPU): each (b, p, h) holds a (C x d)(d x T) product with C <= 2, far too small
       for a matrix unit (on an H100 a batched matmul of 65k such products took 0.27 ms per layer,
@@ -199,7 +194,7 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
     * ``"einsum"`` (CPU): batched matmuls, bf16/fp32 operands with fp32 accumulation (on the 2-core
       CPU the reduce form made the demo's cached ``generate`` 1.7x slower).
 
-    ``k_prompt_BPHdT`` / ``v_prompt_BPHTd`` (optional, batch 1 or B): the keys/values of Tp prompt
+    ``k_prompt_BPHTd`` / ``v_prompt_BPHTd`` (optional, batch 1 or B): the keys/values of Tp prompt
     frames held apart from the cache, all of them visible; the cache then holds times Tp, Tp+1, ...
     (its entry i is time Tp + i; entries at times >= t0 are hidden). With batch 1 the planner's N
     candidates read their one shared history once, not N broadcast copies of it: that part's
@@ -210,14 +205,11 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
     picks it with ``cached_temporal_impl="pallas"``.
     """
     impl = impl or _default_cached_temporal_impl()
-    C, T = q_BCPHd.shape[1], k_cache_BPHdT.shape[4]
-    if k_cache_BPHdT.shape[3] != q_BCPHd.shape[4] or v_cache_BPHTd.shape[3:] != (T, q_BCPHd.shape[4]):
-        raise ValueError(f"cached_temporal_attention: key cache {k_cache_BPHdT.shape} must be (B, P, H, d, T) and "
-                         f"value cache {v_cache_BPHTd.shape} (B, P, H, T, d) for queries {q_BCPHd.shape}")
-    prompt = k_prompt_BPHdT is not None
+    C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
+    prompt = k_prompt_BPHTd is not None
     if prompt != (v_prompt_BPHTd is not None):
         raise ValueError("cached_temporal_attention: pass both k_prompt and v_prompt, or neither")
-    Tp = k_prompt_BPHdT.shape[4] if prompt else 0
+    Tp = k_prompt_BPHTd.shape[3] if prompt else 0
     allowed_cache = (jnp.arange(T) < t0 - Tp)[None, :]
     allowed_chunk = jnp.arange(C)[None, :] <= jnp.arange(C)[:, None]
     if impl == "einsum":
@@ -225,15 +217,15 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
         q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
         parts_logits, parts_values = [], []  # (B,P,H,C,K) logits and the values they weigh
         if prompt:
-            if k_prompt_BPHdT.shape[0] == 1:  # one history: (P, H) batched products with B*C queries
+            if k_prompt_BPHTd.shape[0] == 1:  # one history: (P, H) batched products with B*C queries
                 B = q_BPHCd.shape[0]
                 q_PHNd = q_BPHCd.transpose(1, 2, 0, 3, 4).reshape(q_BPHCd.shape[1:3] + (B * C, -1))
-                lp = jnp.einsum("phqd,phdk->phqk", q_PHNd, k_prompt_BPHdT[0].astype(dt), preferred_element_type=f32)
+                lp = jnp.einsum("phqd,phkd->phqk", q_PHNd, k_prompt_BPHTd[0].astype(dt), preferred_element_type=f32)
                 lp = lp.reshape(lp.shape[:2] + (B, C, Tp)).transpose(2, 0, 1, 3, 4)
             else:
-                lp = jnp.einsum("bphqd,bphdk->bphqk", q_BPHCd, k_prompt_BPHdT.astype(dt), preferred_element_type=f32)
+                lp = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_prompt_BPHTd.astype(dt), preferred_element_type=f32)
             parts_logits.append(lp * scale)
-        logits_cache = jnp.einsum("bphqd,bphdk->bphqk", q_BPHCd, k_cache_BPHdT.astype(dt),
+        logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
                                   preferred_element_type=f32) * scale
         logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
         parts_logits += [jnp.where(allowed_cache, logits_cache, -jnp.inf),
@@ -258,9 +250,8 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
     # Computed in the chunk's own (B, C, P, H, ...) layout, broadcasting the cache over C: no
     # transposes in or out (an H100 profile showed one 28 us transpose per layer-pass otherwise).
     q = q_BCPHd.astype(f32) * scale
-    k_cache = k_cache_BPHdT.astype(f32)[:, None]  # (B,1,P,H,d,T)
-    v_cache = v_cache_BPHTd.astype(f32)[:, None]  # (B,1,P,H,T,d)
-    logits_cache = jnp.sum(q[..., :, None] * k_cache, axis=-2)  # (B,C,P,H,T)
+    k_cache, v_cache = k_cache_BPHTd.astype(f32)[:, None], v_cache_BPHTd.astype(f32)[:, None]  # (B,1,P,H,T,d)
+    logits_cache = jnp.sum(q[..., None, :] * k_cache, axis=-1)  # (B,C,P,H,T)
     logits_cache = jnp.where(allowed_cache[0], logits_cache, -jnp.inf)
     # Chunk keys: logits_chunk[b, c, p, h, c'] = q[b, c] . k[b, c'].
     k_BPHCd = k_BCPHd.astype(f32).transpose(0, 2, 3, 1, 4)[:, None]  # (B,1,P,H,C,d); C <= 2: tiny
@@ -269,7 +260,7 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHdT, v_cache_
     # The chunk's own diagonal is always allowed, so the maximum is finite.
     top = jnp.maximum(logits_cache.max(-1), logits_chunk.max(-1))
     if prompt:  # (1 or B, 1, P, H, Tp, d): a batch-1 prompt broadcasts over B inside the fusion
-        logits_prompt = jnp.sum(q[..., :, None] * k_prompt_BPHdT.astype(f32)[:, None], axis=-2)  # (B,C,P,H,Tp)
+        logits_prompt = jnp.sum(q[..., None, :] * k_prompt_BPHTd.astype(f32)[:, None], axis=-1)  # (B,C,P,H,Tp)
         top = jnp.maximum(top, logits_prompt.max(-1))
     top = jax.lax.stop_gradient(top)[..., None]
     e_cache, e_chunk = jnp.exp(logits_cache - top), jnp.exp(logits_chunk - top)
@@ -288,12 +279,12 @@ PALLAS_TEMPORAL_ROWS = 16  # (b, p) rows per program of the cached temporal kern
 PALLAS_TEMPORAL_WARPS = 4
 
 
-def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHdT, v_cache_LBPHTd, layer, t0, *,
+def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd, layer, t0, *,
                                      scale: float, rows: int = PALLAS_TEMPORAL_ROWS,
                                      warps: int = PALLAS_TEMPORAL_WARPS, interpret: bool | None = None):
     """:func:`cached_temporal_attention` as one Pallas/Triton kernel over the stacked caches of all layers.
 
-    ``k_cache_LBPHdT`` / ``v_cache_LBPHTd``: (L, B, P, H, d, T) / (L, B, P, H, T, d), the whole cache; ``layer`` (int,
+    ``k_cache_LBPHTd`` / ``v_cache_LBPHTd``: (L, B, P, H, T, d), the whole cache; ``layer`` (int,
     may be traced) picks the layer inside the kernel, so no layer's cache is sliced out and copied
     (a scan over layers hands an XLA fusion its slice for free, but a custom call would get a copy).
     One program per (b, block of ``rows`` positions, head) loads that block's (T, d) keys and
@@ -308,11 +299,10 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHdT, 
     from jax.experimental.pallas import triton as pl_triton
 
     B, C, P, H, d = q_BCPHd.shape
-    T = k_cache_LBPHdT.shape[5]
-    if k_cache_LBPHdT.shape[1:] != (B, P, H, d, T) or v_cache_LBPHTd.shape[1:] != (B, P, H, T, d) \
-            or v_cache_LBPHTd.shape[0] != k_cache_LBPHdT.shape[0]:
-        raise ValueError(f"pallas cached temporal attention: caches {k_cache_LBPHdT.shape} / {v_cache_LBPHTd.shape} "
-                         f"do not match queries {q_BCPHd.shape} (need (L, B, P, H, d, T) / (L, B, P, H, T, d))")
+    T = k_cache_LBPHTd.shape[4]
+    if k_cache_LBPHTd.shape[1:] != (B, P, H, T, d) or v_cache_LBPHTd.shape != k_cache_LBPHTd.shape:
+        raise ValueError(f"pallas cached temporal attention: caches {k_cache_LBPHTd.shape} / {v_cache_LBPHTd.shape} "
+                         f"do not match queries {q_BCPHd.shape} (need (L, B, P, H, T, d))")
     for name, n in (("T (cache frames)", T), ("head_dim", d), ("rows", rows)):
         if n < 1 or n & (n - 1):
             raise ValueError(f"pallas cached temporal attention needs {name} a power of two, got {n}; "
@@ -323,14 +313,14 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHdT, 
         b, h = pl.program_id(0), pl.program_id(2)
         layer_i, t0_i = scalars_ref[0], scalars_ref[1]
         row = jnp.minimum(pl.program_id(1) * rows + jnp.arange(rows, dtype=jnp.int32), P - 1)  # (R,)
-        k_cache = kc_ref[layer_i, b, row, h, :, :].astype(f32)  # (R, d, T)
+        k_cache = kc_ref[layer_i, b, row, h, :, :].astype(f32)  # (R, T, d)
         v_cache = vc_ref[layer_i, b, row, h, :, :].astype(f32)
         cache_ok = jnp.arange(T, dtype=jnp.int32)[None, :] < t0_i  # (1, T)
         k_chunk = [k_ref[b, c, row, h, :].astype(f32) for c in range(C)]  # (R, d) each
         v_chunk = [v_ref[b, c, row, h, :].astype(f32) for c in range(C)]
         for c in range(C):  # frame c of the chunk sees the cache and chunk frames <= c
             q = q_ref[b, c, row, h, :].astype(f32) * scale  # (R, d)
-            logits_cache = jnp.where(cache_ok, jnp.sum(q[:, :, None] * k_cache, axis=1), -jnp.inf)  # (R, T)
+            logits_cache = jnp.where(cache_ok, jnp.sum(q[:, None, :] * k_cache, axis=-1), -jnp.inf)  # (R, T)
             logits_chunk = [jnp.sum(q * k_chunk[j], axis=-1) for j in range(c + 1)]  # (R,) each
             top = jnp.max(logits_cache, axis=-1)
             for lj in logits_chunk:  # the chunk's own diagonal is finite, so top is too
@@ -351,7 +341,7 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHdT, 
         interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="cached_temporal_attention",
-    )(scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHdT, v_cache_LBPHTd)
+    )(scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd)
 
 
 def _default_cached_temporal_impl() -> str:
@@ -591,9 +581,9 @@ class STBlock(nn.Module):
         """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
 
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
-        the causal mask hides them): this layer's keys (B, P, H, d, T) and values (B, P, H, T, d),
-        or with ``layer`` (the "pallas" impl) every layer's (L, ...). ``k_prompt``/``v_prompt``:
-        this layer's (1 or B, P, H, d, Tp) / (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`;
+        the causal mask hides them): this layer's (B, P, H, T, d), or with ``layer`` (the
+        "pallas" impl) every layer's (L, B, P, H, T, d). ``k_prompt``/``v_prompt``: this layer's
+        (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`;
         not with ``layer``). Returns the output (B, C, P, D) and the chunk's own keys and values
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
         """
@@ -603,7 +593,7 @@ class STBlock(nn.Module):
         q, k, v = self._temporal_qkv(x_BCPD)
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
-                                          impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHdT=k_prompt,
+                                          impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
                                           v_prompt_BPHTd=v_prompt)
         elif k_prompt is not None:
             raise ValueError("the pallas cached temporal attention takes no separate prompt cache")
@@ -1120,35 +1110,28 @@ def _apply(params, video_tokens, actions, joints, key, contact_tokens, *, cfg, t
 
 # ----------------------------------------------------------------------------- cached decoding
 def init_cache(cfg: WorldModelConfig, batch: int, num_frames: int, prompt_kv=None):
-    """Zeroed per-layer temporal keys/values in the compute dtype: "k" (L, B, P, H, d, T) with time
-    minor (see :func:`cached_temporal_attention`) and "v" (L, B, P, H, T, d).
+    """Zeroed per-layer temporal keys/values: {"k", "v"} each (L, B, P, H, T, d) in the compute dtype.
 
     ``prompt_kv``: a chunk's {"k", "v"} (L, 1 or B, Tp, P, H, d) from :func:`decode_chunk` over the
-    first Tp frames, kept apart as {"k_prompt", "v_prompt"} in the same layouts, always
+    first Tp frames, kept apart as {"k_prompt", "v_prompt"} (L, 1 or B, P, H, Tp, d), always
     visible; "k"/"v" then hold times Tp .. Tp + num_frames - 1 (``write_cache`` and
     ``decode_chunk`` take absolute times either way). With batch 1 the B rows share the prompt and
     read its one copy (the planner's candidates: :func:`cached_temporal_attention`)."""
     shape = (cfg.num_layers, batch, cfg.P, cfg.num_heads, num_frames, cfg.head_dim)
-    k_shape = shape[:4] + (cfg.head_dim, num_frames)
-    cache = {"k": jnp.zeros(k_shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
+    cache = {"k": jnp.zeros(shape, cfg.compute_dtype), "v": jnp.zeros(shape, cfg.compute_dtype)}
     if prompt_kv is not None:
         rows = prompt_kv["k"].shape[1]
         if rows not in (1, batch) or prompt_kv["k"].shape[3:] != shape[2:4] + shape[5:]:
             raise ValueError(f"init_cache: prompt keys/values {prompt_kv['k'].shape} do not fit a cache of "
                              f"{batch} rows, (L, P, H, d) = {(shape[0],) + shape[2:4] + shape[5:]}")
         for name in ("k", "v"):
-            cache[name + "_prompt"] = prompt_kv[name].transpose(_CACHE_AXES[name]).astype(cfg.compute_dtype)
+            cache[name + "_prompt"] = prompt_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cfg.compute_dtype)
     return cache
-
-
-# A chunk's (L, B, C, P, H, d) keys/values -> the cache's layouts: keys (L, B, P, H, d, C), values (L, B, P, H, C, d).
-_CACHE_AXES = {"k": (0, 1, 3, 4, 5, 2), "v": (0, 1, 3, 4, 2, 5)}
-_CACHE_TIME_AXIS = {"k": 5, "v": 4}
 
 
 def prompt_frames(cache) -> int:
     """How many frames a cache holds apart as its prompt (0 without one); static."""
-    return cache["v_prompt"].shape[4] if "v_prompt" in cache else 0
+    return cache["k_prompt"].shape[4] if "k_prompt" in cache else 0
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
@@ -1187,10 +1170,9 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
 
 
 def write_cache(cache, chunk_kv, t0):
-    """Writes a chunk's keys/values (L, B, C, P, H, d) into the cache (keys (L, B, P, H, d, T), values
-    (L, B, P, H, T, d)) at times [t0, t0 + C) (entries [t0 - Tp, ...) of a cache that holds Tp
-    prompt frames apart)."""
+    """Writes a chunk's keys/values (L, B, C, P, H, d) into the (L, B, P, H, T, d) cache at times
+    [t0, t0 + C) (entries [t0 - Tp, ...) of a cache that holds Tp prompt frames apart)."""
     at = t0 - prompt_frames(cache)
     return {**cache, **{name: jax.lax.dynamic_update_slice_in_dim(
-        cache[name], chunk_kv[name].transpose(_CACHE_AXES[name]).astype(cache[name].dtype), at,
-        axis=_CACHE_TIME_AXIS[name]) for name in ("k", "v")}}
+        cache[name], chunk_kv[name].transpose(0, 1, 3, 4, 2, 5).astype(cache[name].dtype), at, axis=4)
+        for name in ("k", "v")}}
