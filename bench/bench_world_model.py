@@ -48,6 +48,7 @@ import optax
 
 import chronodreamer_jax
 from chronodreamer_jax.model import WorldModelConfig, count_params, generate, init, loss_fn, train_flops
+from chronodreamer_jax.model.config import DECODE_CACHES
 
 
 def build_config(name: str, **overrides) -> WorldModelConfig:
@@ -411,7 +412,7 @@ def parse_args(argv=None):
                    help="LayerNorm/GELU keeping only their inputs for the backward pass (default: the config's)")
     p.add_argument("--attn-pad", type=int, default=None,
                    help="pad the spatial sequence to a multiple of this for cuDNN (0: unpadded; default 64)")
-    p.add_argument("--decode-cache", choices=("exact", "last_step"), default=None,
+    p.add_argument("--decode-cache", choices=DECODE_CACHES, default=None,
                    help="cached generate's decode_cache (default: the config's, 'exact'); 'last_step' runs "
                         "one frame-pass fewer per frame, an approximation")
     p.add_argument("--remat-policy", choices=("nothing", "dots", "attention"), default=None,

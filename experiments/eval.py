@@ -47,6 +47,7 @@ from chronodreamer_jax import train_utils, viz
 from chronodreamer_jax.data import open_dataset
 from chronodreamer_jax.data import windows
 from chronodreamer_jax.data.windows import evenly_spaced, non_overlapping_windows, streams_from_dataset, window_batch
+from chronodreamer_jax.model.config import DECODE_CACHES
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
 from chronodreamer_jax.tokenizer.metrics import psnr, ssim
 
@@ -100,6 +101,17 @@ def override_decoding(cfg, copy_margin: float | None = None, contact_copy_margin
     if decode_cache is not None:
         changes["decode_cache"] = decode_cache
     return cfg.replace(**changes) if changes else cfg
+
+
+def add_decoding_args(parser, video_margin_help: str, contact_margin_help: str) -> None:
+    """The decoding options of ``experiments.eval`` and ``experiments.plan`` (each defaults to the
+    model's own): ``--copy-margin``, ``--contact-copy-margin`` and ``--decode-cache``, read back
+    by :func:`override_decoding`."""
+    parser.add_argument("--copy-margin", type=float, default=None, help=video_margin_help)
+    parser.add_argument("--contact-copy-margin", type=float, default=None, help=contact_margin_help)
+    parser.add_argument("--decode-cache", default=None, choices=DECODE_CACHES,
+                        help="the rollouts' cache (default: the model's decode_cache): 'last_step' keeps each "
+                             "frame's keys/values from its last MaskGIT step, one model pass fewer per frame")
 
 
 def contact_event_rules(train_archives, decode, h: int, w: int, archives_per_scenario: int = 8,
@@ -491,13 +503,8 @@ def main(argv=None):
     parser.add_argument("--split", default="held_out", choices=("held_out", "train"),
                         help="the archives to score: held-out (default) or training ones (to choose a decoding "
                              "rule, e.g. a margin, without the held-out archives)")
-    parser.add_argument("--copy-margin", type=float, default=None,
-                        help="the video decision margin to evaluate at (default: the model's copy_margin)")
-    parser.add_argument("--contact-copy-margin", type=float, default=None,
-                        help="the contact decision margin (default: the model's contact_copy_margin)")
-    parser.add_argument("--decode-cache", default=None, choices=("exact", "last_step"),
-                        help="the rollouts' cache (default: the model's decode_cache): 'last_step' keeps each "
-                             "frame's keys/values from its last MaskGIT step, one model pass fewer per frame")
+    add_decoding_args(parser, "the video decision margin to evaluate at (default: the model's copy_margin)",
+                      "the contact decision margin (default: the model's contact_copy_margin)")
     args = parser.parse_args(argv)
     out_dir = args.out or os.path.join(args.checkpoint, "eval")
     results = evaluate(args.checkpoint, args.tokenizer, out_dir, max_rollouts=args.max_rollouts,

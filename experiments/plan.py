@@ -41,7 +41,8 @@ from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
 from chronodreamer_jax.sim import SCENARIOS, SimConfig
 from chronodreamer_jax.sim.render import EpisodeRenderer
 from chronodreamer_jax.tokenizer.checkpoint import load_tokenizer
-from experiments.eval import _episode_frames, contact_event_rules, load_world_model, override_decoding, split_archives
+from experiments.eval import (_episode_frames, add_decoding_args, contact_event_rules, load_world_model,
+                             override_decoding, split_archives)
 
 
 def sim_config_of(dataset, scenario: str) -> SimConfig:
@@ -386,13 +387,8 @@ def parse_args(argv=None):
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--sampler", default="gaussian", help="gaussian | ou")
     parser.add_argument("--maskgit-steps", type=int, default=2)
-    parser.add_argument("--copy-margin", type=float, default=None,
-                        help="the rollouts' video decision margin (default: the model's copy_margin)")
-    parser.add_argument("--contact-copy-margin", type=float, default=None,
-                        help="the rollouts' contact decision margin (default: the model's contact_copy_margin)")
-    parser.add_argument("--decode-cache", default=None, choices=("exact", "last_step"),
-                        help="the rollouts' cache (default: the model's decode_cache): 'last_step' keeps each "
-                             "frame's keys/values from its last MaskGIT step, one model pass fewer per frame")
+    add_decoding_args(parser, "the rollouts' video decision margin (default: the model's copy_margin)",
+                      "the rollouts' contact decision margin (default: the model's contact_copy_margin)")
     parser.add_argument("--out", default="runs/plan")
     args = parser.parse_args(argv)
     if args.judge == "vlm" and not (args.judge_url and args.judge_model):

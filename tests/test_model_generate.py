@@ -241,9 +241,19 @@ def test_cached_attention_formulations_agree(C):
     q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
     kc, vc = (jnp.asarray(rng.normal(size=(B, P, H, T, d)), jnp.float32) for _ in range(2))
     for t0 in (0, 3):
-        ref = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="einsum")
-        got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl="reduce")
-        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
+        # A NumPy reference: one softmax over the cache times < t0 and the chunk's times <= the query's.
+        qn, kn, vn, kcn, vcn = (np.asarray(a, np.float64) for a in (q, k, v, kc, vc))
+        keys = np.concatenate([kcn[:, None].repeat(C, 1), kn.transpose(0, 2, 3, 1, 4)[:, None].repeat(C, 1)], 4)
+        vals = np.concatenate([vcn[:, None].repeat(C, 1), vn.transpose(0, 2, 3, 1, 4)[:, None].repeat(C, 1)], 4)
+        logits = 0.4 * np.einsum("bcphd,bcphkd->bcphk", qn, keys)
+        ok = np.concatenate([np.arange(T) < t0, np.ones(C, bool)])[None, :].repeat(C, 0)
+        ok[:, T:] &= np.arange(C)[None, :] <= np.arange(C)[:, None]
+        logits = np.where(ok[None, :, None, None], logits, -np.inf)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        ref = np.einsum("bcphk,bcphkd->bcphd", w / w.sum(-1, keepdims=True), vals)
+        for impl in ("einsum", "reduce"):
+            got = cached_temporal_attention(q, k, v, kc, vc, t0, scale=0.4, impl=impl)
+            np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-5, err_msg=impl)
     with pytest.raises(ValueError, match="impl"):
         cached_temporal_attention(q, k, v, kc, vc, 0, scale=0.4, impl="flash")
 

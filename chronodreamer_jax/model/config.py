@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
-_DECODE_CACHES = ("exact", "last_step")
+DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -206,8 +206,8 @@ class WorldModelConfig:
             bad("temporal_attn_impl='pallas' is not offered (it is for the long spatial axis)")
         if self.cached_temporal_impl not in _CACHED_TEMPORAL_IMPLS:
             bad(f"cached_temporal_impl must be one of {_CACHED_TEMPORAL_IMPLS}, got {self.cached_temporal_impl!r}")
-        if self.decode_cache not in _DECODE_CACHES:
-            bad(f"decode_cache must be one of {_DECODE_CACHES}, got {self.decode_cache!r}")
+        if self.decode_cache not in DECODE_CACHES:
+            bad(f"decode_cache must be one of {DECODE_CACHES}, got {self.decode_cache!r}")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.copy_neighbours and not self.copy_prior:
