@@ -254,8 +254,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
                  and tr.resolved_cached_temporal_impl(cfg) != "pallas")
         cache = tr.init_cache(cfg, B, T_total)
         if n_prefill > 0:
-            # The prefill is Th - 1 of a row's Th - 1 + (N + 1) Tf frame-passes (7 of 31 in the
-            # planner's paper call): a shared prompt runs it for one row only.
+            # The prefill is n_prefill of a row's frame-passes ("exact": Th - 1 of Th - 1 + (N + 1) Tf,
+            # 7 of 31 in the planner's paper call): a shared prompt runs it for one row only.
             def prefill(rows, broadcast=True):
                 _, kv = tr.decode_chunk(params, cfg, cache if rows == B else tr.init_cache(cfg, rows, T_total),
                                         prompt_video_BHS[:rows, :n_prefill],

@@ -215,35 +215,23 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     if impl == "einsum":
         dt = q_BCPHd.dtype
         q_BPHCd = q_BCPHd.transpose(0, 2, 3, 1, 4)
-        parts_logits, parts_values = [], []  # (B,P,H,C,K) logits and the values they weigh
-        if prompt:
-            if k_prompt_BPHTd.shape[0] == 1:  # one history: (P, H) batched products with B*C queries
-                B = q_BPHCd.shape[0]
-                q_PHNd = q_BPHCd.transpose(1, 2, 0, 3, 4).reshape(q_BPHCd.shape[1:3] + (B * C, -1))
-                lp = jnp.einsum("phqd,phkd->phqk", q_PHNd, k_prompt_BPHTd[0].astype(dt), preferred_element_type=f32)
-                lp = lp.reshape(lp.shape[:2] + (B, C, Tp)).transpose(2, 0, 1, 3, 4)
-            else:
-                lp = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_prompt_BPHTd.astype(dt), preferred_element_type=f32)
-            parts_logits.append(lp * scale)
         logits_cache = jnp.einsum("bphqd,bphkd->bphqk", q_BPHCd, k_cache_BPHTd.astype(dt),
                                   preferred_element_type=f32) * scale
         logits_chunk = jnp.einsum("bphqd,bkphd->bphqk", q_BPHCd, k_BCPHd, preferred_element_type=f32) * scale
-        parts_logits += [jnp.where(allowed_cache, logits_cache, -jnp.inf),
-                         jnp.where(allowed_chunk, logits_chunk, -jnp.inf)]
-        sizes = [p.shape[-1] for p in parts_logits]
-        probs = jax.nn.softmax(jnp.concatenate(parts_logits, axis=-1), axis=-1).astype(dt)
-        bounds = np.cumsum([0] + sizes)
-        pr = [probs[..., lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:])]
-        out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", pr[-2], v_cache_BPHTd.astype(dt))
-                     + jnp.einsum("bphqk,bkphd->bphqd", pr[-1], v_BCPHd))
+        parts = [jnp.where(allowed_cache, logits_cache, -jnp.inf), jnp.where(allowed_chunk, logits_chunk, -jnp.inf)]
+        if prompt:  # one history (batch 1): (P, H) batched products with the B x C queries, no broadcast
+            one = k_prompt_BPHTd.shape[0] == 1
+            kv_sub = "phkd" if one else "bphkd"
+            prompt_of = (lambda a: a[0]) if one else (lambda a: a)  # noqa: E731
+            parts.insert(0, jnp.einsum(f"bphqd,{kv_sub}->bphqk", q_BPHCd, prompt_of(k_prompt_BPHTd).astype(dt),
+                                       preferred_element_type=f32) * scale)
+        probs = jax.nn.softmax(jnp.concatenate(parts, axis=-1), axis=-1).astype(dt)
+        probs_cache, probs_chunk = probs[..., Tp:Tp + T], probs[..., Tp + T:]
+        out_BPHCd = (jnp.einsum("bphqk,bphkd->bphqd", probs_cache, v_cache_BPHTd.astype(dt))
+                     + jnp.einsum("bphqk,bkphd->bphqd", probs_chunk, v_BCPHd))
         if prompt:
-            if v_prompt_BPHTd.shape[0] == 1:
-                B = pr[0].shape[0]
-                p_PHNk = pr[0].transpose(1, 2, 0, 3, 4).reshape(pr[0].shape[1:3] + (B * C, Tp))
-                op = jnp.einsum("phqk,phkd->phqd", p_PHNk, v_prompt_BPHTd[0].astype(dt))
-                out_BPHCd = out_BPHCd + op.reshape(op.shape[:2] + (B, C, -1)).transpose(2, 0, 1, 3, 4)
-            else:
-                out_BPHCd = out_BPHCd + jnp.einsum("bphqk,bphkd->bphqd", pr[0], v_prompt_BPHTd.astype(dt))
+            out_BPHCd = out_BPHCd + jnp.einsum(f"bphqk,{kv_sub}->bphqd", probs[..., :Tp],
+                                               prompt_of(v_prompt_BPHTd).astype(dt))
         return out_BPHCd.transpose(0, 3, 1, 2, 4)
     if impl != "reduce":
         raise ValueError(f"cached_temporal_attention: impl must be 'einsum' or 'reduce', got {impl!r}")
