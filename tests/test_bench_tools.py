@@ -193,3 +193,51 @@ def test_bench_tokenizer_loop_parses_variants_and_rates_between_log_lines():
              {"step": 300, "elapsed_s": 34.0, "loss": 0.7, "data_wait_ms": 0.4}]
     assert loop_rate(lines) == {"steps_per_s": 50.0, "steps": 300, "data_wait_ms": 0.3, "final_loss": 0.7}
     assert loop_rate(lines[:1])["steps_per_s"] is None
+
+
+def test_xla_flag_sweep_runs_each_variant_in_its_own_process(tmp_path):
+    """bench.xla_flag_sweep end to end on tiny shapes: the baseline and a world-model variant run
+    and are compared (the same tokens: frame groups change no result), an unknown XLA flag fails
+    its own row only, with XLA's message, and sweep.json holds every row; bad specs are refused."""
+    import pytest
+
+    from bench.xla_flag_sweep import main, parse_overrides, parse_pairs
+
+    assert parse_overrides("decode_frame_groups:2,decode_cache:last_step,lean_activations:true") == {
+        "decode_frame_groups": 2, "decode_cache": "last_step", "lean_activations": True}
+    for bad in (["x"], ["base=1"], ["a=1", "a=2"]):
+        with pytest.raises(SystemExit):
+            parse_pairs(bad, "variant")
+    with pytest.raises(SystemExit, match="expected field:value"):
+        parse_overrides("decode_frame_groups")
+    with pytest.raises(SystemExit, match="no chronodreamer_jax package"):
+        main(["--tree", f"old={tmp_path}", "--smoke"])
+    result = main(["--workload", "generate", "--smoke", "--repeats", "1", "--no-base-again",
+                   "--wm", "g2=decode_frame_groups:2", "--variant", "bogus=--xla_no_such_flag_anywhere=1",
+                   "--out", str(tmp_path)])
+    rows = {r["label"]: r for r in result["rows"]}
+    assert rows["base"]["status"] == "ok" and rows["base"]["ms"] > 0 and rows["base"]["package"] == "."
+    assert rows["g2"]["status"] == "ok" and rows["g2"]["token_agreement"] == 1.0 and rows["g2"]["vs_base"] > 0
+    assert rows["g2"]["wm_overrides"] == {"decode_frame_groups": 2}
+    assert rows["bogus"]["status"].startswith("failed") and "xla_no_such_flag_anywhere" in rows["bogus"]["status"]
+    with open(tmp_path / "sweep.json") as f:
+        assert [r["label"] for r in json.load(f)["rows"]] == ["base", "g2", "bogus"]
+
+
+def test_bench_ffn_times_both_forms_and_checks_them(tmp_path):
+    """bench.bench_ffn on the CPU at a few rows: both forms run over the layer scan, agree with the
+    float32 reference within bf16 rounding, and are written to the JSON; a bad variant name is refused."""
+    import pytest
+
+    from bench.bench_ffn import main, pallas_variant
+
+    assert pallas_variant("pallas-64x128-w8") == ((64, 128), 8)
+    with pytest.raises(ValueError, match="unknown variant"):
+        pallas_variant("pallas-64")
+    out = tmp_path / "ffn.json"
+    result = main(["--rows", "40", "--layers", "2", "--shapes", "gen1", "--variants", "xla,pallas-32x256",
+                   "--out", str(out)])
+    assert [r["variant"] for r in result["rows"]] == ["xla", "pallas-32x256"] and not result["failed"]
+    assert all(r["us_per_layer"] > 0 and r["max_error"] < 0.05 for r in result["rows"])
+    with open(out) as f:
+        assert json.load(f)["benchmark"] == "ffn"

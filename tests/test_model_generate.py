@@ -556,3 +556,147 @@ def test_shared_prompt_true_keeps_the_prompt_apart_with_the_same_tokens(params, 
     text = str(jax.make_jaxpr(lambda *x: _generate(params, *x, None, cfg=cfg, cached=True, return_logits=False,
                                                    shared_prompt=True, **kw))(v, j, a, jax.random.key(4)))
     assert f"[{','.join(map(str, prompt_shape))}]" in text.replace(" ", "")
+
+
+def test_frame_groups_split_the_frames_into_consecutive_near_equal_groups():
+    from chronodreamer_jax.model.generate import frame_groups, resolved_frame_groups
+
+    assert frame_groups(8, 3) == [(0, 3), (3, 6), (6, 8)]
+    assert frame_groups(8, 4) == [(0, 2), (2, 4), (4, 6), (6, 8)]
+    assert frame_groups(3, 8) == [(0, 1), (1, 2), (2, 3)]  # never an empty group
+    assert frame_groups(5, 1) == [(0, 5)]
+    for n in range(1, 10):
+        for g in range(1, 10):
+            groups = frame_groups(n, g)
+            assert groups[0][0] == 0 and groups[-1][1] == n and all(a[1] == b[0] for a, b in zip(groups, groups[1:]))
+            sizes = [b - a for a, b in groups]
+            assert max(sizes) - min(sizes) <= 1 and len(groups) == min(n, g)
+    with pytest.raises(ValueError, match="groups >= 1"):
+        frame_groups(4, 0)
+    assert resolved_frame_groups(CFG) == (1 if jax.default_backend() == "cpu" else 4)  # 0: auto
+    assert resolved_frame_groups(CFG.replace(decode_frame_groups=3)) == 3
+    with pytest.raises(ValueError, match="decode_frame_groups must be an int >= 0"):
+        CFG.replace(decode_frame_groups=-1)
+
+
+@pytest.mark.parametrize("impl", ["einsum", "reduce"])
+def test_cached_attention_reading_only_the_visible_entries_is_the_same(impl):
+    """``visible``: the cache's entries from ``visible`` on are never read (NaN there changes
+    nothing), and the result equals the whole cache's whenever t0 - Tp <= visible; a bad bound is refused."""
+    from chronodreamer_jax.model.transformer import cached_temporal_attention
+
+    rng = np.random.default_rng(31)
+    B, C, P, H, T, Tp, d = 2, 2, 3, 2, 8, 2, 4
+    q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), jnp.float32) for _ in range(3))
+    kp, vp = (jnp.asarray(rng.normal(size=(1, P, H, Tp, d)), jnp.float32) for _ in range(2))
+    kc, vc = (rng.normal(size=(B, P, H, T, d)).astype(np.float32) for _ in range(2))
+    for prompt in ({}, {"k_prompt_BPHTd": kp, "v_prompt_BPHTd": vp}):
+        tp = Tp if prompt else 0
+        for visible in (1, 3, T - 1):
+            t0 = tp + visible  # the last time that sees exactly `visible` entries
+            ref = cached_temporal_attention(q, k, v, jnp.asarray(kc), jnp.asarray(vc), t0, scale=0.5, impl=impl,
+                                            **prompt)
+            kn, vn = kc.copy(), vc.copy()
+            kn[..., visible:, :], vn[..., visible:, :] = np.nan, np.nan
+            got = cached_temporal_attention(q, k, v, jnp.asarray(kn), jnp.asarray(vn), t0, scale=0.5, impl=impl,
+                                            visible=visible, **prompt)
+            np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-6, atol=1e-6,
+                                       err_msg=f"visible={visible} prompt={bool(prompt)}")
+    with pytest.raises(ValueError, match="visible must be a static int >= 1"):
+        cached_temporal_attention(q, k, v, jnp.asarray(kc), jnp.asarray(vc), 3, scale=0.5, impl=impl, visible=0)
+
+
+@pytest.mark.parametrize("decode_cache,shared", [("exact", False), ("exact", True), ("last_step", True)])
+def test_generate_in_frame_groups_gives_the_same_tokens(params, decode_cache, shared):
+    """``decode_frame_groups``: the frame loop as several scans, each reading only the cache
+    entries its frames can see: the same tokens and joints, logits within 1e-5 (fp32), in both
+    cache modes, with per-row and shared prompts, for 3 groups and one per frame; its jaxpr
+    holds one frame scan per group."""
+    cfg = WorldModelConfig.tiny(T=8, decode_cache=decode_cache)
+    p8 = init(jax.random.key(1), cfg)
+    Th, Tf, B = 2, 6, 2
+    v, j, a = _prompt(cfg, B=B, Th=Th, Tf=Tf, seed=12)
+    if shared:
+        v[:], j[:], a[:, :Th] = v[:1], j[:1], a[:1, :Th]
+    kw = dict(num_frames=Tf, maskgit_steps=2, temperature=1.0, unmask_mode="random", return_logits=True,
+              shared_prompt=shared)
+    ref = generate(p8, cfg.replace(decode_frame_groups=1), v, j, a, jax.random.key(6), **kw)
+    for groups in (3, Tf):
+        got = generate(p8, cfg.replace(decode_frame_groups=groups), v, j, a, jax.random.key(6), **kw)
+        for name in ("video_tokens", "contact_tokens"):
+            np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=f"{name} {groups}")
+        for name in ("joints", "video_logits", "contact_logits"):
+            np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5,
+                                       err_msg=f"{name} {groups}")
+    from chronodreamer_jax.model.generate import _generate
+    text = str(jax.make_jaxpr(lambda *x: _generate(p8, *x, None, cfg=cfg.replace(decode_frame_groups=3), cached=True,
+                                                   **kw))(v, j, a, jax.random.key(6)))
+    assert text.count(f"length={Tf // 3}") >= 3  # three frame scans of 2 frames each
+
+
+def test_rational_erf_is_xlas_erf():
+    from chronodreamer_jax.model.transformer import rational_erf
+
+    x = jnp.linspace(-7.0, 7.0, 20001, dtype=jnp.float32)
+    np.testing.assert_allclose(np.asarray(rational_erf(x)), np.asarray(jax.lax.erf(x)), atol=1e-6, rtol=0)
+    assert float(rational_erf(jnp.float32(0.0))) == 0.0 and float(rational_erf(jnp.float32(9.0))) == pytest.approx(1.0)
+
+
+def test_pallas_fused_ffn_matches_the_blocks_ffn_and_refuses_bad_shapes():
+    """The fused kernel (Pallas' interpreter here) against a NumPy float32 evaluation of
+    x + W_out^T gelu(W_in^T LayerNorm(x) + b_in) + b_out, with a last block of rows past M
+    (clamped rows) and more than one inner step; shapes that do not fit, or are not powers of two, are refused."""
+    from chronodreamer_jax.model.transformer import pallas_fused_ffn
+
+    erf = np.vectorize(math.erf)
+
+    rng = np.random.default_rng(3)
+    M, D, F = 45, 16, 64
+    x = rng.normal(size=(M, D)).astype(np.float32)
+    g, b = 1 + 0.2 * rng.normal(size=D).astype(np.float32), 0.2 * rng.normal(size=D).astype(np.float32)
+    w1, b1 = (rng.normal(size=(D, F)) / 4).astype(np.float32), rng.normal(size=F).astype(np.float32)
+    w2, b2 = (rng.normal(size=(F, D)) / 8).astype(np.float32), rng.normal(size=D).astype(np.float32)
+    xn = (x - x.mean(1, keepdims=True)) / np.sqrt(x.var(1, keepdims=True) + 1e-6) * g + b
+    h = xn @ w1 + b1
+    expected = x + (0.5 * h * (1 + erf(h / np.sqrt(2)))) @ w2 + b2
+    got = pallas_fused_ffn(*map(jnp.asarray, (x, g, b, w1, b1, w2, b2)), blocks=(16, 16))
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="do not fit"):
+        pallas_fused_ffn(*map(jnp.asarray, (x, g, b, w1, b1, w2[:, :8], b2)))
+    with pytest.raises(ValueError, match="power of two"):
+        pallas_fused_ffn(*map(jnp.asarray, (x, g, b, w1, b1, w2, b2)), blocks=(24, 16))
+
+
+def test_pallas_fused_ffn_lowers_to_triton_at_the_paper_shapes():
+    """Lowered for CUDA on any machine: the planner's 1-frame and 2-frame passes (8 x 1,025 and
+    16 x 1,025 rows of 256, d_ff 1,024, bf16)."""
+    from chronodreamer_jax.model.transformer import pallas_fused_ffn
+
+    S, bf = jax.ShapeDtypeStruct, jnp.bfloat16
+    fn = jax.jit(lambda *a: pallas_fused_ffn(*a, interpret=False))
+    for m in (8 * 1025, 16 * 1025):
+        text = fn.trace(S((m, 256), bf), S((256,), jnp.float32), S((256,), jnp.float32), S((256, 1024), bf),
+                        S((1024,), bf), S((1024, 256), bf), S((256,), bf)).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "fused_ffn" in text
+
+
+def test_generate_with_the_fused_ffn_equals_the_default(params):
+    """``ffn_impl="pallas"``: the same tokens and joints as the XLA form, logits within 1e-5 (fp32);
+    training ignores it (the kernel has no VJP); an unknown impl is refused."""
+    cfg = CFG.replace(ffn_impl="pallas")
+    video, joints, actions = _prompt(CFG, B=2, Th=2, Tf=2, seed=8)
+    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, return_logits=True)
+    ref = generate(params, CFG, video, joints, actions, jax.random.key(2), **kw)
+    got = generate(params, cfg, video, joints, actions, jax.random.key(2), **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+    for name in ("joints", "video_logits"):
+        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5)
+    from chronodreamer_jax.model import loss_fn
+    batch = {"video_tokens": jnp.asarray(np.concatenate([video, video], 1)), "actions": jnp.asarray(actions),
+             "joints": jnp.asarray(np.concatenate([joints, joints], 1))}
+    batch["contact_tokens"] = batch["video_tokens"]
+    grads = jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(0))[0])(params)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+    with pytest.raises(ValueError, match="ffn_impl must be one of"):
+        CFG.replace(ffn_impl="triton")

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
-DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
+DECODE_CACHES = ("exact", "last_step")
+FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl  # WorldModelConfig.decode_cache: see generate
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -86,6 +87,21 @@ class WorldModelConfig:
     # tokens masked before that step: N frame-passes per frame, an approximation; it needs N >= 2).
     # Decoding only; see ``generate``.
     decode_cache: str = "exact"
+    # The FFN half of each block in cached decoding: "xla" (LayerNorm, two Dense layers and the
+    # GELU as XLA fuses them) or "pallas" (one Pallas/Triton kernel that keeps the hidden layer in
+    # registers: transformer.pallas_fused_ffn; needs d_model and d_ff powers of two; Pallas'
+    # interpreter on a CPU). Decoding only, forward only: training always runs the "xla" form.
+    # Measured slower: on an H200 the kernel took 250 us per layer of the planner's 1-frame pass
+    # against XLA's 61 us, and the planning step went 152.0 -> 229.6 ms (bench/bench_ffn.py).
+    ffn_impl: str = "xla"
+    # Cached decoding's frame loop as this many consecutive scans (groups of frames), each reading
+    # only the cache entries its frames can see (a static bound per group: a frame at time t sees
+    # times < t). 1: one scan over every frame, reading the whole cache each pass. More groups read
+    # fewer bytes and compile more loop bodies. 0 (auto): 4 on a GPU (an H200 planning step 158.1
+    # -> 151.9 ms, +6 s of compile; 8 groups 150.9 ms, +9 s), 1 on the CPU (the demo's 4 future
+    # frames: 2 groups ran its rollout ~10% faster but compiled 8-12 s longer on 2 cores).
+    # Decoding only: the results are the same.
+    decode_frame_groups: int = 0
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
@@ -208,6 +224,10 @@ class WorldModelConfig:
             bad(f"cached_temporal_impl must be one of {_CACHED_TEMPORAL_IMPLS}, got {self.cached_temporal_impl!r}")
         if self.decode_cache not in DECODE_CACHES:
             bad(f"decode_cache must be one of {DECODE_CACHES}, got {self.decode_cache!r}")
+        if self.ffn_impl not in FFN_IMPLS:
+            bad(f"ffn_impl must be one of {FFN_IMPLS}, got {self.ffn_impl!r}")
+        if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:
+            bad(f"decode_frame_groups must be an int >= 0 (0: auto), got {self.decode_frame_groups!r}")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:
             bad(f"attn_pad_multiple must be an int >= 0, got {self.attn_pad_multiple!r}")
         if self.copy_neighbours and not self.copy_prior:

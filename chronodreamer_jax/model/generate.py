@@ -181,6 +181,22 @@ def cast_matmul_params(params, dtype):
     return out
 
 
+def frame_groups(num_frames: int, groups: int) -> list:
+    """``[(j0, j1), ...]``: ``num_frames`` consecutive frames in ``min(groups, num_frames)`` groups,
+    as equal as can be (the first ones the longer), e.g. ``frame_groups(8, 3) == [(0, 3), (3, 6), (6, 8)]``."""
+    if num_frames < 1 or groups < 1:
+        raise ValueError(f"frame_groups: need num_frames >= 1 and groups >= 1, got {num_frames}, {groups}")
+    groups = min(groups, num_frames)
+    sizes = [num_frames // groups + (g < num_frames % groups) for g in range(groups)]
+    bounds = np.cumsum([0] + sizes)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def resolved_frame_groups(cfg: WorldModelConfig) -> int:
+    """``cfg.decode_frame_groups``, with 0 (auto) resolved for this back end: 4 on a GPU, 1 on the CPU."""
+    return cfg.decode_frame_groups or (1 if jax.default_backend() == "cpu" else 4)
+
+
 def rows_equal(*arrays_B):
     """A scalar bool: every array (leading axis B; ``None`` entries skipped) has B identical rows."""
     arrays_B = [a for a in arrays_B if a is not None]
@@ -298,7 +314,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             return sources
         two_slice = lambda a, t: jax.lax.dynamic_slice_in_dim(a, t - 1, 2, axis=1)  # noqa: E731
 
-        def frame_last_step(carry, j):
+        def frame_last_step(carry, j, visible=None):
             cache, prev_BS, prev2_BS = carry
             t = Th + j
             copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
@@ -307,7 +323,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
 
             def pass_of(tokens_BS):
                 outputs, kv = tr.decode_chunk(params, cfg, full(cache), tokens_BS[:, None], act_B1A, jnt_B1J, t,
-                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
+                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S,
+                                              cache_visible=visible)
                 return _frame_outputs(outputs), kv
 
             # Step 0 (the all-masked frame) outside the step loop: its keys/values are the loop's
@@ -318,7 +335,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             cache = rows_of(tr.write_cache(full(cache), out.pop("aux"), t))
             return (cache, out["video_tokens"], prev_BS), out
 
-        def frame(carry, j):
+        def frame(carry, j, visible=None):
             cache, prev_BS, prev2_BS = carry
             t = Th + j
             # One 2-frame pass: frame t-1 with its final tokens (its keys/values go into the cache)
@@ -329,14 +346,15 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             first, kv = tr.decode_chunk(params, cfg, full(cache), chunk_B2S, two_slice(actions_BTA, t),
                                         two_slice(joints_BTJ, t), t - 1, history_frames=Th, heads_from=1,
                                         contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
-                                        copy_BCS=copy_B1S)
+                                        copy_BCS=copy_B1S, cache_visible=visible)
             cache = rows_of(tr.write_cache(full(cache), {n: a[:, :, :1] for n, a in kv.items()}, t - 1))
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, full(cache), tokens_BS[:, None], act_B1A, jnt_B1J, t,
-                                             history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S)
+                                             history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S,
+                                             cache_visible=visible)
                 return _frame_outputs(outputs)
 
             # The step loop unrolled when short (the planner's 2 steps leave one after the first): a
@@ -347,8 +365,18 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             return (cache, out["video_tokens"], prev_BS), out
 
         prev2_BS = prompt_video_BHS[:, -2] if Th > 1 else jnp.full((B, S), -1, jnp.int32)
-        _, outs = jax.lax.scan(frame_last_step if last_step else frame, (cache, prompt_video_BHS[:, -1], prev2_BS),
-                               jnp.arange(num_frames))
+        carry, outs = (cache, prompt_video_BHS[:, -1], prev2_BS), []
+        # One scan per group of frames (cfg.decode_frame_groups; a handful of static bounds, not a
+        # loop over frames): frame j's passes run at t0 <= Th + j, so they see the rows' cache
+        # entries < Th + j - Tp only, and each group reads the cache up to its last frame's bound.
+        Tp, groups = tr.prompt_frames(prompt_part), frame_groups(num_frames, resolved_frame_groups(cfg))
+        for j0, j1 in groups:
+            visible = max(1, Th + j1 - 1 - Tp)
+            body = functools.partial(frame_last_step if last_step else frame,
+                                     visible=visible if len(groups) > 1 and visible < T_total - Tp else None)
+            carry, group_outs = jax.lax.scan(body, carry, jnp.arange(j0, j1))
+            outs.append(group_outs)
+        outs = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *outs)
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
 
 

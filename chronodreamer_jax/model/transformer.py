@@ -179,7 +179,8 @@ def temporal_attention(q_BQPHd, k_BKPHd, v_BKPHd, q_time_Q, k_time_K, *, scale: 
 
 
 def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_BPHTd, t0, *, scale: float,
-                              impl: str | None = None, k_prompt_BPHTd=None, v_prompt_BPHTd=None):
+                              impl: str | None = None, k_prompt_BPHTd=None, v_prompt_BPHTd=None,
+                              visible: int | None = None):
     """Causal temporal attention of a chunk of C frames at times [t0, t0 + C) over cached frames < t0.
 
     One softmax over [cache keys at times < t0, chunk keys at times <= the query's]. The cache is only
@@ -201,10 +202,20 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     bytes fall N-fold (its logits cost as much per logit on a GPU: their reductions, not the
     reads, set that cost; the weighted sums gain).
 
+    ``visible`` (a static int, optional): only the cache's first ``visible`` entries can be
+    visible (all the later ones are at times >= t0), so only those are read. A caller whose t0 is
+    traced but bounded (generate's frame loop, split into groups of frames) reads fewer bytes and
+    computes fewer logits; the result is the same.
+
     A third, :func:`pallas_cached_temporal_attention`, takes every layer's cache at once; the model
     picks it with ``cached_temporal_impl="pallas"``.
     """
     impl = impl or _default_cached_temporal_impl()
+    if visible is not None:
+        if not isinstance(visible, int) or visible < 1:
+            raise ValueError(f"cached_temporal_attention: visible must be a static int >= 1, got {visible!r}")
+        # A static slice: inside the layer scan's fusions it is a narrower read, not a copy.
+        k_cache_BPHTd, v_cache_BPHTd = k_cache_BPHTd[..., :visible, :], v_cache_BPHTd[..., :visible, :]
     C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
     prompt = k_prompt_BPHTd is not None
     if prompt != (v_prompt_BPHTd is not None):
@@ -450,6 +461,88 @@ def _lean_gelu_bwd(x, g):
 lean_gelu.defvjp(_lean_gelu_fwd, _lean_gelu_bwd)
 
 
+# Eigen's / XLA's float32 erf: a rational function of x^2 on x clamped to [-4, 4] (no exp). Pallas'
+# Triton back end has no erf, so the fused FFN below evaluates this one (tested against lax.erf).
+_ERF_ALPHA = (-2.72614225801306e-10, 2.77068142495902e-08, -2.10102402082508e-06, -5.69250639462346e-05,
+              -7.34990630326855e-04, -2.95459980854025e-03, -1.60960333262415e-02)
+_ERF_BETA = (-1.45660718464996e-05, -2.13374055278905e-04, -1.68282697438203e-03, -7.37332916720468e-03,
+             -1.42647390514189e-02)
+
+
+def rational_erf(x):
+    """erf(x) in float32 as XLA computes it (a rational approximation, |error| < 1e-6); elementwise."""
+    x = jnp.clip(x.astype(f32), -4.0, 4.0)
+    x2 = x * x
+    p = jnp.full_like(x2, _ERF_ALPHA[0])
+    for a in _ERF_ALPHA[1:]:
+        p = p * x2 + np.float32(a)
+    q = jnp.full_like(x2, _ERF_BETA[0])
+    for b in _ERF_BETA[1:]:
+        q = q * x2 + np.float32(b)
+    return x * p / q
+
+
+PALLAS_FFN_BLOCKS = (64, 128)  # (rows per program, hidden units per inner step)
+PALLAS_FFN_WARPS = 4
+
+
+def pallas_fused_ffn(x_MD, ln_scale_D, ln_bias_D, w_in_DF, b_in_F, w_out_FD, b_out_D, *, blocks=PALLAS_FFN_BLOCKS,
+                     warps: int = PALLAS_FFN_WARPS, interpret: bool | None = None):
+    """``x + W_out^T gelu(W_in^T LayerNorm(x) + b_in) + b_out`` as one Pallas/Triton kernel, rows (M, D).
+
+    The FFN half of an ST-block, forward only (decoding). One program per block of rows: it
+    normalises its rows (float32 statistics, as :func:`lean_layer_norm`), then walks the hidden
+    units in steps of ``blocks[1]``: (rows x D)(D x step) on the matrix units, bias and the exact
+    (erf) GELU in float32, (rows x step)(step x D) accumulated in float32 registers. The (M, F)
+    hidden layer never reaches device memory; XLA's form writes it, reads it for the GELU, writes
+    it again and reads it for the second matmul (an H100 profile: ~180 us of one layer's FFN per
+    planner frame). Matmul operands are in ``w_in``'s dtype (bf16 for the paper config). The
+    last block's rows past M are clamped to row M-1 (they recompute and rewrite that row), so M
+    needs no padding. D, F, and the blocks must be powers of two (Triton's block shapes), the
+    step dividing F. Returns (M, D) in x's dtype. On a CPU it runs in Pallas' interpreter (tests).
+    """
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pl_triton
+
+    M, D = x_MD.shape
+    F = w_in_DF.shape[1]
+    rows, step = blocks
+    if w_in_DF.shape != (D, F) or w_out_FD.shape != (F, D) or b_in_F.shape != (F,) or b_out_D.shape != (D,) \
+            or ln_scale_D.shape != (D,) or ln_bias_D.shape != (D,):
+        raise ValueError(f"pallas fused FFN: shapes do not fit rows {x_MD.shape}: w_in {w_in_DF.shape}, b_in "
+                         f"{b_in_F.shape}, w_out {w_out_FD.shape}, b_out {b_out_D.shape}, norm {ln_scale_D.shape}")
+    for name, n in (("d_model", D), ("d_ff", F), ("rows", rows), ("step", step)):
+        if n < 1 or n & (n - 1):
+            raise ValueError(f"pallas fused FFN needs {name} a power of two, got {n}; use ffn_impl='xla'")
+    step = min(step, F)
+    mm = w_in_DF.dtype
+    vec = lambda a: a.astype(f32).reshape(1, -1)  # noqa: E731 - (1, n): 2-D blocks for Triton
+
+    def kernel(x_ref, g_ref, beta_ref, w_in_ref, b_in_ref, w_out_ref, b_out_ref, o_ref):
+        row = jnp.minimum(pl.program_id(0) * rows + jnp.arange(rows, dtype=jnp.int32), M - 1)
+        x = x_ref[row, :].astype(f32)  # (R, D)
+        mean = jnp.mean(x, axis=1, keepdims=True)
+        var = jnp.maximum(jnp.mean(x * x, axis=1, keepdims=True) - mean * mean, 0.0)
+        xn = ((x - mean) * jax.lax.rsqrt(var + _LN_EPS) * g_ref[...] + beta_ref[...]).astype(mm)
+        del x  # read again for the residual: the float32 rows would hold registers through the loop
+        acc = jnp.zeros((rows, D), f32)
+        for j in range(F // step):  # static: F / step matmul pairs
+            cols = pl.ds(j * step, step)
+            h = jnp.dot(xn, w_in_ref[:, cols], preferred_element_type=f32) + b_in_ref[:, cols]
+            h = h * (0.5 + 0.5 * rational_erf(h * np.float32(1 / np.sqrt(2))))
+            acc += jnp.dot(h.astype(mm), w_out_ref[cols, :], preferred_element_type=f32)
+        o_ref[row, :] = (x_ref[row, :].astype(f32) + acc + b_out_ref[...]).astype(o_ref.dtype)
+
+    return pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct(x_MD.shape, x_MD.dtype),
+        grid=(pl.cdiv(M, rows),),
+        interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
+        compiler_params=pl_triton.CompilerParams(num_warps=warps),
+        name="fused_ffn",
+    )(x_MD, vec(ln_scale_D), vec(ln_bias_D), w_in_DF, vec(b_in_F), w_out_FD, vec(b_out_D))
+
+
 class LeanLayerNorm(nn.Module):
     """``nn.LayerNorm``'s parameters (``scale``, ``bias``) and function, through :func:`lean_layer_norm`."""
 
@@ -540,7 +633,14 @@ class STBlock(nn.Module):
         return self._qkv(h, self.temporal_qkv,
                          *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)))
 
-    def _ffn(self, x_BTPD, train: bool):
+    def _ffn(self, x_BTPD, train: bool, decoding: bool = False):
+        if decoding and self.cfg.ffn_impl == "pallas":  # forward only: the kernel has no VJP
+            norm, w_in, w_out = (self.ffn_norm.variables["params"], self.ffn_in.variables["params"],
+                                 self.ffn_out.variables["params"])
+            shape = x_BTPD.shape
+            out = pallas_fused_ffn(x_BTPD.reshape(-1, shape[-1]), norm["scale"], norm["bias"], w_in["kernel"],
+                                   w_in["bias"], w_out["kernel"], w_out["bias"])
+            return out.reshape(shape)
         gelu = lean_gelu if self.cfg.lean_activations else functools.partial(nn.gelu, approximate=False)
         h = gelu(self.ffn_in(self.ffn_norm(x_BTPD)))
         h = self.ffn_dropout(h, deterministic=not train)
@@ -565,14 +665,16 @@ class STBlock(nn.Module):
         x_BTPD = x_BTPD + self.temporal_out(o.reshape(B, T, P, D))
         return self._ffn(x_BTPD, train)
 
-    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None, k_prompt=None, v_prompt=None):
+    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None, k_prompt=None, v_prompt=None, visible=None):
         """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
 
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
         the causal mask hides them): this layer's (B, P, H, T, d), or with ``layer`` (the
         "pallas" impl) every layer's (L, B, P, H, T, d). ``k_prompt``/``v_prompt``: this layer's
         (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`;
-        not with ``layer``). Returns the output (B, C, P, D) and the chunk's own keys and values
+        not with ``layer``). ``visible``: read only the cache's first entries (see
+        :func:`cached_temporal_attention`; the "pallas" impl reads them all). Returns the output
+        (B, C, P, D) and the chunk's own keys and values
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
         """
         cfg = self.cfg
@@ -582,13 +684,13 @@ class STBlock(nn.Module):
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
                                           impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
-                                          v_prompt_BPHTd=v_prompt)
+                                          v_prompt_BPHTd=v_prompt, visible=visible)
         elif k_prompt is not None:
             raise ValueError("the pallas cached temporal attention takes no separate prompt cache")
         else:
             o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale)
         x_BCPD = x_BCPD + self.temporal_out(o.reshape(B, C, P, D))
-        return self._ffn(x_BCPD, False), (k, v)
+        return self._ffn(x_BCPD, False, decoding=True), (k, v)
 
 
 def _grid_shift(values_BTSC):
@@ -1123,14 +1225,17 @@ def prompt_frames(cache) -> int:
 
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
-                 *, history_frames, with_heads=True, heads_from=0, contact_tokens_BCS=None, copy_BCS=None):
+                 *, history_frames, with_heads=True, heads_from=0, contact_tokens_BCS=None, copy_BCS=None,
+                 cache_visible: int | None = None):
     """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
 
     ``heads_from``: the heads run on the chunk's frames ``heads_from..C-1`` only (the outputs then
     have ``C - heads_from`` frames): generate's two-frame passes need the logits of their second
     frame alone, and the heads act on each frame by itself, so the others' would be thrown away.
     ``copy_BCS``: the ``copy_sources`` of those frames (they may point before ``t0``, so the
-    caller gives them); needed with ``cfg.copy_prior`` and ``with_heads``.
+    caller gives them); needed with ``cfg.copy_prior`` and ``with_heads``. ``cache_visible`` (static):
+    a bound on the cache entries visible at ``t0`` (entries at times < t0), so that only those are
+    read (see :func:`cached_temporal_attention`'s ``visible``); None reads them all.
 
     Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
     keys and values with ``write_cache`` once its tokens are final.
@@ -1149,7 +1254,8 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
         if stacked:
             return block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, method=STBlock.decode)
         k_cache, v_cache, k_prompt, v_prompt = kv
-        return block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt, method=STBlock.decode)
+        return block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt, cache_visible,
+                           method=STBlock.decode)
 
     x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, None if stacked else (
         cache["k"], cache["v"], cache.get("k_prompt"), cache.get("v_prompt")))
