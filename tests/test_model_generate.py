@@ -2,6 +2,7 @@
 
 import logging
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -629,9 +630,15 @@ def test_generate_in_frame_groups_gives_the_same_tokens(params, decode_cache, sh
             np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5,
                                        err_msg=f"{name} {groups}")
     from chronodreamer_jax.model.generate import _generate
-    text = str(jax.make_jaxpr(lambda *x: _generate(p8, *x, None, cfg=cfg.replace(decode_frame_groups=3), cached=True,
-                                                   **kw))(v, j, a, jax.random.key(6)))
-    assert text.count(f"length={Tf // 3}") >= 3  # three frame scans of 2 frames each
+
+    def scan_lengths(groups):
+        text = str(jax.make_jaxpr(lambda *x: _generate(p8, *x, None, cfg=cfg.replace(decode_frame_groups=groups),
+                                                       cached=True, **kw))(v, j, a, jax.random.key(6)))
+        return [int(n) for n in re.findall(r"length=(\d+)", text)]
+
+    # (the tiny model's 2-layer scans have length 2; no other scan is 3 or 6 long)
+    assert scan_lengths(1).count(Tf) == 1 and 3 not in scan_lengths(1)
+    assert scan_lengths(2).count(3) == 2 and Tf not in scan_lengths(2)  # two frame scans of 3 frames
 
 
 def test_rational_erf_is_xlas_erf():
