@@ -214,7 +214,8 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     if visible is not None:
         if not isinstance(visible, int) or visible < 1:
             raise ValueError(f"cached_temporal_attention: visible must be a static int >= 1, got {visible!r}")
-        # A static slice: inside the layer scan's fusions it is a narrower read, not a copy.
+        # A static slice inside the layer scan's body: XLA reads it in place (a GPU planning step
+        # got faster, not slower, with it), where a slice of the stacked cache would be a copy.
         k_cache_BPHTd, v_cache_BPHTd = k_cache_BPHTd[..., :visible, :], v_cache_BPHTd[..., :visible, :]
     C, T = q_BCPHd.shape[1], k_cache_BPHTd.shape[3]
     prompt = k_prompt_BPHTd is not None
