@@ -96,10 +96,11 @@ class WorldModelConfig:
     ffn_impl: str = "xla"
     # Cached decoding's frame loop as this many consecutive scans (groups of frames), each reading
     # only the cache entries its frames can see (a static bound per group: a frame at time t sees
-    # times < t). 1: one scan over every frame, reading the whole cache each pass. More groups read
-    # fewer bytes and compile more loop bodies. 0 (auto): 4 on a GPU (an H200 planning step 158.1
-    # -> 151.9 ms, +6 s of compile; 8 groups 150.9 ms, +9 s), 1 on the CPU (the demo's 4 future
-    # frames: 2 groups ran its rollout ~10% faster but compiled 8-12 s longer on 2 cores).
+    # times < t). 1: one scan over every frame, reading every entry but the last (which no pass
+    # sees) at each pass. More groups read fewer bytes and compile more loop bodies. 0 (auto): 4
+    # on a GPU (an H200 planning step 158.1 -> 151.9 ms, +6 s of compile; 8 groups 150.9 ms, +9 s;
+    # an H100 166.6 -> 161.5 ms), 1 on the CPU (the demo's 4 future frames: 2 groups ran its
+    # rollout ~10% faster but compiled 8-12 s longer on 2 cores).
     # Decoding only: the results are the same.
     decode_frame_groups: int = 0
     scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop

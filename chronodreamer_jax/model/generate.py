@@ -373,7 +373,7 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         for j0, j1 in groups:
             visible = max(1, Th + j1 - 1 - Tp)
             body = functools.partial(frame_last_step if last_step else frame,
-                                     visible=visible if len(groups) > 1 and visible < T_total - Tp else None)
+                                     visible=visible if visible < T_total - Tp else None)
             carry, group_outs = jax.lax.scan(body, carry, jnp.arange(j0, j1))
             outs.append(group_outs)
         outs = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *outs)
