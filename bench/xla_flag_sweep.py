@@ -173,7 +173,11 @@ def sweep(args) -> dict:
         variants.append(("base (again)", "", None, None))
     env_flags = os.environ.get("XLA_FLAGS", "")
     result = {"workload": args.workload, "env_xla_flags": env_flags, "rows": []}
-    scratch = tempfile.mkdtemp(prefix="xla_sweep_")
+    with tempfile.TemporaryDirectory(prefix="xla_sweep_") as scratch:  # the children's outputs (MBs each)
+        return _run_variants(args, variants, result, scratch, env_flags)
+
+
+def _run_variants(args, variants: list, result: dict, scratch: str, env_flags: str) -> dict:
     outputs = {}
     deadline = time.monotonic() + args.until_s if args.until_s else None
     for i, (label, flags, tree, overrides) in enumerate(variants):
@@ -207,11 +211,13 @@ def sweep(args) -> dict:
             row["status"] = f"timed out after {timeout:.0f} s"
         row["wall_s"] = round(time.perf_counter() - t0, 1)
         if row["status"] == "ok":
-            outputs[label] = np.load(npy)
+            if label == "base":  # the only outputs kept: every other variant is compared with them
+                outputs["base"] = np.load(npy)
             base = result["rows"][0] if result["rows"] and result["rows"][0].get("status") == "ok" else None
             if base is not None and label != "base":
                 row["vs_base"] = round(row["ms"] / base["ms"], 4)
-                row.update(compare(args.workload, outputs.get("base"), outputs[label]))
+                row.update(compare(args.workload, outputs.get("base"), np.load(npy)))
+            os.remove(npy)
         else:
             print(f"   {row['status']}", flush=True)
         result["rows"].append(row)
