@@ -171,6 +171,27 @@ def parse_wm_variants(text: str) -> list:
     return out
 
 
+def rollout_case(smoke: bool = False, wm_overrides=None):
+    """The planner's rollout case of the profiles and of ``bench.xla_flag_sweep``: the paper world
+    model and tokenizer (random weights: the speed does not depend on them; tiny ones for a CPU
+    smoke run), ``wm_overrides`` replacing world-model fields, and its inputs: one history of 8
+    frames, 8 candidates x 8 future frames. Returns ``(models, (hist, joints, acts, cands))``."""
+    from chronodreamer_jax import tokenizer as tok
+    from chronodreamer_jax.model import WorldModelConfig, init
+    from chronodreamer_jax.planner.rollout import RolloutModels
+
+    wm_cfg, tok_cfg = ((WorldModelConfig.tiny().replace(T=16), tok.TokenizerConfig.small()) if smoke
+                       else (WorldModelConfig.paper(), tok.TokenizerConfig.paper()))
+    wm_cfg = wm_cfg.replace(**(wm_overrides or {}))
+    models = RolloutModels(init(jax.random.key(0), wm_cfg), wm_cfg, tok.init(jax.random.key(1), tok_cfg), tok_cfg)
+    rng = np.random.default_rng(0)
+    hist = jnp.asarray(rng.integers(0, wm_cfg.vocab_size, (8, wm_cfg.S)), jnp.int32)
+    joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
+    acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
+    cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
+    return models, (hist, joints, acts, cands)
+
+
 def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: int = 0, hlo_dir=None,
                  wm_overrides=None, wm_label: str = "") -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
@@ -186,26 +207,16 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
     unknown = set(variants) - set(ROLLOUT_VARIANTS)
     if unknown:
         raise ValueError(f"unknown rollout variants {sorted(unknown)}; known: {ROLLOUT_VARIANTS}")
-    from chronodreamer_jax import tokenizer as tok
-    from chronodreamer_jax.model import WorldModelConfig, init
-    from chronodreamer_jax.planner.rollout import GPU_COMMAND_BUFFERS, RolloutModels, make_rollout
+    from chronodreamer_jax.planner.rollout import GPU_COMMAND_BUFFERS, make_rollout
 
-    wm_cfg, tok_cfg = ((WorldModelConfig.tiny().replace(T=16), tok.TokenizerConfig.small()) if smoke
-                       else (WorldModelConfig.paper(), tok.TokenizerConfig.paper()))
-    wm_cfg = wm_cfg.replace(**(wm_overrides or {}))
+    models, (hist, joints, acts, cands) = rollout_case(smoke, wm_overrides)
     profiles, splats = [], []
-    if wm_cfg.cached_temporal_impl == "pallas":  # is the kernel right here, and how fast alone?
+    if models.wm_cfg.cached_temporal_impl == "pallas":  # is the kernel right here, and how fast alone?
         try:
             profiles += check_cached_temporal_kernel(smoke)
         except Exception as exc:  # noqa: BLE001 - e.g. the kernel wrong on this card: still profile the rollout
             print(f"\n== cached temporal kernel check failed: {type(exc).__name__}: {str(exc)[:300]}")
             profiles.append({"label": "cached temporal kernel check", "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
-    models = RolloutModels(init(jax.random.key(0), wm_cfg), wm_cfg, tok.init(jax.random.key(1), tok_cfg), tok_cfg)
-    rng = np.random.default_rng(0)
-    hist = jnp.asarray(rng.integers(0, wm_cfg.vocab_size, (8, wm_cfg.S)), jnp.int32)
-    joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
-    acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
-    cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
     # The splats only (the contact and oracle judges' call: issue 7's figure), that with the loops
     # in CUDA graphs (GPU_COMMAND_BUFFERS, for this compile only), then both decoded (the VLM
     # judge's call). Most wanted first: a call cut short by its timeout keeps the printed rows.

@@ -47,40 +47,26 @@ def run_workload(workload: str, out_npy: str, *, decode_cache: str | None, train
     """The child's work: one workload in this process, its timings as a dict; its outputs (splats,
     tokens or the loss) saved to ``out_npy`` for the parent's comparison."""
     import jax
-    import jax.numpy as jnp
 
     import chronodreamer_jax
-    from chronodreamer_jax import tokenizer as tok
-    from chronodreamer_jax.model import WorldModelConfig, init
+    from chronodreamer_jax.model import WorldModelConfig
 
-    wm_cfg = WorldModelConfig.tiny().replace(T=16) if smoke else WorldModelConfig.paper()
-    if decode_cache:
-        wm_cfg = wm_cfg.replace(decode_cache=decode_cache)
-    wm_cfg = wm_cfg.replace(**(wm_overrides or {}))
+    overrides = {**({"decode_cache": decode_cache} if decode_cache else {}), **(wm_overrides or {})}
+    wm_cfg = (WorldModelConfig.tiny().replace(T=16) if smoke else WorldModelConfig.paper()).replace(**overrides)
     row = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
            "package": os.path.relpath(os.path.dirname(os.path.dirname(os.path.abspath(chronodreamer_jax.__file__))))}
     t0 = time.perf_counter()
     if workload == "plan":
-        from bench.profile_gpu import time_plan_step
-        from chronodreamer_jax.planner.rollout import RolloutModels, make_rollout
+        from bench.bench_world_model import _timed
+        from bench.profile_gpu import rollout_case, time_plan_step
+        from chronodreamer_jax.planner.rollout import make_rollout
 
-        tok_cfg = tok.TokenizerConfig.small() if smoke else tok.TokenizerConfig.paper()
-        models = RolloutModels(init(jax.random.key(0), wm_cfg), wm_cfg, tok.init(jax.random.key(1), tok_cfg), tok_cfg)
-        rng = np.random.default_rng(0)  # the inputs of profile_gpu's rollout part
-        hist = jnp.asarray(rng.integers(0, wm_cfg.vocab_size, (8, wm_cfg.S)), jnp.int32)
-        joints = jnp.asarray(rng.normal(size=(8, wm_cfg.num_joints)), jnp.float32)
-        acts = jnp.asarray(rng.normal(size=(8, wm_cfg.action_dim)), jnp.float32)
-        cands = jnp.asarray(rng.uniform(-1, 1, size=(8, 8, wm_cfg.action_dim)), jnp.float32)
+        models, (hist, joints, acts, cands) = rollout_case(smoke, overrides)
         rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=False)
         call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
         splats = np.asarray(jax.block_until_ready(call())[1])
         row["compile_s"] = round(time.perf_counter() - t0, 2)
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(call())
-            times.append(1e3 * (time.perf_counter() - t))
-        row["rollout_ms"] = round(float(np.median(times)), 3)
+        row["rollout_ms"] = round(float(_timed(call, 0, repeats)[0]), 3)
         step = time_plan_step(rollout, hist, joints, acts, cands.shape[:2], "plan_step", steps=repeats)
         row["ms"] = step["wall_ms"]
         row["judge_and_copy_ms"] = step["judge_and_copy_ms"]

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 
 _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
-DECODE_CACHES = ("exact", "last_step")
-FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl  # WorldModelConfig.decode_cache: see generate
+DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
+FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
