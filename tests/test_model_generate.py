@@ -422,6 +422,20 @@ def test_decode_chunk_heads_from_gives_the_later_frames_outputs_of_the_whole_chu
         np.testing.assert_allclose(np.asarray(later[name]), np.asarray(full[name][:, 1:]), rtol=1e-5, atol=1e-5)
     for name in ("k", "v"):
         np.testing.assert_array_equal(np.asarray(kv_later[name]), np.asarray(kv_full[name]))
+    # kv_frames: the first frames' keys/values alone (the same values), or none, the outputs unchanged.
+    args = (p, cfg, cache, chunk(video), chunk(actions), chunk(joints), t0)
+    kw = dict(history_frames=t0, heads_from=1, contact_tokens_BCS=chunk(contact),
+              copy_BCS=jax.tree_util.tree_map(lambda a: a[:, t0 + 1:], copy))
+    first, kv_first = tr.decode_chunk(*args, **kw, kv_frames=1)
+    none, kv_none = tr.decode_chunk(*args, **kw, kv_frames=0)
+    assert kv_none is None and kv_first["k"].shape == kv_full["k"].shape[:2] + (1,) + kv_full["k"].shape[3:]
+    for name in ("k", "v"):
+        np.testing.assert_array_equal(np.asarray(kv_first[name]), np.asarray(kv_full[name][:, :, :1]))
+    for out in (first, none):
+        np.testing.assert_array_equal(np.asarray(out["video_logits"]), np.asarray(later["video_logits"]))
+    for bad in (3, -1, 1.0):
+        with pytest.raises(ValueError, match="kv_frames"):
+            tr.decode_chunk(*args, **kw, kv_frames=bad)
 
 
 def _last_step_reference(params, cfg, video_BHS, joints_BHJ, actions_BTA, key, *, num_frames, steps, temperature,

@@ -103,7 +103,11 @@ class WorldModelConfig:
     # rollout ~10% faster but compiled 8-12 s longer on 2 cores).
     # Decoding only: the results are the same.
     decode_frame_groups: int = 0
-    scan_layers: bool = True  # lax.scan over stacked layer params (fast compiles) vs a Python loop
+    # lax.scan over stacked layer params (fast compiles) vs a Python loop. Unrolled, the paper
+    # planner's rollout on an H100 ran 154.3 -> 142.0 ms (its weights are no longer sliced out
+    # layer by layer), but compiled in 234 s instead of 36 s, and the planning step gained less
+    # (160.0 -> 155.9 ms): the scan stays.
+    scan_layers: bool = True
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
     # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch

@@ -342,19 +342,21 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
             # and frame t fully masked (step 0's logits: that input does not depend on any sample).
             chunk_B2S = jnp.concatenate([prev_BS[:, None], masked_B1S], axis=1)
             copy_B1S = copy_of(prev_BS[:, None], prev2_BS[:, None], t)
-            # The heads run on frame t only: frame t-1 is in the pass for its keys and values.
+            # The heads run on frame t only: frame t-1 is in the pass for its keys and values, and
+            # only frame t-1's are kept (kv_frames=1; the MaskGIT passes keep none): the layer scan
+            # stacked frame t's too, to be thrown away (an H100 planning step 164.7 -> 158.7 ms).
             first, kv = tr.decode_chunk(params, cfg, full(cache), chunk_B2S, two_slice(actions_BTA, t),
                                         two_slice(joints_BTJ, t), t - 1, history_frames=Th, heads_from=1,
                                         contact_tokens_BCS=maybe(lambda c: two_slice(c, t), contact_BTS),
-                                        copy_BCS=copy_B1S, cache_visible=visible)
-            cache = rows_of(tr.write_cache(full(cache), {n: a[:, :, :1] for n, a in kv.items()}, t - 1))
+                                        copy_BCS=copy_B1S, cache_visible=visible, kv_frames=1)
+            cache = rows_of(tr.write_cache(full(cache), kv, t - 1))
             act_B1A, jnt_B1J = frame_slice(actions_BTA, t), frame_slice(joints_BTJ, t)
             con_B1S = maybe(lambda c: frame_slice(c, t), contact_BTS)
 
             def logits_fn(tokens_BS):
                 outputs, _ = tr.decode_chunk(params, cfg, full(cache), tokens_BS[:, None], act_B1A, jnt_B1J, t,
                                              history_frames=Th, contact_tokens_BCS=con_B1S, copy_BCS=copy_B1S,
-                                             cache_visible=visible)
+                                             cache_visible=visible, kv_frames=0)
                 return _frame_outputs(outputs)
 
             # The step loop unrolled when short (the planner's 2 steps leave one after the first): a

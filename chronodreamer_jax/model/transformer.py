@@ -1227,7 +1227,7 @@ def prompt_frames(cache) -> int:
 
 def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions_BCA, joints_BCJ, t0,
                  *, history_frames, with_heads=True, heads_from=0, contact_tokens_BCS=None, copy_BCS=None,
-                 cache_visible: int | None = None):
+                 cache_visible: int | None = None, kv_frames: int | None = None):
     """Runs C frames starting at time ``t0`` (may be traced) against a cache of frames < t0.
 
     ``heads_from``: the heads run on the chunk's frames ``heads_from..C-1`` only (the outputs then
@@ -1237,9 +1237,14 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     caller gives them); needed with ``cfg.copy_prior`` and ``with_heads``. ``cache_visible`` (static):
     a bound on the cache entries visible at ``t0`` (entries at times < t0), so that only those are
     read (see :func:`cached_temporal_attention`'s ``visible``); None reads them all.
+    ``kv_frames`` (static): return the keys/values of the chunk's first ``kv_frames`` frames only
+    (0: none, the second item is then None); None returns all C. Each layer's keys/values are
+    stacked over the L layers as they are made, so those that would be thrown away still cost
+    their writes: generate's two-frame pass keeps its first frame's, its one-frame passes none.
 
-    Returns (outputs or None, {"k", "v"} of the chunk, each (L, B, C, P, H, d)). Write the chunk's
-    keys and values with ``write_cache`` once its tokens are final.
+    Returns (outputs or None, {"k", "v"} of the chunk's first ``kv_frames`` frames (all C by
+    default), each (L, B, C', P, H, d), or None). Write them with ``write_cache`` once the frames'
+    tokens are final.
     """
     x_BCPD = embed(params, cfg, video_tokens_BCS, actions_BCA, joints_BCJ, t_start=t0,
                    history_frames=history_frames, contact_tokens_BTS=contact_tokens_BCS)
@@ -1251,17 +1256,25 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     if stacked and prompt_frames(cache):
         raise ValueError("cached_temporal_impl='pallas' takes no separate prompt cache (init_cache's prompt_kv)")
 
+    C = video_tokens_BCS.shape[1]
+    if kv_frames is not None and not (isinstance(kv_frames, int) and 0 <= kv_frames <= C):
+        raise ValueError(f"decode_chunk: kv_frames must be a static int in [0, {C}] or None, got {kv_frames!r}")
+
     def body(p, x, kv, layer):
         if stacked:
-            return block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, method=STBlock.decode)
-        k_cache, v_cache, k_prompt, v_prompt = kv
-        return block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt, cache_visible,
-                           method=STBlock.decode)
+            x, kv_chunk = block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, method=STBlock.decode)
+        else:
+            k_cache, v_cache, k_prompt, v_prompt = kv
+            x, kv_chunk = block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt,
+                                      cache_visible, method=STBlock.decode)
+        if kv_frames == 0:
+            return x, None
+        return x, kv_chunk if kv_frames is None else tuple(a[:, :kv_frames] for a in kv_chunk)
 
-    x_BCPD, (k_L, v_L) = _run_blocks(cfg, params["blocks"], x_BCPD, body, None if stacked else (
+    x_BCPD, kv_L = _run_blocks(cfg, params["blocks"], x_BCPD, body, None if stacked else (
         cache["k"], cache["v"], cache.get("k_prompt"), cache.get("v_prompt")))
     outputs = heads(params, cfg, x_BCPD[:, heads_from:], copy_BCS) if with_heads else None
-    return outputs, {"k": k_L, "v": v_L}
+    return outputs, None if kv_L is None else {"k": kv_L[0], "v": kv_L[1]}
 
 
 def write_cache(cache, chunk_kv, t0):
