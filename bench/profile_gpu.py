@@ -193,7 +193,7 @@ def rollout_case(smoke: bool = False, wm_overrides=None):
 
 
 def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: int = 0, hlo_dir=None,
-                 wm_overrides=None, wm_label: str = "") -> list:
+                 wm_overrides=None, wm_label: str = "", rollout_kwargs=None) -> list:
     """The planner's rollout (issue 7's planning step without the judge): 8 candidates x 8 future
     frames x 2 MaskGIT steps, cached generate plus tokenizer decoding: the contact judge's call
     decoding the 64 contact frames only, that one compiled with the loops in CUDA graphs, and the
@@ -203,7 +203,8 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
     (splats, CUDA graphs) and "rgb" to run, in that order; ``top_instances``: also list the
     costliest kernel instances, each with the op it runs (from the compiled HLO); ``hlo_dir``:
     write each variant's optimized HLO there (``rollout_<variant>.hlo.txt.gz``); ``wm_overrides``: ``WorldModelConfig`` fields to replace
-    (``wm_label`` names them in the labels and file names)."""
+    (``wm_label`` names them in the labels and file names); ``rollout_kwargs``: more ``make_rollout``
+    keywords (e.g. ``weights_as_arguments=True``)."""
     unknown = set(variants) - set(ROLLOUT_VARIANTS)
     if unknown:
         raise ValueError(f"unknown rollout variants {sorted(unknown)}; known: {ROLLOUT_VARIANTS}")
@@ -235,7 +236,7 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
         label = (f"planner rollout: 8 candidates x 8 frames x 2 steps + {what}, {'tiny (smoke)' if smoke else 'paper'} "
                  f"models{f' [{wm_label}]' if wm_label else ''}")
         rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=decode_rgb,
-                                  compiler_options=options)
+                                  compiler_options=options, **(rollout_kwargs or {}))
         call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
         try:
             hlo_text = None
@@ -491,6 +492,8 @@ def main(argv=None):
     ap.add_argument("--wm-variants", default="",
                     help="the rollout part once per world-model variant, 'label:field=value,...;label2:...' "
                          "(e.g. 'base:;pallas:cached_temporal_impl=pallas')")
+    ap.add_argument("--weights-as-arguments", action="store_true",
+                    help="the rollout part's make_rollout(weights_as_arguments=True): parameters as arguments, not constants")
     ap.add_argument("--smoke", action="store_true", help="tiny shapes: a CPU check of the script")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -515,7 +518,9 @@ def main(argv=None):
             out["rollout"] = []
             for label, overrides in (parse_wm_variants(args.wm_variants) if args.wm_variants else [("", {})]):
                 out["rollout"] += part_rollout(args.smoke, tuple(args.rollout_variants.split(",")), args.instances,
-                                               args.out if args.hlo else None, overrides, label)
+                                               args.out if args.hlo else None, overrides, label,
+                                               rollout_kwargs={"weights_as_arguments": True}
+                                               if args.weights_as_arguments else None)
                 save()
         elif part == "train":
             out["train"] = part_train(2 if args.smoke else args.train_batch, args.train_remat, args.smoke)

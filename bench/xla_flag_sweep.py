@@ -6,7 +6,9 @@
 
 Each variant runs the workload in a fresh Python process (XLA reads ``XLA_FLAGS`` once, when its
 back end starts; a flag that crashes the compiler costs only its own row), with the flags added to
-the environment's ``XLA_FLAGS``. A ``--wm LABEL=field:value,...`` variant replaces world-model config fields. A ``--tree LABEL=DIR`` variant imports ``chronodreamer_jax`` from
+the environment's ``XLA_FLAGS``. A ``--wm LABEL=field:value,...`` variant replaces world-model config fields;
+a ``--rollout LABEL=keyword:value,...`` variant passes keywords to the plan workload's ``make_rollout``
+(e.g. ``args=weights_as_arguments:true``). A ``--tree LABEL=DIR`` variant imports ``chronodreamer_jax`` from
 ``DIR`` instead (the rows' "package" says which was imported; e.g. an older commit's package, ``git archive REV chronodreamer_jax | tar -x -C
 DIR``), with no extra flags. The baseline ("base", nothing added) runs first and again last, so
 that drift of the machine over the sweep shows in the table.
@@ -43,7 +45,7 @@ WORKLOADS = ("plan", "generate", "train")
 
 
 def run_workload(workload: str, out_npy: str, *, decode_cache: str | None, train_batch: int, repeats: int,
-                 smoke: bool, wm_overrides: dict | None = None) -> dict:
+                 smoke: bool, wm_overrides: dict | None = None, rollout_kwargs: dict | None = None) -> dict:
     """The child's work: one workload in this process, its timings as a dict; its outputs (splats,
     tokens or the loss) saved to ``out_npy`` for the parent's comparison."""
     import jax
@@ -62,7 +64,8 @@ def run_workload(workload: str, out_npy: str, *, decode_cache: str | None, train
         from chronodreamer_jax.planner.rollout import make_rollout
 
         models, (hist, joints, acts, cands) = rollout_case(smoke, overrides)
-        rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=False)
+        rollout, _ = make_rollout(models, num_frames=8, maskgit_steps=2, unmask_mode="greedy", decode_rgb=False,
+                                  **(rollout_kwargs or {}))
         call = lambda: rollout(jax.random.key(2), hist, joints, acts, cands)  # noqa: E731
         splats = np.asarray(jax.block_until_ready(call())[1])
         row["compile_s"] = round(time.perf_counter() - t0, 2)
@@ -108,14 +111,14 @@ def parse_pairs(items: list, what: str) -> list:
     return pairs
 
 
-def parse_overrides(spec: str) -> dict:
+def parse_overrides(spec: str, what: str = "wm") -> dict:
     """``"decode_frame_groups:2,decode_cache:last_step"`` -> a dict of fields, values parsed as JSON
     where they parse (ints, floats, booleans) and kept as strings otherwise."""
     out = {}
     for item in spec.split(","):
         field, sep, value = item.partition(":")
         if not sep or not field:
-            raise SystemExit(f"--wm {spec!r}: expected field:value,...")
+            raise SystemExit(f"--{what} {spec!r}: expected field:value,...")
         try:
             out[field] = json.loads(value)
         except json.JSONDecodeError:
@@ -148,15 +151,20 @@ def print_table(rows: list) -> None:
 
 
 def sweep(args) -> dict:
-    # (label, XLA flags, tree, world-model overrides)
-    variants = ([("base", "", None, None)] + [(lbl, "", path, None) for lbl, path in parse_pairs(args.tree, "tree")]
-                + [(lbl, "", None, parse_overrides(spec)) for lbl, spec in parse_pairs(args.wm, "wm")]
-                + [(lbl, flags, None, None) for lbl, flags in parse_pairs(args.variant, "variant")])
-    for label, _, path, _ in variants:
+    # (label, XLA flags, tree, world-model overrides, make_rollout keywords)
+    variants = ([("base", "", None, None, None)]
+                + [(lbl, "", path, None, None) for lbl, path in parse_pairs(args.tree, "tree")]
+                + [(lbl, "", None, parse_overrides(spec), None) for lbl, spec in parse_pairs(args.wm, "wm")]
+                + [(lbl, "", None, None, parse_overrides(spec, "rollout"))
+                   for lbl, spec in parse_pairs(args.rollout, "rollout")]
+                + [(lbl, flags, None, None, None) for lbl, flags in parse_pairs(args.variant, "variant")])
+    if args.rollout and args.workload != "plan":
+        raise SystemExit("--rollout: make_rollout keywords apply to --workload plan only")
+    for label, _, path, _, _ in variants:
         if path is not None and not os.path.isdir(os.path.join(path, "chronodreamer_jax")):
             raise SystemExit(f"--tree {label}={path}: no chronodreamer_jax package in {path}")
     if args.base_again:
-        variants.append(("base (again)", "", None, None))
+        variants.append(("base (again)", "", None, None, None))
     env_flags = os.environ.get("XLA_FLAGS", "")
     result = {"workload": args.workload, "env_xla_flags": env_flags, "rows": []}
     with tempfile.TemporaryDirectory(prefix="xla_sweep_") as scratch:  # the children's outputs (MBs each)
@@ -166,8 +174,9 @@ def sweep(args) -> dict:
 def _run_variants(args, variants: list, result: dict, scratch: str, env_flags: str) -> dict:
     outputs = {}
     deadline = time.monotonic() + args.until_s if args.until_s else None
-    for i, (label, flags, tree, overrides) in enumerate(variants):
-        row = {"label": label, "xla_flags": flags, "tree": tree, "wm_overrides": overrides}
+    for i, (label, flags, tree, overrides, rollout_kwargs) in enumerate(variants):
+        row = {"label": label, "xla_flags": flags, "tree": tree, "wm_overrides": overrides,
+               "rollout_kwargs": rollout_kwargs}
         left = deadline - time.monotonic() if deadline else None
         if left is not None and left < args.min_left_s:
             row["status"] = f"not run ({left:.0f} s left of --until-s)"
@@ -180,10 +189,12 @@ def _run_variants(args, variants: list, result: dict, scratch: str, env_flags: s
         cmd += (["--decode-cache", args.decode_cache] if args.decode_cache else []) + (["--smoke"] if args.smoke else [])
         cmd += ["--child-tree", tree] if tree else []
         cmd += ["--child-wm", json.dumps(overrides)] if overrides else []
+        cmd += ["--child-rollout", json.dumps(rollout_kwargs)] if rollout_kwargs else []
         env = dict(os.environ, XLA_FLAGS=" ".join(f for f in (env_flags, flags) if f))
         timeout = args.child_timeout_s if left is None else max(1.0, min(args.child_timeout_s, left - 5))
         print(f"\n== {label}: XLA_FLAGS={env['XLA_FLAGS']!r}{f' tree={tree}' if tree else ''}"
-              f"{f' world model {overrides}' if overrides else ''}", flush=True)
+              f"{f' world model {overrides}' if overrides else ''}"
+              f"{f' make_rollout {rollout_kwargs}' if rollout_kwargs else ''}", flush=True)
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
@@ -222,6 +233,9 @@ def main(argv=None):
     p.add_argument("--tree", action="append", help="LABEL=DIR holding another chronodreamer_jax (repeatable)")
     p.add_argument("--wm", action="append",
                    help="LABEL=field:value,... WorldModelConfig fields to replace (repeatable), e.g. g2=decode_frame_groups:2")
+    p.add_argument("--rollout", action="append",
+                   help="LABEL=keyword:value,... make_rollout keywords (plan workload; repeatable), "
+                        "e.g. args=weights_as_arguments:true")
     p.add_argument("--decode-cache", default=None, help="the world model's decode_cache (default: the config's)")
     p.add_argument("--train-batch", type=int, default=16)
     p.add_argument("--repeats", type=int, default=7, help="timed calls per variant; the median is reported")
@@ -238,13 +252,15 @@ def main(argv=None):
     p.add_argument("--child-npy", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-tree", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-wm", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child-rollout", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         if args.child_tree:  # before anything imports chronodreamer_jax
             sys.path.insert(0, os.path.abspath(args.child_tree))
         row = run_workload(args.child, args.child_npy, decode_cache=args.decode_cache, train_batch=args.train_batch,
                            repeats=args.repeats, smoke=args.smoke,
-                           wm_overrides=json.loads(args.child_wm) if args.child_wm else None)
+                           wm_overrides=json.loads(args.child_wm) if args.child_wm else None,
+                           rollout_kwargs=json.loads(args.child_rollout) if args.child_rollout else None)
         with open(args.child_out, "w") as f:
             json.dump(row, f)
         return row

@@ -93,12 +93,14 @@ def test_parse_wm_variants_reads_labels_and_typed_fields():
 
 
 def test_profile_gpu_saves_each_variant_before_the_next(tmp_path, monkeypatch):
-    """A call cut off mid-way (the device's time limit) keeps the variants measured before the cut."""
+    """A call cut off mid-way (the device's time limit) keeps the variants measured before the cut;
+    ``--weights-as-arguments`` reaches the rollout part as a ``make_rollout`` keyword."""
     import pytest
 
     import bench.profile_gpu as profile_gpu
 
-    def fake_rollout(smoke, variants, top_instances, hlo_dir, overrides, label):
+    def fake_rollout(smoke, variants, top_instances, hlo_dir, overrides, label, rollout_kwargs=None):
+        assert rollout_kwargs == {"weights_as_arguments": True}
         if label == "pallas":
             # What the written file holds when the second variant starts.
             saved = json.load(open(tmp_path / "profile.json"))
@@ -109,7 +111,7 @@ def test_profile_gpu_saves_each_variant_before_the_next(tmp_path, monkeypatch):
     monkeypatch.setattr(profile_gpu, "part_rollout", fake_rollout)
     with pytest.raises(KeyboardInterrupt):
         profile_gpu.main(["--parts", "rollout", "--smoke", "--out", str(tmp_path),
-                          "--wm-variants", "base:;pallas:cached_temporal_impl=pallas"])
+                          "--wm-variants", "base:;pallas:cached_temporal_impl=pallas", "--weights-as-arguments"])
     saved = json.load(open(tmp_path / "profile.json"))
     assert saved == {"rollout": [{"label": "base", "overrides": {}, "plan_step_ms": 1.0}]}
 
@@ -222,6 +224,23 @@ def test_xla_flag_sweep_runs_each_variant_in_its_own_process(tmp_path):
     assert rows["bogus"]["status"].startswith("failed") and "xla_no_such_flag_anywhere" in rows["bogus"]["status"]
     with open(tmp_path / "sweep.json") as f:
         assert [r["label"] for r in json.load(f)["rows"]] == ["base", "g2", "bogus"]
+
+
+def test_xla_flag_sweep_passes_make_rollout_keywords_to_the_plan_workload(tmp_path):
+    """``--rollout LABEL=keyword:value``: the plan workload's rollout built with the weights as
+    arguments gives the baseline's splats (difference 0); other workloads refuse the option."""
+    import pytest
+
+    from bench.xla_flag_sweep import main
+
+    with pytest.raises(SystemExit, match="plan only"):
+        main(["--workload", "train", "--smoke", "--rollout", "args=weights_as_arguments:true"])
+    result = main(["--workload", "plan", "--smoke", "--repeats", "1", "--no-base-again",
+                   "--rollout", "args=weights_as_arguments:true", "--out", str(tmp_path)])
+    rows = {r["label"]: r for r in result["rows"]}
+    assert rows["base"]["status"] == "ok" and rows["args"]["status"] == "ok", rows
+    assert rows["args"]["rollout_kwargs"] == {"weights_as_arguments": True}
+    assert rows["args"]["max_abs_splat_diff"] == 0.0 and rows["args"]["rollout_ms"] > 0
 
 
 def test_bench_ffn_times_both_forms_and_checks_them(tmp_path):

@@ -152,3 +152,34 @@ def test_rollout_compiler_options_reach_its_compile():
     bad, _ = make_rollout(models, num_frames=2, compiler_options={"xla_gpu_enable_command_bufer": "FUSION"})
     with pytest.raises(Exception, match="xla_gpu_enable_command_bufer"):
         bad(*args)
+
+
+def test_rollout_with_the_weights_as_arguments_equals_the_baked_one():
+    """``weights_as_arguments=True``: the same outputs as the default (weights baked in as
+    constants); the compiled program takes the parameters as arguments (no weight constants), so
+    new weights of the same shapes run through the same compile, with their own outputs."""
+    models = _models()
+    baked, encode_history = make_rollout(models, num_frames=2, unmask_mode="greedy")
+    bound, _ = make_rollout(models, num_frames=2, unmask_mode="greedy", weights_as_arguments=True)
+    rng = np.random.default_rng(5)
+    args = (jax.random.PRNGKey(1), encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)),
+            jnp.zeros((2, 4)), jnp.zeros((2, 3)), jnp.asarray(rng.uniform(-1, 1, (3, 2, 3)), jnp.float32))
+    for a, b in zip(bound(*args), baked(*args)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    n_leaves = len(jax.tree_util.tree_leaves((models.wm_params, models.tok_params)))
+
+    def main_args(fn):
+        text = fn.lower(*args).as_text()
+        return next(line for line in text.splitlines() if "func.func public @main" in line).count("%arg")
+
+    # (jit drops the parameters the program never reads: the tokenizer's encoder, for one)
+    assert main_args(baked) <= len(args) and len(args) + n_leaves // 2 < main_args(bound) <= len(args) + n_leaves
+    # Other weights, the same shapes: the bound rollout's compile serves them.
+    other = jax.tree_util.tree_map(lambda a: a * 1.1, models.wm_params)
+    swapped = RolloutModels(other, models.wm_cfg, models.tok_params, models.tok_cfg)
+    again, _ = make_rollout(swapped, num_frames=2, unmask_mode="greedy", weights_as_arguments=True)
+    again.fn = bound.fn  # one jitted function, two sets of weights
+    reference, _ = make_rollout(swapped, num_frames=2, unmask_mode="greedy")
+    for a, b in zip(again(*args), reference(*args)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert bound._cache_size() == 1

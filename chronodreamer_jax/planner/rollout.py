@@ -42,8 +42,26 @@ class RolloutModels:
         return id(self)
 
 
+class _WeightsBound:
+    """A jitted ``fn(wm_params, tok_params, *args)`` called as ``fn(*args)`` with the weights bound;
+    ``lower`` compiles ahead as jit's does."""
+
+    def __init__(self, fn, *weights):
+        self.fn, self.weights = fn, weights
+
+    def __call__(self, *args):
+        return self.fn(*self.weights, *args)
+
+    def lower(self, *args):
+        return self.fn.lower(*self.weights, *args)
+
+    def _cache_size(self):
+        return self.fn._cache_size()
+
+
 def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int = 2, temperature: float = 0.0,
-                 unmask_mode: str = "random", decode_rgb: bool = True, compiler_options: dict | None = None):
+                 unmask_mode: str = "random", decode_rgb: bool = True, compiler_options: dict | None = None,
+                 weights_as_arguments: bool = False):
     """A jitted ``rollout(key, history_tokens (T_h,S), history_joints (T_h,J), history_actions (T_h,A),
     candidates (N,T_f,A), history_contact_tokens (T_h,S) = None) -> (pred_rgb (N,T_f,H,W,3), pred_splat
     (N,T_f,H,W,3), pred_joints (N,T_f,J))`` with images in ``[0, 1]``, plus ``encode_history(frames
@@ -60,15 +78,20 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     the contact and oracle judges never look at the predicted RGB, and its decoding is half of the
     tokenizer's share of the call (the VLM judge needs it: see ``judge_needs_rgb``).
     ``compiler_options``: XLA options for the rollout's compile only (``jax.jit``'s), e.g.
-    :data:`GPU_COMMAND_BUFFERS`; an unknown option or value raises at the first call."""
+    :data:`GPU_COMMAND_BUFFERS`; an unknown option or value raises at the first call.
+
+    ``weights_as_arguments``: pass the two models' parameters to the compiled program as arguments
+    instead of baking them in as constants (the default). The same outputs; the program then serves
+    any parameters of the same shapes. It is here to be measured: in a GPU profile of the planner's
+    rollout the constant weights are sliced out layer by layer (``memcpy32_post``, 3,291 copies and
+    ~9.5 ms of a 156 ms call on an H100), and slices of arguments may be read in place instead."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
 
-    @functools.partial(jax.jit, compiler_options=compiler_options)
-    def rollout(key, history_tokens_HS, history_joints_HJ, history_actions_HA, candidates_NFA,
-                history_contact_tokens_HS=None):
+    def rollout_with(wm_params, tok_params, key, history_tokens_HS, history_joints_HJ, history_actions_HA,
+                     candidates_NFA, history_contact_tokens_HS=None):
         # (None or not is part of the jit signature: this check runs while tracing.)
         if cfg.contact_input and history_contact_tokens_HS is None:
             raise ValueError("the world model has contact_input=True: rollout needs history_contact_tokens "
@@ -86,7 +109,7 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
         shared = all(jnp.ndim(x) == 2 for x in hist)
         actions = jnp.concatenate([jnp.broadcast_to(history_actions_HA, (n, t_h, cfg.action_dim)),
                                    candidates_NFA], axis=1)
-        out = wm.generate(models.wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
+        out = wm.generate(wm_params, cfg, jnp.broadcast_to(history_tokens_HS, (n, t_h, cfg.S)),
                           jnp.broadcast_to(history_joints_HJ, (n, t_h, cfg.num_joints)), actions, key,
                           num_frames=num_frames, maskgit_steps=maskgit_steps, temperature=temperature,
                           unmask_mode=unmask_mode, cached=True,
@@ -94,13 +117,19 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
                           if cfg.contact_input else None,  # a contact-blind model reads none
                           shared_prompt=True if shared else "auto")  # one history: prefilled once, not N times
         flat = n * num_frames
-        splat = tok.decode(models.tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
+        splat = tok.decode(tok_params, models.tok_cfg, out["contact_tokens"].reshape(flat, side, side))
         shape = (n, num_frames) + splat.shape[1:]
         rgb = None
         if decode_rgb:
-            rgb = tok.decode(models.tok_params, models.tok_cfg,
-                             out["video_tokens"].reshape(flat, side, side)).reshape(shape)
+            rgb = tok.decode(tok_params, models.tok_cfg, out["video_tokens"].reshape(flat, side, side)).reshape(shape)
         return rgb, splat.reshape(shape), out["joints"]
+
+    if weights_as_arguments:
+        rollout = _WeightsBound(jax.jit(rollout_with, compiler_options=compiler_options), models.wm_params,
+                                models.tok_params)
+    else:
+        rollout = jax.jit(functools.partial(rollout_with, models.wm_params, models.tok_params),
+                          compiler_options=compiler_options)
 
     @jax.jit
     def encode_history(frames_HHW3):
