@@ -663,6 +663,88 @@ def test_rational_erf_is_xlas_erf():
     assert float(rational_erf(jnp.float32(0.0))) == 0.0 and float(rational_erf(jnp.float32(9.0))) == pytest.approx(1.0)
 
 
+def _assert_generate_equals_the_default(params, cfg, seed):
+    """generate with ``cfg`` (a decoding variant of CFG) against CFG: the same tokens, joints and
+    logits within 1e-5 (fp32), for one key. Returns the prompt and generate's keywords."""
+    video, joints, actions = _prompt(CFG, B=2, Th=2, Tf=2, seed=seed)
+    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, return_logits=True)
+    ref = generate(params, CFG, video, joints, actions, jax.random.key(seed), **kw)
+    got = generate(params, cfg, video, joints, actions, jax.random.key(seed), **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+    for name in ("joints", "video_logits", "contact_logits"):
+        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5, err_msg=name)
+    return video, joints, actions, kw
+
+
+def test_pallas_layer_norm_matches_numpy_with_and_without_the_residual():
+    """The Pallas LayerNorm (the interpreter here) against NumPy's float32 LayerNorm, with a last
+    block of rows past M; with a residual it returns the bf16-rounded sum and its norm; bf16 rows
+    equal lean_layer_norm's; bad shapes are refused."""
+    from chronodreamer_jax.model.transformer import lean_layer_norm, pallas_layer_norm
+
+    rng = np.random.default_rng(11)
+    M, D = 37, 32
+    x = (3 * rng.normal(size=(M, D)) + 1).astype(np.float32)
+    r = rng.normal(size=(M, D)).astype(np.float32)
+    g, b = (1 + 0.2 * rng.normal(size=D)).astype(np.float32), (0.2 * rng.normal(size=D)).astype(np.float32)
+
+    def ln(a):
+        return (a - a.mean(1, keepdims=True)) / np.sqrt(a.var(1, keepdims=True) + 1e-6) * g + b
+
+    y = pallas_layer_norm(jnp.asarray(x), jnp.asarray(g), jnp.asarray(b), rows=8)
+    assert y.shape == (M, D) and y.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(y), ln(x), atol=2e-5, rtol=0)
+    total, y2 = pallas_layer_norm(jnp.asarray(x), jnp.asarray(g), jnp.asarray(b), jnp.asarray(r), rows=8)
+    np.testing.assert_allclose(np.asarray(total), x + r, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(np.asarray(y2), ln(x + r), atol=2e-5, rtol=0)
+    xb, rb = jnp.asarray(x, jnp.bfloat16), jnp.asarray(r, jnp.bfloat16)
+    total_b, y_b = pallas_layer_norm(xb, jnp.asarray(g), jnp.asarray(b), rb, rows=16)
+    assert total_b.dtype == y_b.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(np.asarray(total_b, np.float32), np.asarray(xb + rb, np.float32))
+    np.testing.assert_allclose(np.asarray(y_b, np.float32), np.asarray(lean_layer_norm(xb + rb, g, b), np.float32),
+                               atol=0.02, rtol=0.01)
+    with pytest.raises(ValueError, match="do not fit"):
+        pallas_layer_norm(jnp.asarray(x), jnp.asarray(g[:8]), jnp.asarray(b))
+    with pytest.raises(ValueError, match="power of two"):
+        pallas_layer_norm(jnp.asarray(x[:, :24]), jnp.asarray(g[:24]), jnp.asarray(b[:24]))
+
+
+def test_pallas_layer_norm_lowers_to_triton_at_the_paper_shapes():
+    """The planner's 2-frame pass: (16,400, 256) rows with and without the residual, and the
+    QK-norms' (131,200, 32) rows, each one Triton kernel."""
+    from chronodreamer_jax.model.transformer import pallas_layer_norm
+
+    S, bf, f = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
+    for m, d, residual in ((16 * 1025, 256, False), (16 * 1025, 256, True), (16 * 1025 * 8, 32, False)):
+        fn = jax.jit(lambda x, g, b, r=None: pallas_layer_norm(x, g, b, r, interpret=False))
+        args = [S((m, d), bf), S((d,), f), S((d,), f)] + ([S((m, d), bf)] if residual else [])
+        text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "layer_norm" in text
+
+
+@pytest.mark.parametrize("ffn_impl", ["xla", "pallas"])
+def test_generate_with_the_pallas_norms_equals_the_default(params, ffn_impl):
+    """``norm_impl="pallas"``: the same tokens and joints as XLA's norms, logits within 1e-5
+    (fp32), alone and beside the fused FFN (which then normalises itself); the kernels are in
+    generate's program and not in training's; an unknown impl is refused."""
+    cfg = CFG.replace(norm_impl="pallas", ffn_impl=ffn_impl)
+    video, joints, actions, kw = _assert_generate_equals_the_default(params, cfg, seed=9)
+    def kernels(c):  # the Pallas LayerNorms in generate's program: spatial, 2 + 2 QK-norms, FFN
+        text = str(jax.make_jaxpr(lambda p: generate(p, c, video, joints, actions, jax.random.key(0), **kw))(params))
+        return text.count("name=layer_norm")
+
+    assert kernels(CFG) == 0 and kernels(cfg) >= (6 if ffn_impl == "xla" else 5)
+    from chronodreamer_jax.model import loss_fn  # training runs XLA's norms (the kernels have no VJP)
+    batch = {"video_tokens": jnp.asarray(np.concatenate([video, video], 1)), "actions": jnp.asarray(actions),
+             "joints": jnp.asarray(np.concatenate([joints, joints], 1))}
+    batch["contact_tokens"] = batch["video_tokens"]
+    grad_text = str(jax.make_jaxpr(jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(0))[0]))(params))
+    assert "pallas_call" not in grad_text
+    with pytest.raises(ValueError, match="norm_impl must be one of"):
+        CFG.replace(norm_impl="triton")
+
+
 def test_pallas_fused_ffn_matches_the_blocks_ffn_and_refuses_bad_shapes():
     """The fused kernel (Pallas' interpreter here) against a NumPy float32 evaluation of
     x + W_out^T gelu(W_in^T LayerNorm(x) + b_in) + b_out, with a last block of rows past M
@@ -705,14 +787,7 @@ def test_generate_with_the_fused_ffn_equals_the_default(params):
     """``ffn_impl="pallas"``: the same tokens and joints as the XLA form, logits within 1e-5 (fp32);
     training ignores it (the kernel has no VJP); an unknown impl is refused."""
     cfg = CFG.replace(ffn_impl="pallas")
-    video, joints, actions = _prompt(CFG, B=2, Th=2, Tf=2, seed=8)
-    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, return_logits=True)
-    ref = generate(params, CFG, video, joints, actions, jax.random.key(2), **kw)
-    got = generate(params, cfg, video, joints, actions, jax.random.key(2), **kw)
-    for name in ("video_tokens", "contact_tokens"):
-        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
-    for name in ("joints", "video_logits"):
-        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5)
+    video, joints, actions, _ = _assert_generate_equals_the_default(params, cfg, seed=8)
     from chronodreamer_jax.model import loss_fn
     batch = {"video_tokens": jnp.asarray(np.concatenate([video, video], 1)), "actions": jnp.asarray(actions),
              "joints": jnp.asarray(np.concatenate([joints, joints], 1))}

@@ -16,6 +16,7 @@ _ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
 DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
 FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
+NORM_IMPLS = ("xla", "pallas")  # WorldModelConfig.norm_impl
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -94,6 +95,12 @@ class WorldModelConfig:
     # Measured slower: on an H200 the kernel took 250 us per layer of the planner's 1-frame pass
     # against XLA's 61 us, and the planning step went 152.0 -> 229.6 ms (bench/bench_ffn.py).
     ffn_impl: str = "xla"
+    # The blocks' LayerNorms and QK-norms in cached decoding: "xla" (a statistics reduction, an
+    # rsqrt and a normalising fusion each, as XLA splits them) or "pallas" (one Pallas/Triton
+    # kernel each, transformer.pallas_layer_norm; the FFN half's residual sum in the same kernel as
+    # its norm; needs the normalised widths powers of two; Pallas' interpreter on a CPU). The same
+    # function. Decoding only: training runs "xla". Not yet measured on a GPU (docs/benchmarks.md).
+    norm_impl: str = "xla"
     # Cached decoding's frame loop as this many consecutive scans (groups of frames), each reading
     # only the cache entries its frames can see (a static bound per group: a frame at time t sees
     # times < t). 1: one scan over every frame, reading every entry but the last (which no pass
@@ -231,6 +238,8 @@ class WorldModelConfig:
             bad(f"decode_cache must be one of {DECODE_CACHES}, got {self.decode_cache!r}")
         if self.ffn_impl not in FFN_IMPLS:
             bad(f"ffn_impl must be one of {FFN_IMPLS}, got {self.ffn_impl!r}")
+        if self.norm_impl not in NORM_IMPLS:
+            bad(f"norm_impl must be one of {NORM_IMPLS}, got {self.norm_impl!r}")
         if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:
             bad(f"decode_frame_groups must be an int >= 0 (0: auto), got {self.decode_frame_groups!r}")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:

@@ -544,6 +544,62 @@ def pallas_fused_ffn(x_MD, ln_scale_D, ln_bias_D, w_in_DF, b_in_F, w_out_FD, b_o
     )(x_MD, vec(ln_scale_D), vec(ln_bias_D), w_in_DF, vec(b_in_F), w_out_FD, vec(b_out_D))
 
 
+PALLAS_NORM_ROWS = 32  # rows per program of the Pallas LayerNorm
+PALLAS_NORM_WARPS = 4
+
+
+def pallas_layer_norm(x_MD, scale_D, bias_D, residual_MD=None, *, out_dtype=None, rows: int = PALLAS_NORM_ROWS,
+                      warps: int = PALLAS_NORM_WARPS, interpret: bool | None = None):
+    """LayerNorm over the last axis of rows (M, D) as one Pallas/Triton kernel, forward only.
+
+    The function of :func:`lean_layer_norm` (float32 statistics, the fast variance). XLA splits a
+    LayerNorm into a statistics reduction, an rsqrt and a normalising fusion: in an H100 profile of
+    the planner's rollout the block's LayerNorms and QK-norms took ~11 kernels and ~57 us per
+    layer-pass (23 of 156 ms). One program normalises ``rows`` rows held in registers.
+    ``residual_MD``: also add it first, in x's dtype as XLA's ``x + residual`` rounds, and return
+    ``(x + residual, LayerNorm(x + residual))``: the FFN half's residual sum and its norm in one
+    kernel. The last block's rows past M are clamped to row M-1, so M needs no padding. D and
+    ``rows`` must be powers of two (Triton's block shapes). Output in ``out_dtype`` (x's by
+    default). On a CPU it runs in Pallas' interpreter (tests)."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pl_triton
+
+    M, D = x_MD.shape
+    if scale_D.shape != (D,) or bias_D.shape != (D,) or (residual_MD is not None and residual_MD.shape != x_MD.shape):
+        raise ValueError(f"pallas LayerNorm: rows {x_MD.shape}, scale {scale_D.shape}, bias {bias_D.shape}"
+                         f"{'' if residual_MD is None else f', residual {residual_MD.shape}'} do not fit")
+    for name, n in (("the normalised axis", D), ("rows", rows)):
+        if n < 1 or n & (n - 1):
+            raise ValueError(f"pallas LayerNorm needs {name} a power of two, got {n}; use norm_impl='xla'")
+    out_dtype = x_MD.dtype if out_dtype is None else out_dtype
+    add = residual_MD is not None
+
+    def kernel(*refs):
+        x_ref, refs = refs[0], refs[1:]
+        if add:
+            r_ref, refs = refs[0], refs[1:]
+        g_ref, b_ref, y_ref = refs[:3]
+        row = jnp.minimum(pl.program_id(0) * rows + jnp.arange(rows, dtype=jnp.int32), M - 1)
+        x = x_ref[row, :]
+        if add:
+            x = (x.astype(f32) + r_ref[row, :].astype(f32)).astype(x_MD.dtype)
+            refs[3][row, :] = x
+        x = x.astype(f32)
+        mean = jnp.mean(x, axis=1, keepdims=True)
+        var = jnp.maximum(jnp.mean(x * x, axis=1, keepdims=True) - mean * mean, 0.0)
+        y_ref[row, :] = ((x - mean) * jax.lax.rsqrt(var + _LN_EPS) * g_ref[...] + b_ref[...]).astype(y_ref.dtype)
+
+    vec = lambda a: a.astype(f32).reshape(1, -1)  # noqa: E731 - (1, D): 2-D blocks for Triton
+    out_shape = [jax.ShapeDtypeStruct(x_MD.shape, out_dtype)] + ([jax.ShapeDtypeStruct(x_MD.shape, x_MD.dtype)]
+                                                                 if add else [])
+    outs = pl.pallas_call(
+        kernel, out_shape=out_shape, grid=(pl.cdiv(M, rows),),
+        interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
+        compiler_params=pl_triton.CompilerParams(num_warps=warps), name="layer_norm",
+    )(*([x_MD] + ([residual_MD] if add else []) + [vec(scale_D), vec(bias_D)]))
+    return (outs[1], outs[0]) if add else outs[0]
+
+
 class LeanLayerNorm(nn.Module):
     """``nn.LayerNorm``'s parameters (``scale``, ``bias``) and function, through :func:`lean_layer_norm`."""
 
@@ -611,30 +667,46 @@ class STBlock(nn.Module):
         self.ffn_dropout = nn.Dropout(cfg.dropout)
         del H, d
 
-    def _qkv(self, x, proj, q_norm, k_norm):
+    def _norm(self, norm, x, decoding: bool = False, residual=None):
+        """``norm(x)`` (or, with ``residual``, ``(x + residual, norm(x + residual))``); in decoding with
+        ``norm_impl="pallas"`` through :func:`pallas_layer_norm`, over the same parameters."""
+        if decoding and self.cfg.norm_impl == "pallas":
+            p, shape, dt = norm.variables["params"], x.shape, self.cfg.compute_dtype
+            rows = lambda a: a.astype(dt).reshape(-1, shape[-1])  # noqa: E731
+            out = pallas_layer_norm(rows(x), p["scale"], p["bias"], None if residual is None else rows(residual))
+            if residual is None:
+                return out.reshape(shape)
+            return out[0].reshape(shape), out[1].reshape(shape)
+        if residual is None:
+            return norm(x)
+        x = x + residual
+        return x, norm(x)
+
+    def _qkv(self, x, proj, q_norm, k_norm, decoding: bool = False):
         cfg = self.cfg
         q, k, v = proj(x)
         if cfg.qk_norm:
-            q, k = q_norm(q), k_norm(k)
+            q, k = self._norm(q_norm, q, decoding), self._norm(k_norm, k, decoding)
         return q, k, v
 
-    def _spatial(self, x_BTPD):
+    def _spatial(self, x_BTPD, decoding: bool = False):
         cfg = self.cfg
         B, T, P, D = x_BTPD.shape
-        h_NPD = self.spatial_norm(x_BTPD.reshape(B * T, P, D))
+        h_NPD = self._norm(self.spatial_norm, x_BTPD.reshape(B * T, P, D), decoding)
         q, k, v = self._qkv(h_NPD, self.spatial_qkv,
-                            *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)))
+                            *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)), decoding)
         o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl,
                                        pad_multiple=cfg.attn_pad_multiple)
         return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
 
-    def _temporal_qkv(self, x_BTPD):
+    def _temporal_qkv(self, x_BTPD, decoding: bool = False):
         cfg = self.cfg
-        h = self.temporal_norm(x_BTPD) if cfg.temporal_prenorm else x_BTPD
+        h = self._norm(self.temporal_norm, x_BTPD, decoding) if cfg.temporal_prenorm else x_BTPD
         return self._qkv(h, self.temporal_qkv,
-                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)))
+                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)), decoding)
 
-    def _ffn(self, x_BTPD, train: bool, decoding: bool = False):
+    def _ffn(self, x_BTPD, train: bool, decoding: bool = False, normed=None):
+        """``x + FFN(Norm(x))``; ``normed``: Norm(x) when the caller has it already."""
         if decoding and self.cfg.ffn_impl == "pallas":  # forward only: the kernel has no VJP
             norm, w_in, w_out = (self.ffn_norm.variables["params"], self.ffn_in.variables["params"],
                                  self.ffn_out.variables["params"])
@@ -643,7 +715,7 @@ class STBlock(nn.Module):
                                    w_in["bias"], w_out["kernel"], w_out["bias"])
             return out.reshape(shape)
         gelu = lean_gelu if self.cfg.lean_activations else functools.partial(nn.gelu, approximate=False)
-        h = gelu(self.ffn_in(self.ffn_norm(x_BTPD)))
+        h = gelu(self.ffn_in(self.ffn_norm(x_BTPD) if normed is None else normed))
         h = self.ffn_dropout(h, deterministic=not train)
         return x_BTPD + self.ffn_out(h)
 
@@ -680,8 +752,8 @@ class STBlock(nn.Module):
         """
         cfg = self.cfg
         B, C, P, D = x_BCPD.shape
-        x_BCPD = self._spatial(x_BCPD)
-        q, k, v = self._temporal_qkv(x_BCPD)
+        x_BCPD = self._spatial(x_BCPD, decoding=True)
+        q, k, v = self._temporal_qkv(x_BCPD, decoding=True)
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
                                           impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
@@ -690,8 +762,11 @@ class STBlock(nn.Module):
             raise ValueError("the pallas cached temporal attention takes no separate prompt cache")
         else:
             o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale)
-        x_BCPD = x_BCPD + self.temporal_out(o.reshape(B, C, P, D))
-        return self._ffn(x_BCPD, False, decoding=True), (k, v)
+        delta = self.temporal_out(o.reshape(B, C, P, D))
+        if cfg.norm_impl == "pallas" and cfg.ffn_impl != "pallas":  # the residual sum and its norm: one kernel
+            x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
+            return self._ffn(x_BCPD, False, decoding=True, normed=normed), (k, v)
+        return self._ffn(x_BCPD + delta, False, decoding=True), (k, v)
 
 
 def _grid_shift(values_BTSC):
