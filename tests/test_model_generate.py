@@ -433,7 +433,7 @@ def test_decode_chunk_heads_from_gives_the_later_frames_outputs_of_the_whole_chu
         np.testing.assert_array_equal(np.asarray(kv_first[name]), np.asarray(kv_full[name][:, :, :1]))
     for out in (first, none):
         np.testing.assert_array_equal(np.asarray(out["video_logits"]), np.asarray(later["video_logits"]))
-    for bad in (3, -1, 1.0):
+    for bad in (3, -1, 1.0, True):
         with pytest.raises(ValueError, match="kv_frames"):
             tr.decode_chunk(*args, **kw, kv_frames=bad)
 

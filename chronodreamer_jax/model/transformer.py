@@ -763,7 +763,7 @@ class STBlock(nn.Module):
         else:
             o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale)
         delta = self.temporal_out(o.reshape(B, C, P, D))
-        if cfg.norm_impl == "pallas" and cfg.ffn_impl != "pallas":  # the residual sum and its norm: one kernel
+        if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
             return self._ffn(x_BCPD, False, decoding=True, normed=normed), (k, v)
         return self._ffn(x_BCPD + delta, False, decoding=True), (k, v)
@@ -1332,7 +1332,7 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
         raise ValueError("cached_temporal_impl='pallas' takes no separate prompt cache (init_cache's prompt_kv)")
 
     C = video_tokens_BCS.shape[1]
-    if kv_frames is not None and not (isinstance(kv_frames, int) and 0 <= kv_frames <= C):
+    if kv_frames is not None and not (type(kv_frames) is int and 0 <= kv_frames <= C):
         raise ValueError(f"decode_chunk: kv_frames must be a static int in [0, {C}] or None, got {kv_frames!r}")
 
     def body(p, x, kv, layer):
