@@ -92,6 +92,39 @@ def hlo_op_of_kernel(kernel: str, hlo_text: str):
     return re.sub(r"\{[^}]*\}$", "", found.group(1)), found.group(2).split("eval_jaxpr/")[-1]
 
 
+# What a rollout kernel runs, by its library kernel's name or its HLO op's name (``op_name``
+# metadata): the first rule that matches names it. The thirty-fifth session's H100 table
+# (docs/benchmarks.md) was made with these rules.
+OP_CATEGORIES = (
+    ("spatial attention (cuDNN flash)", lambda kernel, op: "sdpa" in kernel or "flash" in kernel),
+    ("copies (memcpy)", lambda kernel, op: kernel.startswith("memcpy") or kernel.startswith("Memcpy")),
+    ("tokenizer decoder", lambda kernel, op: "fprop_implicit" in kernel or "Tokenizer.decode" in op),
+    ("GEMMs (cuBLAS)", lambda kernel, op: kernel.startswith("nvjet") or "cublas" in kernel.lower()),
+    ("GEMMs (Triton fusions)", lambda kernel, op: kernel.startswith("gemm_fusion")),
+    ("QK-norms", lambda kernel, op: "q_norm" in op or "k_norm" in op),
+    ("LayerNorms", lambda kernel, op: "spatial_norm" in op or "ffn_norm" in op or "temporal_norm" in op),
+    ("GELU", lambda kernel, op: "_ffn/convert" in op),
+    ("cache writes", lambda kernel, op: "dynamic_update_slice" in op),
+    ("residual adds", lambda kernel, op: op.endswith("/add")),
+    ("cached temporal attention", lambda kernel, op: "STBlock.decode/" in op),
+)
+
+
+def ops_table(instances, instance_ops) -> list:
+    """Kernel instances ``[(name, ms, count, share), ...]`` grouped by what they run
+    (:data:`OP_CATEGORIES`, applied to each kernel's name and its HLO op's name from
+    ``instance_ops``: {name: (shape, op_name) or None}); the rest by op name, or by kernel name
+    without one. Returns ``[(what, ms, count)]``, costliest first."""
+    ms, count = collections.Counter(), collections.Counter()
+    for name, t, n, _ in instances:
+        found = instance_ops.get(name)
+        op = found[1] if found else ""
+        what = next((label for label, rule in OP_CATEGORIES if rule(name, op)), op or name)
+        ms[what] += t
+        count[what] += n
+    return [(what, round(ms[what], 4), count[what]) for what, _ in ms.most_common()]
+
+
 def write_hlo(path: str, hlo_text: str) -> str:
     """A compiled program's optimized HLO text (``jax.stages.Compiled.as_text()``) gzipped into
     ``path``; returns ``path``. The text maps the kernel instances of :func:`kernel_table` to their ops."""
@@ -252,6 +285,12 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
                 for n, op in row["instance_ops"].items():
                     if op:
                         print(f"  {n[:40]:40s} {op[0][:36]:36s} {op[1][-70:]}")
+                row["ops"] = ops_table(row["instances"], row["instance_ops"])
+                covered = sum(ms for _, ms, _ in row["ops"])
+                print(f"\nby what the kernels run ({covered:.2f} of {row['device_ms']} ms: raise --instances "
+                      f"to cover them all)")
+                for what, ms, n in row["ops"][:20]:
+                    print(f"  {what[:60]:60s} {ms:9.3f} {n:8.0f}")
             profiles.append(row)
         except Exception as exc:  # noqa: BLE001 - a variant that fails to compile must not cost the others
             print(f"\n== {label}: failed: {type(exc).__name__}: {str(exc)[:300]}")

@@ -92,6 +92,49 @@ def test_parse_wm_variants_reads_labels_and_typed_fields():
         parse_wm_variants("x:lean_activations=3")
 
 
+def test_ops_table_groups_kernel_instances_by_what_they_run():
+    """ops_table: library kernels by name, fusions by their HLO op's name (first matching rule),
+    the rest under their op or kernel name; totals and counts summed, costliest first."""
+    from bench.profile_gpu import ops_table
+
+    instances = [
+        ("cudnn_generated_fort_native_sdpa_sm90_flash_fprop_kernel0_0", 30.0, 400.0, 0.2),
+        ("memcpy32_post", 9.0, 3000.0, 0.06),
+        ("input_reduce_fusion_6", 1.2, 192.0, 0.01),
+        ("loop_add_convert_fusion_1", 2.0, 192.0, 0.01),
+        ("input_reduce_fusion_4", 4.5, 192.0, 0.03),
+        ("loop_convert_fusion_4", 5.0, 192.0, 0.03),
+        ("gemm_fusion_dot_702", 3.0, 384.0, 0.02),
+        ("nvjet_sm90_tst_128x128", 3.0, 192.0, 0.02),
+        ("loop_add_fusion_5", 3.5, 384.0, 0.02),
+        ("input_reduce_fusion_8", 1.0, 192.0, 0.01),
+        ("loop_iota_fusion", 0.1, 1.0, 0.0),
+        ("mystery_kernel", 0.2, 2.0, 0.0),
+    ]
+    qkv = "STBlock.decode/STBlock._spatial/STBlock._qkv/"
+    ops = {
+        "input_reduce_fusion_6": ("(f32[16,1025,8])", qkv + "spatial_q_norm/reduce_sum"),
+        "loop_add_convert_fusion_1": ("bf16[16,1025,8,32]", qkv + "spatial_k_norm/convert"),
+        "input_reduce_fusion_4": ("f32[8,2,1025,8,7]", "STBlock.decode/reduce_sum"),
+        "loop_convert_fusion_4": ("bf16[8,2,1025,1024]", "STBlock.decode/STBlock._ffn/convert_element_type"),
+        "gemm_fusion_dot_702": ("bf16[8200,768]", "STBlock.decode/STBlock._spatial/spatial_qkv/dot_general"),
+        "loop_add_fusion_5": ("bf16[8,2,1025,256]", "STBlock.decode/STBlock._spatial/add"),
+        "input_reduce_fusion_8": ("(f32[16,1025])", "STBlock.decode/STBlock._spatial/spatial_norm/reduce_sum"),
+        "loop_iota_fusion": ("s32[8]", "jit(rollout)/iota"),
+    }
+    table = {what: (ms, n) for what, ms, n in ops_table(instances, ops)}
+    assert table["spatial attention (cuDNN flash)"] == (30.0, 400.0)
+    assert table["copies (memcpy)"] == (9.0, 3000.0)
+    assert table["QK-norms"] == (3.2, 384.0)
+    assert table["cached temporal attention"] == (4.5, 192.0)
+    assert table["GELU"] == (5.0, 192.0) and table["LayerNorms"] == (1.0, 192.0)
+    assert table["GEMMs (Triton fusions)"] == (3.0, 384.0) and table["GEMMs (cuBLAS)"] == (3.0, 192.0)
+    assert table["residual adds"] == (3.5, 384.0)
+    assert table["jit(rollout)/iota"] == (0.1, 1.0) and table["mystery_kernel"] == (0.2, 2.0)
+    ordered = [ms for _, ms, _ in ops_table(instances, ops)]
+    assert ordered == sorted(ordered, reverse=True) and abs(sum(ordered) - sum(i[1] for i in instances)) < 1e-9
+
+
 def test_profile_gpu_saves_each_variant_before_the_next(tmp_path, monkeypatch):
     """A call cut off mid-way (the device's time limit) keeps the variants measured before the cut;
     ``--weights-as-arguments`` reaches the rollout part as a ``make_rollout`` keyword."""
