@@ -415,12 +415,17 @@ def lean_layer_norm(x, scale, bias):
     return _lean_ln_fwd(x, scale, bias)[0]
 
 
-def _lean_ln_fwd(x, scale, bias):
-    xf = x.astype(f32)
+def _normalize_f32(xf, scale, bias):
+    """LayerNorm of float32 rows over the last axis (the fast variance): ``(y, mean, rstd)``, all
+    float32. One definition for :func:`lean_layer_norm` and the Pallas kernels' norms."""
     mean = jnp.mean(xf, -1, keepdims=True)
     var = jnp.maximum(jnp.mean(xf * xf, -1, keepdims=True) - mean * mean, 0.0)
     rstd = jax.lax.rsqrt(var + _LN_EPS)
-    y = (xf - mean) * rstd * scale.astype(f32) + bias.astype(f32)
+    return (xf - mean) * rstd * scale.astype(f32) + bias.astype(f32), mean, rstd
+
+
+def _lean_ln_fwd(x, scale, bias):
+    y, mean, rstd = _normalize_f32(x.astype(f32), scale, bias)
     return y.astype(x.dtype), (x, mean, rstd, scale)
 
 
@@ -483,6 +488,11 @@ def rational_erf(x):
     return x * p / q
 
 
+def _pallas_row_vector(a):
+    """A (n,) vector as float32 (1, n): the Pallas kernels' 2-D blocks for Triton."""
+    return a.astype(f32).reshape(1, -1)
+
+
 PALLAS_FFN_BLOCKS = (64, 128)  # (rows per program, hidden units per inner step)
 PALLAS_FFN_WARPS = 4
 
@@ -517,14 +527,11 @@ def pallas_fused_ffn(x_MD, ln_scale_D, ln_bias_D, w_in_DF, b_in_F, w_out_FD, b_o
             raise ValueError(f"pallas fused FFN needs {name} a power of two, got {n}; use ffn_impl='xla'")
     step = min(step, F)
     mm = w_in_DF.dtype
-    vec = lambda a: a.astype(f32).reshape(1, -1)  # noqa: E731 - (1, n): 2-D blocks for Triton
 
     def kernel(x_ref, g_ref, beta_ref, w_in_ref, b_in_ref, w_out_ref, b_out_ref, o_ref):
         row = jnp.minimum(pl.program_id(0) * rows + jnp.arange(rows, dtype=jnp.int32), M - 1)
         x = x_ref[row, :].astype(f32)  # (R, D)
-        mean = jnp.mean(x, axis=1, keepdims=True)
-        var = jnp.maximum(jnp.mean(x * x, axis=1, keepdims=True) - mean * mean, 0.0)
-        xn = ((x - mean) * jax.lax.rsqrt(var + _LN_EPS) * g_ref[...] + beta_ref[...]).astype(mm)
+        xn = _normalize_f32(x, g_ref[...], beta_ref[...])[0].astype(mm)
         del x  # read again for the residual: the float32 rows would hold registers through the loop
         acc = jnp.zeros((rows, D), f32)
         for j in range(F // step):  # static: F / step matmul pairs
@@ -541,7 +548,8 @@ def pallas_fused_ffn(x_MD, ln_scale_D, ln_bias_D, w_in_DF, b_in_F, w_out_FD, b_o
         interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="fused_ffn",
-    )(x_MD, vec(ln_scale_D), vec(ln_bias_D), w_in_DF, vec(b_in_F), w_out_FD, vec(b_out_D))
+    )(x_MD, *map(_pallas_row_vector, (ln_scale_D, ln_bias_D)), w_in_DF, _pallas_row_vector(b_in_F), w_out_FD,
+      _pallas_row_vector(b_out_D))
 
 
 PALLAS_NORM_ROWS = 32  # rows per program of the Pallas LayerNorm
@@ -584,19 +592,15 @@ def pallas_layer_norm(x_MD, scale_D, bias_D, residual_MD=None, *, out_dtype=None
         if add:
             x = (x.astype(f32) + r_ref[row, :].astype(f32)).astype(x_MD.dtype)
             refs[3][row, :] = x
-        x = x.astype(f32)
-        mean = jnp.mean(x, axis=1, keepdims=True)
-        var = jnp.maximum(jnp.mean(x * x, axis=1, keepdims=True) - mean * mean, 0.0)
-        y_ref[row, :] = ((x - mean) * jax.lax.rsqrt(var + _LN_EPS) * g_ref[...] + b_ref[...]).astype(y_ref.dtype)
+        y_ref[row, :] = _normalize_f32(x.astype(f32), g_ref[...], b_ref[...])[0].astype(y_ref.dtype)
 
-    vec = lambda a: a.astype(f32).reshape(1, -1)  # noqa: E731 - (1, D): 2-D blocks for Triton
     out_shape = [jax.ShapeDtypeStruct(x_MD.shape, out_dtype)] + ([jax.ShapeDtypeStruct(x_MD.shape, x_MD.dtype)]
                                                                  if add else [])
     outs = pl.pallas_call(
         kernel, out_shape=out_shape, grid=(pl.cdiv(M, rows),),
         interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps), name="layer_norm",
-    )(*([x_MD] + ([residual_MD] if add else []) + [vec(scale_D), vec(bias_D)]))
+    )(*([x_MD] + ([residual_MD] if add else []) + [_pallas_row_vector(scale_D), _pallas_row_vector(bias_D)]))
     return (outs[1], outs[0]) if add else outs[0]
 
 
