@@ -160,7 +160,7 @@ def test_attention_implementations_agree(params):
     ref = apply(params, CFG, v, a, j)["video_logits"]
     for kw in (dict(spatial_attn_impl="einsum", temporal_attn_impl="xla"),
                dict(scan_layers=False, remat=True, spatial_attn_impl="xla", temporal_attn_impl="auto"),
-               dict(temporal_attn_impl="reduce")):
+               dict(temporal_attn_impl="reduce"), dict(scan_unroll=CFG.num_layers)):
         out = apply(params, CFG.replace(**kw), v, a, j)["video_logits"]
         np.testing.assert_allclose(out, ref, atol=1e-5, err_msg=str(kw))
 

@@ -594,6 +594,39 @@ def test_frame_groups_split_the_frames_into_consecutive_near_equal_groups():
         CFG.replace(decode_frame_groups=-1)
 
 
+def test_generate_with_the_layer_scan_unrolled_gives_the_same_tokens(params):
+    """``scan_unroll``: two layers per iteration of the layer scan (the tiny model's both) give
+    generate's tokens and joints, logits within 1e-5 (fp32); its jaxpr's layer scans carry the
+    unroll factor; 0 (the default) is 1 on the CPU; values outside [0, num_layers] are refused."""
+    from chronodreamer_jax.model.transformer import resolved_scan_unroll
+    from chronodreamer_jax.model.generate import _generate
+
+    v, j, a = _prompt(CFG, B=2, Th=2, Tf=2, seed=3)
+    kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, unmask_mode="random", return_logits=True)
+    unrolled = CFG.replace(scan_unroll=CFG.num_layers)
+    ref = generate(params, CFG, v, j, a, jax.random.key(2), **kw)
+    got = generate(params, unrolled, v, j, a, jax.random.key(2), **kw)
+    for name in ("video_tokens", "contact_tokens"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
+    for name in ("joints", "video_logits", "contact_logits"):
+        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-5, err_msg=name)
+
+    def unroll_factors(cfg):
+        text = str(jax.make_jaxpr(lambda *x: _generate(params, *x, None, cfg=cfg, cached=True, **kw))(
+            v, j, a, jax.random.key(2)))
+        return re.findall(r"unroll=(\d+)", text)
+
+    # The frame and MaskGIT scans keep unroll=1; the layer scans take the config's.
+    assert set(unroll_factors(CFG)) == {"1"}
+    assert unroll_factors(unrolled).count(str(CFG.num_layers)) == unroll_factors(CFG).count("1") - unroll_factors(
+        unrolled).count("1") > 0
+    assert CFG.scan_unroll == 0 and resolved_scan_unroll(CFG) == (1 if jax.default_backend() == "cpu" else 2)
+    assert resolved_scan_unroll(unrolled) == CFG.num_layers
+    for bad in (-1, CFG.num_layers + 1, 1.0, True):
+        with pytest.raises(ValueError, match="scan_unroll must be an int"):
+            CFG.replace(scan_unroll=bad)
+
+
 @pytest.mark.parametrize("impl", ["einsum", "reduce"])
 def test_cached_attention_reading_only_the_visible_entries_is_the_same(impl):
     """``visible``: the cache's entries from ``visible`` on are never read (NaN there changes

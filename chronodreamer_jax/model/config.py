@@ -99,7 +99,8 @@ class WorldModelConfig:
     # rsqrt and a normalising fusion each, as XLA splits them) or "pallas" (one Pallas/Triton
     # kernel each, transformer.pallas_layer_norm; the FFN half's residual sum in the same kernel as
     # its norm; needs the normalised widths powers of two; Pallas' interpreter on a CPU). The same
-    # function. Decoding only: training runs "xla". Not yet measured on a GPU (docs/benchmarks.md).
+    # function. Decoding only: training runs "xla". Measured no faster: an H100 planning step
+    # 159.8 -> 160.7 ms (docs/benchmarks.md, thirty-sixth session).
     norm_impl: str = "xla"
     # Cached decoding's frame loop as this many consecutive scans (groups of frames), each reading
     # only the cache entries its frames can see (a static bound per group: a frame at time t sees
@@ -115,6 +116,13 @@ class WorldModelConfig:
     # layer by layer), but compiled in 234 s instead of 36 s, and the planning step gained less
     # (160.0 -> 155.9 ms): the scan stays.
     scan_layers: bool = True
+    # With scan_layers: how many layers one iteration of the layer scan runs (lax.scan's unroll;
+    # 1 = one layer per iteration): fewer iterations, and XLA fuses across the layers inside one.
+    # The results are the same. 0 (auto): 4 on a GPU, 1 on the CPU (not measured there). On an
+    # H100, paper config (thirty-sixth session): the planning step 158.8 -> 154.5 ms (2, 4, 6, 8,
+    # 12 layers: -2.8, -2.7 to -4.5, -1.5, -2.4, +0.3%), compile 37 -> 40-52 s (12: 84 s; 24 did not
+    # compile in 180 s); generate at the peer's call 173.4 -> 167.8 ms; the train step 543 -> 540 ms.
+    scan_unroll: int = 0
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
     # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch
@@ -240,6 +248,8 @@ class WorldModelConfig:
             bad(f"ffn_impl must be one of {FFN_IMPLS}, got {self.ffn_impl!r}")
         if self.norm_impl not in NORM_IMPLS:
             bad(f"norm_impl must be one of {NORM_IMPLS}, got {self.norm_impl!r}")
+        if type(self.scan_unroll) is not int or not 0 <= self.scan_unroll <= self.num_layers:
+            bad(f"scan_unroll must be an int in [0, num_layers={self.num_layers}] (0: auto), got {self.scan_unroll!r}")
         if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:
             bad(f"decode_frame_groups must be an int >= 0 (0: auto), got {self.decode_frame_groups!r}")
         if not isinstance(self.attn_pad_multiple, int) or self.attn_pad_multiple < 0:

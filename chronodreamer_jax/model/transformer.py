@@ -355,6 +355,14 @@ def resolved_cached_temporal_impl(cfg) -> str:
     return _default_cached_temporal_impl() if impl == "auto" else impl
 
 
+def resolved_scan_unroll(cfg) -> int:
+    """``cfg.scan_unroll`` with 0 (auto) resolved for the default back end: 1 on a CPU, else 4
+    (at most ``num_layers``)."""
+    if cfg.scan_unroll:
+        return cfg.scan_unroll
+    return 1 if jax.default_backend() == "cpu" else min(4, cfg.num_layers)
+
+
 # ----------------------------------------------------------------------------- modules
 class Embedder(nn.Module):
     """Factorized token embedding + control token + learned positional embedding -> (B, T, P, D)."""
@@ -1180,7 +1188,7 @@ def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
         def scan_body(x, inp):
             p, extra, layer = inp
             return body(p, x, extra, layer)
-        return jax.lax.scan(scan_body, x, (blocks, xs_extra, layers))
+        return jax.lax.scan(scan_body, x, (blocks, xs_extra, layers), unroll=resolved_scan_unroll(cfg))
     ys = []
     for i in range(cfg.num_layers):
         take = lambda a: a[i]  # noqa: E731

@@ -82,9 +82,10 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
 
     ``weights_as_arguments``: pass the two models' parameters to the compiled program as arguments
     instead of baking them in as constants (the default). The same outputs; the program then serves
-    any parameters of the same shapes. It is here to be measured: in a GPU profile of the planner's
-    rollout the constant weights are sliced out layer by layer (``memcpy32_post``, 3,291 copies and
-    ~9.5 ms of a 156 ms call on an H100), and slices of arguments may be read in place instead."""
+    any parameters of the same shapes, and compiles faster (an H100: 32 against 40 s). Not the
+    default: on an H100 the planning step was 159.8 -> 161.9 ms, and the layer scan's per-layer
+    weight copies (``memcpy32_post``, ~3,300 per call) stay, since they are the scan's slices of
+    the stacked weights, constants or not (docs/benchmarks.md, thirty-sixth session)."""
     cfg = models.wm_cfg
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:

@@ -34,7 +34,7 @@ _MODEL_FIELDS_NONE = {
     "spatial_attn_impl": None, "attn_pad_multiple": None, "temporal_attn_impl": None,
     "temporal_prenorm": None, "init_std": None, "lean_activations": None,
     "tie_video_head": None, "temporal_identity_init": None, "zero_init_residual": None,
-    "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None,
+    "non_mlm_prob": None, "max_corruption_rate": None, "scan_layers": None, "scan_unroll": None,
     "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
     "factor_sizes": None, "copy_offsets": None, "copy_context": None,
     "copy_steps": None, "next_frame_prob": None, "step_prior": None, "step_prior_hidden": None,
