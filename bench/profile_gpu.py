@@ -99,6 +99,9 @@ OP_CATEGORIES = (
     ("spatial attention (cuDNN flash)", lambda kernel, op: "sdpa" in kernel or "flash" in kernel),
     ("copies (memcpy)", lambda kernel, op: kernel.startswith("memcpy") or kernel.startswith("Memcpy")),
     ("tokenizer decoder", lambda kernel, op: "fprop_implicit" in kernel or "Tokenizer.decode" in op),
+    # A layer scan of several layers per iteration copies each layer's weights out of the
+    # iteration's block with slice fusions; XLA names some after the dot they feed.
+    ("copies (slice fusions)", lambda kernel, op: kernel.startswith("loop_slice_fusion") or op.endswith("/slice")),
     ("GEMMs (cuBLAS)", lambda kernel, op: kernel.startswith("nvjet") or "cublas" in kernel.lower()),
     ("GEMMs (Triton fusions)", lambda kernel, op: kernel.startswith("gemm_fusion")),
     ("QK-norms", lambda kernel, op: "q_norm" in op or "k_norm" in op),

@@ -110,6 +110,8 @@ def test_ops_table_groups_kernel_instances_by_what_they_run():
         ("input_reduce_fusion_8", 1.0, 192.0, 0.01),
         ("loop_iota_fusion", 0.1, 1.0, 0.0),
         ("mystery_kernel", 0.2, 2.0, 0.0),
+        ("loop_slice_fusion_13", 0.5, 96.0, 0.0),  # a weight's slice, named after the dot it feeds
+        ("loop_slice_fusion_2", 0.25, 48.0, 0.0),
     ]
     qkv = "STBlock.decode/STBlock._spatial/STBlock._qkv/"
     ops = {
@@ -121,12 +123,15 @@ def test_ops_table_groups_kernel_instances_by_what_they_run():
         "loop_add_fusion_5": ("bf16[8,2,1025,256]", "STBlock.decode/STBlock._spatial/add"),
         "input_reduce_fusion_8": ("(f32[16,1025])", "STBlock.decode/STBlock._spatial/spatial_norm/reduce_sum"),
         "loop_iota_fusion": ("s32[8]", "jit(rollout)/iota"),
+        "loop_slice_fusion_13": ("bf16[1,1,256,1024]", "STBlock.decode/STBlock._ffn/ffn_in/dot_general"),
+        "loop_slice_fusion_2": ("bf16[1,1,256,256]", "jit(rollout)/while/body/slice"),
     }
     table = {what: (ms, n) for what, ms, n in ops_table(instances, ops)}
     assert table["spatial attention (cuDNN flash)"] == (30.0, 400.0)
     assert table["copies (memcpy)"] == (9.0, 3000.0)
     assert table["QK-norms"] == (3.2, 384.0)
     assert table["cached temporal attention"] == (4.5, 192.0)
+    assert table["copies (slice fusions)"] == (0.75, 144.0)
     assert table["GELU"] == (5.0, 192.0) and table["LayerNorms"] == (1.0, 192.0)
     assert table["GEMMs (Triton fusions)"] == (3.0, 384.0) and table["GEMMs (cuBLAS)"] == (3.0, 192.0)
     assert table["residual adds"] == (3.5, 384.0)
