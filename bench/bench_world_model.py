@@ -49,6 +49,7 @@ import optax
 import chronodreamer_jax
 from chronodreamer_jax.model import WorldModelConfig, count_params, generate, init, loss_fn, train_flops
 from chronodreamer_jax.model.config import DECODE_CACHES
+from chronodreamer_jax.model.transformer import resolved_scan_unroll
 
 
 def build_config(name: str, **overrides) -> WorldModelConfig:
@@ -334,7 +335,8 @@ def main(args) -> dict:
                            decode_cache=args.decode_cache)
         n_params = count_params(jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0)))
         result["num_params"] = n_params
-        print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}, "
+        unroll = f" x{resolved_scan_unroll(cfg)}" if cfg.scan_layers else ""
+        print(f"\nconfig {args.config} [{variant}, {cfg.dtype}, scan_layers={cfg.scan_layers}{unroll}, "
               f"remat={cfg.remat}{'/' + cfg.remat_policy if cfg.remat else ''}]: "
               f"{n_params:,} parameters (L={cfg.num_layers}, D={cfg.d_model}, T={cfg.T}, S={cfg.S})", flush=True)
         if not args.skip_train:
