@@ -617,9 +617,9 @@ def test_generate_with_the_layer_scan_unrolled_gives_the_same_tokens(params):
         return re.findall(r"unroll=(\d+)", text)
 
     # The frame and MaskGIT scans keep unroll=1; the layer scans take the config's.
-    assert set(unroll_factors(CFG)) == {"1"}
-    assert unroll_factors(unrolled).count(str(CFG.num_layers)) == unroll_factors(CFG).count("1") - unroll_factors(
-        unrolled).count("1") > 0
+    default, unrolled_factors = unroll_factors(CFG), unroll_factors(unrolled)
+    assert set(default) == {"1"}
+    assert unrolled_factors.count(str(CFG.num_layers)) == default.count("1") - unrolled_factors.count("1") > 0
     assert CFG.scan_unroll == 0 and resolved_scan_unroll(CFG) == (1 if jax.default_backend() == "cpu" else 2)
     assert resolved_scan_unroll(unrolled) == CFG.num_layers
     for bad in (-1, CFG.num_layers + 1, 1.0, True):
