@@ -280,10 +280,56 @@ def test_pallas_cached_attention_matches_the_einsum_form(C):
     ref = cached_temporal_attention(bf(q), bf(k), bf(v), bf(kc[1]), bf(vc[1]), 5, scale=0.4, impl="reduce")
     assert got.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(ref, np.float32), rtol=0, atol=1e-2)
-    with pytest.raises(ValueError, match="power of two"):
-        pallas_cached_temporal_attention(q, k, v, kc[:, :, :, :, :6], vc[:, :, :, :, :6], 0, 2, scale=0.4)
+    with pytest.raises(ValueError, match="rows a power of two"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, 2, scale=0.4, rows=3)
     with pytest.raises(ValueError, match="do not match"):
         pallas_cached_temporal_attention(q, k, v, kc[:, :1], vc[:, :1], 0, 2, scale=0.4)
+
+
+@pytest.mark.parametrize("C", [1, 2])
+@pytest.mark.parametrize("prompt_rows", [1, 2])
+def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, prompt_rows):
+    """The kernel with every layer's prompt keys/values held apart (batch 1 or B, Tp = 3 and a
+    cache of T = 5: neither a power of two) and with ``visible``: equal to the einsum form of
+    that layer, the entries past ``visible`` never read (NaN there changes nothing)."""
+    from chronodreamer_jax.model.transformer import cached_temporal_attention, pallas_cached_temporal_attention
+
+    rng = np.random.default_rng(20 + C + 3 * prompt_rows)
+    L, B, P, H, T, Tp, d = 2, 2, 9, 2, 5, 3, 4
+    normal = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
+    q, k, v = (normal(B, C, P, H, d) for _ in range(3))
+    kc, vc = normal(L, B, P, H, T, d), normal(L, B, P, H, T, d)
+    kp, vp = normal(L, prompt_rows, P, H, Tp, d), normal(L, prompt_rows, P, H, Tp, d)
+    for t0, layer, visible in ((Tp, 1, None), (Tp + 2, 0, None), (Tp + 2, 1, 2), (Tp + T - C, 0, T - C)):
+        ref = cached_temporal_attention(q, k, v, kc[layer], vc[layer], t0, scale=0.4, impl="einsum",
+                                        k_prompt_BPHTd=kp[layer], v_prompt_BPHTd=vp[layer])
+        hidden = lambda a: a if visible is None else a.at[..., visible:, :].set(jnp.nan)  # noqa: E731
+        for time in (t0, jnp.int32(t0)):  # a static t0 reads no entry at times >= t0; a traced one masks them
+            got = pallas_cached_temporal_attention(q, k, v, hidden(kc), hidden(vc), jnp.int32(layer), time,
+                                                   scale=0.4, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp,
+                                                   visible=visible, rows=4)
+            np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=2e-6,
+                                       err_msg=f"t0={time!r} layer={layer} visible={visible}")
+    # With the QK LayerNorms inside: raw q and k in, the same result as normalizing them first,
+    # and the chunk's normed keys handed back.
+    from chronodreamer_jax.model.transformer import lean_layer_norm
+    norms = [normal(d), normal(d), normal(d), normal(d)]
+    qn, kn = lean_layer_norm(q, norms[0], norms[1]), lean_layer_norm(k, norms[2], norms[3])
+    ref = cached_temporal_attention(qn, kn, v, kc[1], vc[1], Tp + 2, scale=0.4, impl="einsum",
+                                    k_prompt_BPHTd=kp[1], v_prompt_BPHTd=vp[1])
+    got, got_k = pallas_cached_temporal_attention(q, k, v, kc, vc, 1, Tp + 2, scale=0.4, k_prompt_LBPHTd=kp,
+                                                  v_prompt_LBPHTd=vp, qk_norm=norms, rows=4)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got_k), np.asarray(kn), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="qk_norm"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, qk_norm=norms[:2])
+    with pytest.raises(ValueError, match="both k_prompt and v_prompt"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, k_prompt_LBPHTd=kp)
+    with pytest.raises(ValueError, match="do not fit"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, k_prompt_LBPHTd=kp[:1],
+                                         v_prompt_LBPHTd=vp[:1])
+    with pytest.raises(ValueError, match="visible"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, visible=0)
 
 
 def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
@@ -299,6 +345,16 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
         q = jax.ShapeDtypeStruct((8, C, 1025, 8, 32), bf)
         text = fn.trace(q, q, q, cache, cache, i32, i32).lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text and "cached_temporal_attention" in text
+    # The planner's layout: 7 prompt frames apart (batch 1), the rows' 9 entries, 6 of them visible.
+    rows_cache, prompt = (jax.ShapeDtypeStruct((24, 8, 1025, 8, 9, 32), bf),
+                          jax.ShapeDtypeStruct((24, 1, 1025, 8, 7, 32), bf))
+    apart = jax.jit(lambda q, k, v, kc, vc, kp, vp, layer, t0: pallas_cached_temporal_attention(
+        q, k, v, kc, vc, layer, t0, scale=32 ** -0.5, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp, visible=6,
+        interpret=False))
+    q = jax.ShapeDtypeStruct((8, 2, 1025, 8, 32), bf)
+    text = apart.trace(q, q, q, rows_cache, rows_cache, prompt, prompt, i32, i32).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert "triton" in text and "cached_temporal_attention" in text
     # Under vmap over candidates with a shared cache (the batching rule adds a grid axis).
     one = lambda q, k, v, kc, vc: pallas_cached_temporal_attention(  # noqa: E731
         q, k, v, kc, vc, 1, 5, scale=0.3, interpret=False)
@@ -308,10 +364,11 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
     assert "triton" in text
 
 
-@pytest.mark.parametrize("shared", [False, "auto"])
+@pytest.mark.parametrize("shared", [False, "auto", True])
 def test_generate_with_the_pallas_cached_attention_equals_the_default(params, shared):
     """``cached_temporal_impl="pallas"`` (the kernel over the stacked caches, the layer picked inside)
-    gives the default's tokens, contact tokens and joints, prompt shared or not."""
+    gives the default's tokens, contact tokens and joints, prompt shared or not (True: its
+    keys/values held apart, as the planner runs it)."""
     cfg = CFG.replace(cached_temporal_impl="pallas")
     video, joints, actions = _prompt(CFG, B=3, Th=2, Tf=2, seed=4)
     if shared:
@@ -521,7 +578,7 @@ def test_cached_attention_with_the_prompt_kept_apart_equals_one_cache(impl, prom
 def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params):
     """``init_cache(prompt_kv=...)`` (one row's prompt keys/values for all rows) and a cache with
     them broadcast and written at time 0: the same outputs and chunk keys/values; ``write_cache``
-    takes absolute times in both; the Pallas form and a mismatched prompt are refused."""
+    takes absolute times in both; the Pallas form gives the same outputs and a mismatched prompt is refused."""
     from chronodreamer_jax.model import transformer as tr
 
     B, Tp = 3, 2
@@ -544,9 +601,12 @@ def test_decode_chunk_over_a_prompt_kept_apart_equals_the_broadcast_cache(params
             np.testing.assert_allclose(np.asarray(kv_got[name]), np.asarray(kv_ref[name]), rtol=1e-5, atol=1e-4)
         one, apart = tr.write_cache(one, kv_ref, t), tr.write_cache(apart, kv_got, t)
         np.testing.assert_allclose(np.asarray(apart["k"][..., t - Tp, :]), np.asarray(one["k"][..., t, :]), atol=1e-4)
-    with pytest.raises(ValueError, match="pallas"):
-        tr.decode_chunk(params, CFG.replace(cached_temporal_impl="pallas"), apart, chunk(v, Tp), chunk(a, Tp),
-                        chunk(j, Tp), Tp, history_frames=Tp)
+    # The Pallas kernel takes the prompt part apart too (every layer's, the layer picked inside).
+    got, _ = tr.decode_chunk(params, CFG.replace(cached_temporal_impl="pallas"), apart, chunk(v, Tp),
+                             chunk(a, Tp), chunk(j, Tp), Tp, history_frames=Tp)
+    ref, _ = tr.decode_chunk(params, CFG, apart, chunk(v, Tp), chunk(a, Tp), chunk(j, Tp), Tp, history_frames=Tp)
+    for name in ref:
+        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(ref[name]), rtol=1e-5, atol=1e-4, err_msg=name)
     with pytest.raises(ValueError, match="do not fit"):
         tr.init_cache(CFG, B, CFG.T - Tp, prompt_kv=jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x], 1), kv))
 
@@ -829,3 +889,19 @@ def test_generate_with_the_fused_ffn_equals_the_default(params):
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
     with pytest.raises(ValueError, match="ffn_impl must be one of"):
         CFG.replace(ffn_impl="triton")
+
+
+def test_cached_temporal_impl_auto_resolves_by_back_end(monkeypatch):
+    """"auto": the einsum form on a CPU, the Pallas kernel on an NVIDIA GPU when the head size is a
+    power of two, else "reduce"; a named form is kept as it is."""
+    from chronodreamer_jax.model import transformer as tr
+
+    assert tr.resolved_cached_temporal_impl(CFG.replace(cached_temporal_impl="reduce")) == "reduce"
+    if jax.default_backend() == "cpu":
+        assert not tr._on_cuda()
+        assert tr.resolved_cached_temporal_impl(CFG) == "einsum"
+    monkeypatch.setattr(tr, "_on_cuda", lambda: True)
+    monkeypatch.setattr(tr, "_default_cached_temporal_impl", lambda: "reduce")  # a GPU's default form
+    assert CFG.head_dim & (CFG.head_dim - 1) == 0 and tr.resolved_cached_temporal_impl(CFG) == "pallas"
+    odd = CFG.replace(d_model=CFG.num_heads * 12)
+    assert odd.head_dim == 12 and tr.resolved_cached_temporal_impl(odd) == "reduce"

@@ -78,9 +78,11 @@ class WorldModelConfig:
     attn_pad_multiple: int = 64
     temporal_attn_impl: str = "einsum"
     # Cached decoding's temporal attention (``transformer.cached_temporal_attention``): "auto"
-    # ("einsum" on a CPU, "reduce" elsewhere), "einsum", "reduce", or "pallas" (a Triton kernel
-    # that reads each layer's cache once per pass, for every frame of the chunk; needs T and
-    # head_dim powers of two; Pallas' interpreter on a CPU). Decoding only: the results are the same.
+    # ("einsum" on a CPU, "pallas" on an NVIDIA GPU with head_dim a power of two, else "reduce"),
+    # "einsum", "reduce", or "pallas" (``transformer.pallas_cached_temporal_attention``: a Triton
+    # kernel over every layer's cache that reads each visible time's keys/values once per pass, for
+    # every frame of the chunk, with the temporal QK-norms inside; needs head_dim a power of two;
+    # Pallas' interpreter on a CPU). Decoding only: the results are the same.
     cached_temporal_impl: str = "auto"
     # What cached decoding keeps of a finished frame: "exact" (its keys/values from one more pass
     # over its final tokens, merged with the next frame's first MaskGIT step: N + 1 frame-passes per

@@ -264,10 +264,8 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
         # A prompt known to be shared (shared_prompt=True: the planner's N candidates of one
         # history) is prefilled for one row and its keys/values kept apart, once, for all B rows:
         # each pass reads it once instead of B broadcast copies (an H200 planner rollout: 121.9 ->
-        # 114.8 ms with "last_step", 153.6 -> 151.3 with "exact"). The Pallas kernel takes one
-        # stacked cache only.
-        apart = (shared_prompt is True and n_prefill > 0 and B > 1
-                 and tr.resolved_cached_temporal_impl(cfg) != "pallas")
+        # 114.8 ms with "last_step", 153.6 -> 151.3 with "exact").
+        apart = shared_prompt is True and n_prefill > 0 and B > 1
         cache = tr.init_cache(cfg, B, T_total)
         if n_prefill > 0:
             # The prefill is n_prefill of a row's frame-passes ("exact": Th - 1 of Th - 1 + (N + 1) Tf,

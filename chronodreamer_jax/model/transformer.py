@@ -280,20 +280,33 @@ PALLAS_TEMPORAL_WARPS = 4
 
 
 def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd, layer, t0, *,
-                                     scale: float, rows: int = PALLAS_TEMPORAL_ROWS,
+                                     scale: float, k_prompt_LBPHTd=None, v_prompt_LBPHTd=None,
+                                     visible: int | None = None, qk_norm=None, rows: int = PALLAS_TEMPORAL_ROWS,
                                      warps: int = PALLAS_TEMPORAL_WARPS, interpret: bool | None = None):
     """:func:`cached_temporal_attention` as one Pallas/Triton kernel over the stacked caches of all layers.
 
     ``k_cache_LBPHTd`` / ``v_cache_LBPHTd``: (L, B, P, H, T, d), the whole cache; ``layer`` (int,
     may be traced) picks the layer inside the kernel, so no layer's cache is sliced out and copied
     (a scan over layers hands an XLA fusion its slice for free, but a custom call would get a copy).
-    One program per (b, block of ``rows`` positions, head) loads that block's (T, d) keys and
-    values once, for every frame of the chunk. XLA's fusions of the "reduce" form read them once
-    per chunk frame and reduce over the 32-wide d axis (an H100 profile: 1.0-1.6 TB/s). The math
-    is the same two-part softmax in float32. The last block's rows past P are clamped to row P-1,
-    so they recompute and rewrite that row's (identical) values; no masks are needed. ``T``,
-    ``d`` and ``rows`` must be powers of two (Triton's block sizes). On a CPU the kernel runs in
-    Pallas' interpreter (slow; for tests). Returns (B, C, P, H, d) in q's dtype.
+    ``k_prompt_LBPHTd`` / ``v_prompt_LBPHTd`` (optional): every layer's prompt keys/values held
+    apart, (L, 1 or B, P, H, Tp, d), all visible; cache entry i is then time Tp + i (as in
+    :func:`cached_temporal_attention`). With batch 1 each program reads the one shared history.
+    ``visible`` (static, optional): only the cache's first ``visible`` entries are read.
+    ``qk_norm`` (optional): ``(q_scale, q_bias, k_scale, k_bias)``, each (d,), of the QK
+    LayerNorms over d. ``q`` and ``k`` are then the raw projections: the kernel normalizes them
+    (float32 statistics, the result rounded to their dtype, as :func:`lean_layer_norm` gives it),
+    which saves XLA's separate norm kernels, and returns ``(out, k_normed)``: the chunk's normed
+    keys (B, C, P, H, d), for the caller's cache.
+
+    One program per (b, block of ``rows`` positions, head) walks the visible times one by one:
+    each time's (rows, d) keys and values are loaded once and used by every frame of the chunk
+    (XLA's fusions of the "reduce" form read them once per chunk frame and reduce over the 32-wide
+    d axis: an H100 profile gave 1.0-1.6 TB/s). The times are a static loop, so T and Tp can be
+    any size and hidden entries (times >= t0) get a -inf logit. The math is the same softmax over
+    [prompt, cache, chunk] in float32, its maximum taken first. The last block's rows past P are
+    clamped to row P-1, so they recompute and rewrite that row's (identical) values; no masks are
+    needed. ``d`` and ``rows`` must be powers of two (Triton's block sizes). On a CPU the kernel
+    runs in Pallas' interpreter (slow; for tests). Returns (B, C, P, H, d) in q's dtype.
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pl_triton
@@ -303,45 +316,111 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     if k_cache_LBPHTd.shape[1:] != (B, P, H, T, d) or v_cache_LBPHTd.shape != k_cache_LBPHTd.shape:
         raise ValueError(f"pallas cached temporal attention: caches {k_cache_LBPHTd.shape} / {v_cache_LBPHTd.shape} "
                          f"do not match queries {q_BCPHd.shape} (need (L, B, P, H, T, d))")
-    for name, n in (("T (cache frames)", T), ("head_dim", d), ("rows", rows)):
+    prompt = k_prompt_LBPHTd is not None
+    if prompt != (v_prompt_LBPHTd is not None):
+        raise ValueError("pallas cached temporal attention: pass both k_prompt and v_prompt, or neither")
+    Tp, prompt_rows = (k_prompt_LBPHTd.shape[4], k_prompt_LBPHTd.shape[1]) if prompt else (0, 1)
+    if prompt:
+        L = k_cache_LBPHTd.shape[0]
+        good = (k_prompt_LBPHTd.shape[0] == L and prompt_rows in (1, B)
+                and k_prompt_LBPHTd.shape[2:4] == (P, H) and k_prompt_LBPHTd.shape[5] == d)
+        if not good or v_prompt_LBPHTd.shape != k_prompt_LBPHTd.shape:
+            raise ValueError(f"pallas cached temporal attention: prompt keys/values {k_prompt_LBPHTd.shape} / "
+                             f"{v_prompt_LBPHTd.shape} do not fit the cache {k_cache_LBPHTd.shape} "
+                             "(need (L, 1 or B, P, H, Tp, d))")
+    if visible is not None and not (type(visible) is int and 1 <= visible):
+        raise ValueError(f"pallas cached temporal attention: visible must be a static int >= 1, got {visible!r}")
+    n_read = T if visible is None else min(visible, T)
+    if isinstance(t0, int):  # a static time (the prefill's 0): entries at times >= t0 are never read
+        n_read = min(n_read, max(0, t0 - Tp))
+    for name, n in (("head_dim", d), ("rows", rows)):
         if n < 1 or n & (n - 1):
             raise ValueError(f"pallas cached temporal attention needs {name} a power of two, got {n}; "
                              "use cached_temporal_impl='reduce'")
+    if qk_norm is not None and (len(qk_norm) != 4 or any(jnp.shape(a) != (d,) for a in qk_norm)):
+        raise ValueError(f"pallas cached temporal attention: qk_norm must be (q_scale, q_bias, k_scale, k_bias), "
+                         f"each ({d},), got {[jnp.shape(a) for a in qk_norm]}")
     scalars = jnp.stack([jnp.asarray(layer, jnp.int32), jnp.asarray(t0, jnp.int32)])
 
-    def kernel(scalars_ref, q_ref, k_ref, v_ref, kc_ref, vc_ref, o_ref):
+    def kernel(scalars_ref, q_ref, k_ref, v_ref, kc_ref, vc_ref, *refs):
+        refs = list(refs)
+        kp_ref, vp_ref = (refs.pop(0), refs.pop(0)) if prompt else (None, None)
+        norm_refs = [refs.pop(0) for _ in range(4)] if qk_norm is not None else None
+        o_ref = refs.pop(0)
+        kn_ref = refs.pop(0) if qk_norm is not None else None
         b, h = pl.program_id(0), pl.program_id(2)
+        b_prompt = b if prompt_rows == B else 0
         layer_i, t0_i = scalars_ref[0], scalars_ref[1]
         row = jnp.minimum(pl.program_id(1) * rows + jnp.arange(rows, dtype=jnp.int32), P - 1)  # (R,)
-        k_cache = kc_ref[layer_i, b, row, h, :, :].astype(f32)  # (R, T, d)
-        v_cache = vc_ref[layer_i, b, row, h, :, :].astype(f32)
-        cache_ok = jnp.arange(T, dtype=jnp.int32)[None, :] < t0_i  # (1, T)
-        k_chunk = [k_ref[b, c, row, h, :].astype(f32) for c in range(C)]  # (R, d) each
-        v_chunk = [v_ref[b, c, row, h, :].astype(f32) for c in range(C)]
-        for c in range(C):  # frame c of the chunk sees the cache and chunk frames <= c
-            q = q_ref[b, c, row, h, :].astype(f32) * scale  # (R, d)
-            logits_cache = jnp.where(cache_ok, jnp.sum(q[:, None, :] * k_cache, axis=-1), -jnp.inf)  # (R, T)
-            logits_chunk = [jnp.sum(q * k_chunk[j], axis=-1) for j in range(c + 1)]  # (R,) each
-            top = jnp.max(logits_cache, axis=-1)
-            for lj in logits_chunk:  # the chunk's own diagonal is finite, so top is too
-                top = jnp.maximum(top, lj)
-            e_cache = jnp.exp(logits_cache - top[:, None])
-            denom = jnp.sum(e_cache, axis=-1)
-            out = jnp.sum(e_cache[:, :, None] * v_cache, axis=1)  # (R, d)
-            for j, lj in enumerate(logits_chunk):
-                e = jnp.exp(lj - top)
-                denom = denom + e
-                out = out + e[:, None] * v_chunk[j]
-            o_ref[b, c, row, h, :] = (out / denom[:, None]).astype(o_ref.dtype)
+        # The times each chunk frame c sees, in one order for keys and values: the prompt's, the
+        # cache's first n_read (hidden from t0 on), then chunk frames j <= c.
+        sources = ([("prompt", i) for i in range(Tp)] + [("cache", i) for i in range(n_read)]
+                   + [("chunk", j) for j in range(C)])
 
+        def normed(x, which):  # the QK LayerNorm over d, rounded to the inputs' dtype as XLA's
+            if norm_refs is None:
+                return x.astype(f32)
+            y = _normalize_f32(x.astype(f32), norm_refs[2 * which][...], norm_refs[2 * which + 1][...])[0]
+            return y.astype(x.dtype).astype(f32)
+
+        chunk_keys = [normed(k_ref[b, j, row, h, :], 1) for j in range(C)]  # (R, d) each
+        if kn_ref is not None:
+            for j in range(C):
+                kn_ref[b, j, row, h, :] = chunk_keys[j].astype(kn_ref.dtype)
+
+        def load(kind, i, keys):
+            if kind == "prompt":
+                ref = kp_ref if keys else vp_ref
+                return ref[layer_i, b_prompt, row, h, i, :].astype(f32)
+            if kind == "cache":
+                ref = kc_ref if keys else vc_ref
+                return ref[layer_i, b, row, h, i, :].astype(f32)
+            return chunk_keys[i] if keys else v_ref[b, i, row, h, :].astype(f32)
+
+        def seen_by(kind, i):  # the chunk frames that attend to this source
+            return range(i, C) if kind == "chunk" else range(C)
+
+        qs = [normed(q_ref[b, c, row, h, :], 0) * scale for c in range(C)]  # (R, d) each
+        logits = [[] for _ in range(C)]  # per chunk frame: (R,) per source it sees, in order
+        for kind, i in sources:
+            key = load(kind, i, True)
+            for c in seen_by(kind, i):
+                lg = jnp.sum(qs[c] * key, axis=-1)
+                logits[c].append(jnp.where(Tp + i < t0_i, lg, -jnp.inf) if kind == "cache" else lg)
+        tops = []
+        for c in range(C):  # the chunk's own diagonal is finite, so the maximum is too
+            top = logits[c][0]
+            for lg in logits[c][1:]:
+                top = jnp.maximum(top, lg)
+            tops.append(top)
+        denoms = [jnp.zeros((rows,), f32) for _ in range(C)]
+        outs = [jnp.zeros((rows, d), f32) for _ in range(C)]
+        seen = [0] * C
+        for kind, i in sources:
+            value = load(kind, i, False)
+            for c in seen_by(kind, i):
+                e = jnp.exp(logits[c][seen[c]] - tops[c])
+                seen[c] += 1
+                denoms[c] = denoms[c] + e
+                outs[c] = outs[c] + e[:, None] * value
+        for c in range(C):
+            o_ref[b, c, row, h, :] = (outs[c] / denoms[c][:, None]).astype(o_ref.dtype)
+
+    operands = [scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd]
+    if prompt:
+        operands += [k_prompt_LBPHTd, v_prompt_LBPHTd]
+    out_shape = jax.ShapeDtypeStruct(q_BCPHd.shape, q_BCPHd.dtype)
+    if qk_norm is not None:
+        operands += [jnp.asarray(a) for a in qk_norm]
+        out_shape = (out_shape, jax.ShapeDtypeStruct(k_BCPHd.shape, k_BCPHd.dtype))
     return pl.pallas_call(
         kernel,
-        out_shape=jax.ShapeDtypeStruct(q_BCPHd.shape, q_BCPHd.dtype),
+        out_shape=out_shape,
         grid=(B, pl.cdiv(P, rows), H),
         interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="cached_temporal_attention",
-    )(scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd)
+    )(*operands)
 
 
 def _default_cached_temporal_impl() -> str:
@@ -349,10 +428,27 @@ def _default_cached_temporal_impl() -> str:
     return "einsum" if jax.default_backend() == "cpu" else "reduce"
 
 
+def _on_cuda() -> bool:
+    """Whether the default back end is an NVIDIA GPU (Pallas' Triton kernels are measured there only)."""
+    if jax.default_backend() != "gpu":
+        return False
+    try:
+        return "cuda" in jax.devices()[0].client.platform_version.lower()
+    except Exception:  # noqa: BLE001 - a client without the attribute: not known to be CUDA
+        return False
+
+
 def resolved_cached_temporal_impl(cfg) -> str:
-    """``cfg.cached_temporal_impl`` with "auto" resolved for the default back end."""
+    """``cfg.cached_temporal_impl`` with "auto" resolved for the default back end: "einsum" on a
+    CPU, "pallas" on an NVIDIA GPU when the head size is a power of two (Triton's blocks; an H100
+    planning step 154.1 -> 139.3 ms against "reduce", thirty-seventh session), else "reduce"."""
     impl = cfg.cached_temporal_impl
-    return _default_cached_temporal_impl() if impl == "auto" else impl
+    if impl != "auto":
+        return impl
+    head_dim = cfg.head_dim
+    if _on_cuda() and head_dim & (head_dim - 1) == 0:
+        return "pallas"
+    return _default_cached_temporal_impl()
 
 
 def resolved_scan_unroll(cfg) -> int:
@@ -756,29 +852,44 @@ class STBlock(nn.Module):
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
         the causal mask hides them): this layer's (B, P, H, T, d), or with ``layer`` (the
         "pallas" impl) every layer's (L, B, P, H, T, d). ``k_prompt``/``v_prompt``: this layer's
-        (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`;
-        not with ``layer``). ``visible``: read only the cache's first entries (see
-        :func:`cached_temporal_attention`; the "pallas" impl reads them all). Returns the output
+        (1 or B, P, H, Tp, d) prompt keys/values held apart (see :func:`cached_temporal_attention`),
+        or with ``layer`` every layer's (L, 1 or B, P, H, Tp, d). ``visible``: read only the
+        cache's first entries (see :func:`cached_temporal_attention`). Returns the output
         (B, C, P, D) and the chunk's own keys and values
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
         """
         cfg = self.cfg
-        B, C, P, D = x_BCPD.shape
         x_BCPD = self._spatial(x_BCPD, decoding=True)
+        if layer is not None and cfg.qk_norm:
+            # The Pallas kernel normalizes q and k itself (XLA's QK-norms of this pass were ~6 us
+            # kernels of their own) and hands back the normed keys for the cache.
+            h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
+            q, k, v = self.temporal_qkv(h)
+            norms = [n.variables["params"][name] for n in (self.temporal_q_norm, self.temporal_k_norm)
+                     for name in ("scale", "bias")]
+            o, k = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale,
+                                                    k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt,
+                                                    visible=visible, qk_norm=norms)
+            return self._decode_tail(x_BCPD, o), (k, v)
         q, k, v = self._temporal_qkv(x_BCPD, decoding=True)
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
                                           impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
                                           v_prompt_BPHTd=v_prompt, visible=visible)
-        elif k_prompt is not None:
-            raise ValueError("the pallas cached temporal attention takes no separate prompt cache")
         else:
-            o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale)
-        delta = self.temporal_out(o.reshape(B, C, P, D))
-        if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
+            o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale,
+                                                 k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt,
+                                                 visible=visible)
+        return self._decode_tail(x_BCPD, o), (k, v)
+
+    def _decode_tail(self, x_BCPD, o_BCPHd):
+        """X2 = X1 + TemporalOut(o), then X3 = X2 + FFN(Norm(X2)): (B, C, P, D)."""
+        B, C, P, D = x_BCPD.shape
+        delta = self.temporal_out(o_BCPHd.reshape(B, C, P, D))
+        if self.cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
-            return self._ffn(x_BCPD, False, decoding=True, normed=normed), (k, v)
-        return self._ffn(x_BCPD + delta, False, decoding=True), (k, v)
+            return self._ffn(x_BCPD, False, decoding=True, normed=normed)
+        return self._ffn(x_BCPD + delta, False, decoding=True)
 
 
 def _grid_shift(values_BTSC):
@@ -1340,8 +1451,6 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     # copied out for a custom call (see pallas_cached_temporal_attention). The other forms get the
     # layer's slice from the scan.
     stacked = resolved_cached_temporal_impl(cfg) == "pallas"
-    if stacked and prompt_frames(cache):
-        raise ValueError("cached_temporal_impl='pallas' takes no separate prompt cache (init_cache's prompt_kv)")
 
     C = video_tokens_BCS.shape[1]
     if kv_frames is not None and not (type(kv_frames) is int and 0 <= kv_frames <= C):
@@ -1349,7 +1458,8 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
 
     def body(p, x, kv, layer):
         if stacked:
-            x, kv_chunk = block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, method=STBlock.decode)
+            x, kv_chunk = block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, cache.get("k_prompt"),
+                                      cache.get("v_prompt"), cache_visible, method=STBlock.decode)
         else:
             k_cache, v_cache, k_prompt, v_prompt = kv
             x, kv_chunk = block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt,
