@@ -308,3 +308,30 @@ def test_bench_ffn_times_both_forms_and_checks_them(tmp_path):
     assert all(r["us_per_layer"] > 0 and r["max_error"] < 0.05 for r in result["rows"])
     with open(out) as f:
         assert json.load(f)["benchmark"] == "ffn"
+
+
+def test_bench_cached_temporal_times_both_forms_and_checks_them(tmp_path):
+    """bench.bench_cached_temporal at tiny shapes on the CPU (the kernel in Pallas' interpreter):
+    both forms over the layer scan agree with the float32 einsum form within bf16 rounding, the
+    rows reach the JSON, and bad variants or bounds are refused before anything runs."""
+    import pytest
+
+    from bench.bench_cached_temporal import bytes_moved, main, parse_variant
+
+    assert parse_variant("reduce") is None and parse_variant("pallas-r32-w2") == (32, 2)
+    with pytest.raises(ValueError, match="unknown variant"):
+        parse_variant("pallas-32")
+    shapes = dict(layers=2, rows=3, positions=5, heads=2, head_dim=4, prompt=7, cache=9)
+    per_time = 5 * 2 * 4 * 2 * 2  # P * H * d * bf16 bytes * (keys, values)
+    assert bytes_moved(shapes, 2, 4) == 2 * (7 * per_time + 3 * 4 * per_time + 4 * 3 * 2 * 5 * 2 * 4 * 2)
+    out = tmp_path / "ct.json"
+    result = main(["--tiny", "--variants", "reduce,pallas-r16-w4", "--visible", "3", "--passes", "2",
+                   "--out", str(out)])
+    assert [r["variant"] for r in result["rows"]] == ["reduce", "pallas-r16-w4"] and not result["failed"]
+    assert all(r["seconds"] > 0 and r["max_error"] < 0.05 for r in result["rows"])
+    with open(out) as f:
+        assert json.load(f)["benchmark"] == "cached_temporal"
+    with pytest.raises(SystemExit, match="visible"):
+        main(["--tiny", "--variants", "reduce", "--visible", "10", "--out", str(out)])
+    with pytest.raises(ValueError, match="unknown variant"):
+        main(["--tiny", "--variants", "reduce,palas", "--out", str(out)])
