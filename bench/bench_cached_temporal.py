@@ -8,8 +8,8 @@ the bytes it must read (the one shared prompt, 7 frames, and the rows' visible c
 picking its slice of the stacked caches, as the model's layer scan does) for:
 
 * ``reduce``: :func:`cached_temporal_attention` with ``impl="reduce"`` on the layer's slices;
-* ``pallas-rR-wW``: :func:`pallas_cached_temporal_attention` over the stacked caches, ``R`` rows
-  (positions) per program and ``W`` warps.
+* ``pallas-rR-wW[-tN]``: :func:`pallas_cached_temporal_attention` over the stacked caches, ``R``
+  rows (positions) per program, ``W`` warps, runs of up to ``N`` consecutive times per load (1).
 
 Shapes: the rows' cache holds the ``T_total - Tp`` = 9 future times, the prompt's ``Tp`` = 7
 frames are apart with batch 1; ``pass`` is ``C``, the chunk frames (2: the 2-frame pass, 1: a
@@ -44,13 +44,13 @@ PAPER = dict(layers=24, rows=8, positions=1025, heads=8, head_dim=32, prompt=7, 
 
 
 def parse_variant(name: str):
-    """``"reduce"`` -> None; ``"pallas-r16-w4"`` -> (16, 4)."""
+    """``"reduce"`` -> None; ``"pallas-r16-w4"`` -> (16, 4, 1); ``"pallas-r16-w4-t8"`` -> (16, 4, 8)."""
     if name == "reduce":
         return None
-    match = re.fullmatch(r"pallas-r(\d+)-w(\d+)", name)
+    match = re.fullmatch(r"pallas-r(\d+)-w(\d+)(?:-t(\d+))?", name)
     if not match:
-        raise ValueError(f"unknown variant {name!r}; use reduce or pallas-rR-wW (e.g. pallas-r16-w4)")
-    return int(match.group(1)), int(match.group(2))
+        raise ValueError(f"unknown variant {name!r}; use reduce or pallas-rR-wW[-tN] (e.g. pallas-r16-w4-t4)")
+    return int(match.group(1)), int(match.group(2)), int(match.group(3) or 1)
 
 
 def attention_over_layers(variant: str, scale: float, visible: int, interpret: bool = False):
@@ -62,10 +62,10 @@ def attention_over_layers(variant: str, scale: float, visible: int, interpret: b
         if tuned is None:
             return cached_temporal_attention(q, k, v, kc[layer], vc[layer], t0, scale=scale, impl="reduce",
                                              k_prompt_BPHTd=kp[layer], v_prompt_BPHTd=vp[layer], visible=visible)
-        rows, warps = tuned
+        rows, warps, time_block = tuned
         return pallas_cached_temporal_attention(q, k, v, kc, vc, layer, t0, scale=scale, k_prompt_LBPHTd=kp,
                                                 v_prompt_LBPHTd=vp, visible=visible, rows=rows, warps=warps,
-                                                interpret=interpret)
+                                                time_block=time_block, interpret=interpret)
 
     def run(q, k, v, kc, vc, kp, vp, t0):
         def body(_, layer):

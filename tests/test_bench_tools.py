@@ -318,16 +318,18 @@ def test_bench_cached_temporal_times_both_forms_and_checks_them(tmp_path):
 
     from bench.bench_cached_temporal import bytes_moved, main, parse_variant
 
-    assert parse_variant("reduce") is None and parse_variant("pallas-r32-w2") == (32, 2)
+    assert parse_variant("reduce") is None and parse_variant("pallas-r32-w2") == (32, 2, 1)
+    assert parse_variant("pallas-r16-w4-t8") == (16, 4, 8)
     with pytest.raises(ValueError, match="unknown variant"):
         parse_variant("pallas-32")
     shapes = dict(layers=2, rows=3, positions=5, heads=2, head_dim=4, prompt=7, cache=9)
     per_time = 5 * 2 * 4 * 2 * 2  # P * H * d * bf16 bytes * (keys, values)
     assert bytes_moved(shapes, 2, 4) == 2 * (7 * per_time + 3 * 4 * per_time + 4 * 3 * 2 * 5 * 2 * 4 * 2)
     out = tmp_path / "ct.json"
-    result = main(["--tiny", "--variants", "reduce,pallas-r16-w4", "--visible", "3", "--passes", "2",
+    result = main(["--tiny", "--variants", "reduce,pallas-r16-w4,pallas-r16-w4-t2", "--visible", "3", "--passes", "2",
                    "--out", str(out)])
-    assert [r["variant"] for r in result["rows"]] == ["reduce", "pallas-r16-w4"] and not result["failed"]
+    assert [r["variant"] for r in result["rows"]] == ["reduce", "pallas-r16-w4", "pallas-r16-w4-t2"]
+    assert not result["failed"]
     assert all(r["seconds"] > 0 and r["max_error"] < 0.05 for r in result["rows"])
     with open(out) as f:
         assert json.load(f)["benchmark"] == "cached_temporal"

@@ -286,12 +286,12 @@ def test_pallas_cached_attention_matches_the_einsum_form(C):
         pallas_cached_temporal_attention(q, k, v, kc[:, :1], vc[:, :1], 0, 2, scale=0.4)
 
 
-@pytest.mark.parametrize("C", [1, 2])
-@pytest.mark.parametrize("prompt_rows", [1, 2])
-def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, prompt_rows):
+@pytest.mark.parametrize("C,prompt_rows,time_block", [(1, 1, 1), (2, 1, 1), (1, 2, 4), (2, 2, 4), (2, 1, 2)])
+def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, prompt_rows, time_block):
     """The kernel with every layer's prompt keys/values held apart (batch 1 or B, Tp = 3 and a
     cache of T = 5: neither a power of two) and with ``visible``: equal to the einsum form of
-    that layer, the entries past ``visible`` never read (NaN there changes nothing)."""
+    that layer, the entries past ``visible`` never read (NaN there changes nothing), whether it
+    loads one time at a time or runs of up to ``time_block``."""
     from chronodreamer_jax.model.transformer import cached_temporal_attention, pallas_cached_temporal_attention
 
     rng = np.random.default_rng(20 + C + 3 * prompt_rows)
@@ -307,7 +307,7 @@ def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, pr
         for time in (t0, jnp.int32(t0)):  # a static t0 reads no entry at times >= t0; a traced one masks them
             got = pallas_cached_temporal_attention(q, k, v, hidden(kc), hidden(vc), jnp.int32(layer), time,
                                                    scale=0.4, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp,
-                                                   visible=visible, rows=4)
+                                                   visible=visible, rows=4, time_block=time_block)
             np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=2e-6,
                                        err_msg=f"t0={time!r} layer={layer} visible={visible}")
     # With the QK LayerNorms inside: raw q and k in, the same result as normalizing them first,
@@ -318,7 +318,7 @@ def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, pr
     ref = cached_temporal_attention(qn, kn, v, kc[1], vc[1], Tp + 2, scale=0.4, impl="einsum",
                                     k_prompt_BPHTd=kp[1], v_prompt_BPHTd=vp[1])
     got, got_k = pallas_cached_temporal_attention(q, k, v, kc, vc, 1, Tp + 2, scale=0.4, k_prompt_LBPHTd=kp,
-                                                  v_prompt_LBPHTd=vp, qk_norm=norms, rows=4)
+                                                  v_prompt_LBPHTd=vp, qk_norm=norms, rows=4, time_block=time_block)
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(got_k), np.asarray(kn), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="qk_norm"):
@@ -330,6 +330,22 @@ def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, pr
                                          v_prompt_LBPHTd=vp[:1])
     with pytest.raises(ValueError, match="visible"):
         pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, visible=0)
+    with pytest.raises(ValueError, match="time_block a power of two"):
+        pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, time_block=3)
+
+
+def test_power_of_two_runs_cover_the_times_in_order():
+    from chronodreamer_jax.model.transformer import _power_of_two_runs
+
+    assert _power_of_two_runs(7, 4) == [(0, 4), (4, 2), (6, 1)]
+    assert _power_of_two_runs(9, 8) == [(0, 8), (8, 1)]
+    assert _power_of_two_runs(3, 1) == [(0, 1), (1, 1), (2, 1)]
+    assert _power_of_two_runs(0, 4) == []
+    for count in range(12):
+        for largest in (1, 2, 4, 8):
+            runs = _power_of_two_runs(count, largest)
+            assert [t for i, n in runs for t in range(i, i + n)] == list(range(count))
+            assert all(n <= largest and n & (n - 1) == 0 for _, n in runs)
 
 
 def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
@@ -350,7 +366,7 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
                           jax.ShapeDtypeStruct((24, 1, 1025, 8, 7, 32), bf))
     apart = jax.jit(lambda q, k, v, kc, vc, kp, vp, layer, t0: pallas_cached_temporal_attention(
         q, k, v, kc, vc, layer, t0, scale=32 ** -0.5, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp, visible=6,
-        interpret=False))
+        time_block=4, interpret=False))
     q = jax.ShapeDtypeStruct((8, 2, 1025, 8, 32), bf)
     text = apart.trace(q, q, q, rows_cache, rows_cache, prompt, prompt, i32, i32).lower(
         lowering_platforms=("cuda",)).as_text()

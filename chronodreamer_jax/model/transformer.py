@@ -277,12 +277,31 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
 
 PALLAS_TEMPORAL_ROWS = 16  # (b, p) rows per program of the cached temporal kernel
 PALLAS_TEMPORAL_WARPS = 4
+# Most consecutive cached times per load (a power of two). On an H100 (thirty-seventh session,
+# bench/bench_cached_temporal.py, 24 layers at the planner's shapes) runs of 2 were the fastest
+# alone: 1.15-1.99 ms a call against 1.39-2.04 ms one time at a time; in the planning step 137.2
+# against 137.9 ms (noise). Runs of 4 and 8 were slower (143.9 and 145.4 ms against ~137).
+PALLAS_TEMPORAL_TIME_BLOCK = 2
+
+
+def _power_of_two_runs(count: int, largest: int) -> list:
+    """``[(start, n), ...]`` covering ``range(count)`` in order with powers of two n <= ``largest``,
+    largest first: 7, 4 -> [(0, 4), (4, 2), (6, 1)]."""
+    runs, start = [], 0
+    while start < count:
+        n = largest
+        while n > count - start:
+            n //= 2
+        runs.append((start, n))
+        start += n
+    return runs
 
 
 def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd, layer, t0, *,
                                      scale: float, k_prompt_LBPHTd=None, v_prompt_LBPHTd=None,
                                      visible: int | None = None, qk_norm=None, rows: int = PALLAS_TEMPORAL_ROWS,
-                                     warps: int = PALLAS_TEMPORAL_WARPS, interpret: bool | None = None):
+                                     warps: int = PALLAS_TEMPORAL_WARPS, time_block: int = PALLAS_TEMPORAL_TIME_BLOCK,
+                                     interpret: bool | None = None):
     """:func:`cached_temporal_attention` as one Pallas/Triton kernel over the stacked caches of all layers.
 
     ``k_cache_LBPHTd`` / ``v_cache_LBPHTd``: (L, B, P, H, T, d), the whole cache; ``layer`` (int,
@@ -298,8 +317,9 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     which saves XLA's separate norm kernels, and returns ``(out, k_normed)``: the chunk's normed
     keys (B, C, P, H, d), for the caller's cache.
 
-    One program per (b, block of ``rows`` positions, head) walks the visible times one by one:
-    each time's (rows, d) keys and values are loaded once and used by every frame of the chunk
+    One program per (b, block of ``rows`` positions, head) walks the visible times in runs of at
+    most ``time_block`` consecutive times (powers of two): each run's (rows, n, d) keys and values
+    are loaded once and used by every frame of the chunk
     (XLA's fusions of the "reduce" form read them once per chunk frame and reduce over the 32-wide
     d axis: an H100 profile gave 1.0-1.6 TB/s). The times are a static loop, so T and Tp can be
     any size and hidden entries (times >= t0) get a -inf logit. The math is the same softmax over
@@ -333,7 +353,7 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     n_read = T if visible is None else min(visible, T)
     if isinstance(t0, int):  # a static time (the prefill's 0): entries at times >= t0 are never read
         n_read = min(n_read, max(0, t0 - Tp))
-    for name, n in (("head_dim", d), ("rows", rows)):
+    for name, n in (("head_dim", d), ("rows", rows), ("time_block", time_block)):
         if n < 1 or n & (n - 1):
             raise ValueError(f"pallas cached temporal attention needs {name} a power of two, got {n}; "
                              "use cached_temporal_impl='reduce'")
@@ -352,10 +372,12 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         b_prompt = b if prompt_rows == B else 0
         layer_i, t0_i = scalars_ref[0], scalars_ref[1]
         row = jnp.minimum(pl.program_id(1) * rows + jnp.arange(rows, dtype=jnp.int32), P - 1)  # (R,)
-        # The times each chunk frame c sees, in one order for keys and values: the prompt's, the
-        # cache's first n_read (hidden from t0 on), then chunk frames j <= c.
-        sources = ([("prompt", i) for i in range(Tp)] + [("cache", i) for i in range(n_read)]
-                   + [("chunk", j) for j in range(C)])
+        # The times each chunk frame c sees, in one order for keys and values: the prompt's and the
+        # cache's first n_read (hidden from t0 on), in runs of consecutive times (powers of two up
+        # to time_block: one (R, n, d) load each), then chunk frames j <= c, one at a time.
+        sources = ([("prompt", i, n) for i, n in _power_of_two_runs(Tp, time_block)]
+                   + [("cache", i, n) for i, n in _power_of_two_runs(n_read, time_block)]
+                   + [("chunk", j, 1) for j in range(C)])
 
         def normed(x, which):  # the QK LayerNorm over d, rounded to the inputs' dtype as XLA's
             if norm_refs is None:
@@ -368,41 +390,52 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
             for j in range(C):
                 kn_ref[b, j, row, h, :] = chunk_keys[j].astype(kn_ref.dtype)
 
-        def load(kind, i, keys):
-            if kind == "prompt":
-                ref = kp_ref if keys else vp_ref
-                return ref[layer_i, b_prompt, row, h, i, :].astype(f32)
-            if kind == "cache":
-                ref = kc_ref if keys else vc_ref
-                return ref[layer_i, b, row, h, i, :].astype(f32)
-            return chunk_keys[i] if keys else v_ref[b, i, row, h, :].astype(f32)
+        # A single time stays a (R, d) load with (R,) logits: written as (R, 1, d) blocks it made
+        # the kernel 2-3x slower on an H100 (thirty-seventh session).
+        def load(kind, i, n, keys):  # -> (R, d) for n = 1, else (R, n, d); float32
+            if kind == "chunk":
+                return chunk_keys[i] if keys else v_ref[b, i, row, h, :].astype(f32)
+            ref = {("prompt", True): kp_ref, ("prompt", False): vp_ref,
+                   ("cache", True): kc_ref, ("cache", False): vc_ref}[kind, keys]
+            times = i if n == 1 else pl.ds(i, n)
+            return ref[layer_i, b_prompt if kind == "prompt" else b, row, h, times, :].astype(f32)
 
         def seen_by(kind, i):  # the chunk frames that attend to this source
             return range(i, C) if kind == "chunk" else range(C)
 
         qs = [normed(q_ref[b, c, row, h, :], 0) * scale for c in range(C)]  # (R, d) each
-        logits = [[] for _ in range(C)]  # per chunk frame: (R,) per source it sees, in order
-        for kind, i in sources:
-            key = load(kind, i, True)
+        logits = [[] for _ in range(C)]  # per chunk frame: (R,) or (R, n) per source it sees, in order
+        for kind, i, n in sources:
+            key = load(kind, i, n, True)
             for c in seen_by(kind, i):
-                lg = jnp.sum(qs[c] * key, axis=-1)
-                logits[c].append(jnp.where(Tp + i < t0_i, lg, -jnp.inf) if kind == "cache" else lg)
+                lg = jnp.sum((qs[c] if n == 1 else qs[c][:, None, :]) * key, axis=-1)
+                if kind == "cache":
+                    allowed = Tp + i < t0_i if n == 1 else (Tp + i + jnp.arange(n, dtype=jnp.int32))[None, :] < t0_i
+                    lg = jnp.where(allowed, lg, -jnp.inf)
+                logits[c].append(lg)
+        row_max = lambda lg: lg if lg.ndim == 1 else jnp.max(lg, axis=1)  # noqa: E731
         tops = []
         for c in range(C):  # the chunk's own diagonal is finite, so the maximum is too
-            top = logits[c][0]
+            top = row_max(logits[c][0])
             for lg in logits[c][1:]:
-                top = jnp.maximum(top, lg)
+                top = jnp.maximum(top, row_max(lg))
             tops.append(top)
         denoms = [jnp.zeros((rows,), f32) for _ in range(C)]
         outs = [jnp.zeros((rows, d), f32) for _ in range(C)]
         seen = [0] * C
-        for kind, i in sources:
-            value = load(kind, i, False)
+        for kind, i, n in sources:
+            value = load(kind, i, n, False)
             for c in seen_by(kind, i):
-                e = jnp.exp(logits[c][seen[c]] - tops[c])
+                lg = logits[c][seen[c]]
                 seen[c] += 1
-                denoms[c] = denoms[c] + e
-                outs[c] = outs[c] + e[:, None] * value
+                if n == 1:
+                    e = jnp.exp(lg - tops[c])  # (R,)
+                    denoms[c] = denoms[c] + e
+                    outs[c] = outs[c] + e[:, None] * value
+                else:
+                    e = jnp.exp(lg - tops[c][:, None])  # (R, n)
+                    denoms[c] = denoms[c] + jnp.sum(e, axis=1)
+                    outs[c] = outs[c] + jnp.sum(e[:, :, None] * value, axis=1)
         for c in range(C):
             o_ref[b, c, row, h, :] = (outs[c] / denoms[c][:, None]).astype(o_ref.dtype)
 
