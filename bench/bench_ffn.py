@@ -13,8 +13,12 @@ scan does (one call times 24 kernels, not Python's dispatch), and is reported pe
 
 Every variant is checked against a float32 evaluation of the same function (``max err``).
 
+``--part norm_qkv`` times the spatial half's input side instead, LayerNorm -> QKV projection ->
+QK-norms (8 heads of 32): ``xla`` is the model's form (``spatial_qkv_impl="xla"``), ``pallas-R[-wW]``
+``transformer.pallas_norm_qkv`` with ``R`` rows per program (``spatial_qkv_impl="pallas"``).
+
     python -m bench.bench_ffn [--out runs/bench_ffn.json] [--shapes gen1,gen2]
-        [--variants xla,pallas-64x128,pallas-64x64-w8]
+        [--variants xla,pallas-64x128,pallas-64x64-w8] [--part ffn|norm_qkv]
 
 Prints a table and writes JSON (device, jax version, commit, every row).
 """
@@ -31,11 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench.bench_splat import git_commit, time_call, write_result
-from chronodreamer_jax.model.transformer import (PALLAS_FFN_BLOCKS, PALLAS_FFN_WARPS, lean_gelu, lean_layer_norm,
-                                                 pallas_fused_ffn)
+from chronodreamer_jax.model.transformer import (PALLAS_FFN_BLOCKS, PALLAS_FFN_WARPS, PALLAS_QKV_WARPS, lean_gelu,
+                                                 lean_layer_norm, pallas_fused_ffn, pallas_norm_qkv)
 
 SHAPES = {"gen1": 8 * 1025, "gen2": 16 * 1025}  # rows per pass
-D_MODEL, D_FF, LAYERS = 256, 1024, 24
+D_MODEL, D_FF, LAYERS, HEADS = 256, 1024, 24, 8
+HEAD_DIM = D_MODEL // HEADS
 
 
 def pallas_variant(name: str) -> tuple:
@@ -44,6 +49,49 @@ def pallas_variant(name: str) -> tuple:
     if not m:
         raise ValueError(f"unknown variant {name!r}; use xla or pallas-RxF[-wW]")
     return (int(m[1]), int(m[2])), int(m[3]) if m[3] else PALLAS_FFN_WARPS
+
+
+def qkv_variant(name: str) -> tuple:
+    """``"pallas-64-w8"`` -> ``(64, 8)``; the warps default to the module's."""
+    m = re.fullmatch(r"pallas-(\d+)(?:-w(\d+))?", name)
+    if not m:
+        raise ValueError(f"unknown variant {name!r}; use xla or pallas-R[-wW]")
+    return int(m[1]), int(m[2]) if m[2] else PALLAS_QKV_WARPS
+
+
+def xla_norm_qkv(x, g, b, w, wb, qg, qb, kg, kb):
+    """The model's "xla" form (``STBlock._spatial``'s input side, weights in bf16): (M, D) -> (3, M, D)."""
+    h = lean_layer_norm(x, g, b)
+    q, k, v = (jnp.dot(h, w[:, i * D_MODEL:(i + 1) * D_MODEL]) + wb[i * D_MODEL:(i + 1) * D_MODEL] for i in range(3))
+    heads = lambda a: a.reshape(a.shape[0], HEADS, HEAD_DIM)  # noqa: E731
+    q, k = lean_layer_norm(heads(q), qg, qb), lean_layer_norm(heads(k), kg, kb)
+    return jnp.stack([q.reshape(x.shape), k.reshape(x.shape), v])
+
+
+def pallas_norm_qkv_rows(rows: int, warps: int, interpret: bool):
+    def run(x, g, b, w, wb, qg, qb, kg, kb):
+        out = pallas_norm_qkv(x, g, b, w, wb, (qg, qb, kg, kb), num_heads=HEADS, rows=rows, warps=warps,
+                              interpret=interpret)
+        return jnp.stack([a.reshape(x.shape) for a in out])
+    return run
+
+
+def reference_norm_qkv(x, g, b, w, wb, qg, qb, kg, kb):
+    f = lambda a: a.astype(jnp.float32)  # noqa: E731
+    ln = lambda a, s, t: (a - a.mean(-1, keepdims=True)) * jax.lax.rsqrt(a.var(-1, keepdims=True) + 1e-6) * s + t  # noqa: E731
+    y = ln(f(x), f(g), f(b)) @ f(w) + f(wb)
+    heads = lambda a: a.reshape(a.shape[0], HEADS, HEAD_DIM)  # noqa: E731
+    q, k, v = (y[:, i * D_MODEL:(i + 1) * D_MODEL] for i in range(3))
+    return jnp.stack([ln(heads(q), f(qg), f(qb)).reshape(x.shape), ln(heads(k), f(kg), f(kb)).reshape(x.shape), v])
+
+
+def random_qkv_weights(rng, layers: int):
+    bf = jnp.bfloat16
+    n = lambda *shape, s=1.0: rng.normal(size=(layers,) + shape).astype(np.float32) * s  # noqa: E731
+    return (jnp.asarray(1 + 0.1 * n(D_MODEL)), jnp.asarray(0.1 * n(D_MODEL)),
+            jnp.asarray(n(D_MODEL, 3 * D_MODEL, s=D_MODEL ** -0.5), bf), jnp.asarray(n(3 * D_MODEL, s=0.1), bf),
+            jnp.asarray(1 + 0.1 * n(HEAD_DIM)), jnp.asarray(0.1 * n(HEAD_DIM)),
+            jnp.asarray(1 + 0.1 * n(HEAD_DIM)), jnp.asarray(0.1 * n(HEAD_DIM)))
 
 
 def xla_ffn(x, g, b, w_in, b_in, w_out, b_out):
@@ -60,10 +108,11 @@ def reference(x, g, b, w_in, b_in, w_out, b_out):
     return xf + jax.nn.gelu(xn @ f(w_in) + f(b_in), approximate=False) @ f(w_out) + f(b_out)
 
 
-def layer_scan(ffn):
-    """``(x, stacked weights) -> x`` through every layer's FFN in a ``lax.scan``."""
+def layer_scan(ffn, chain=lambda y: y):
+    """``(x, stacked weights) -> x`` through every layer's FFN in a ``lax.scan``; ``chain``: the next
+    layer's input from a layer's output (one of norm_qkv's three)."""
     def run(x, weights):
-        return jax.lax.scan(lambda x, w: (ffn(x, *w), None), x, weights)[0]
+        return jax.lax.scan(lambda x, w: (chain(ffn(x, *w)), None), x, weights)[0]
     return jax.jit(run)
 
 
@@ -83,41 +132,51 @@ def main(argv=None):
                                               "pallas-128x64-w8,pallas-32x256-w8")
     parser.add_argument("--layers", type=int, default=LAYERS)
     parser.add_argument("--rows", type=int, default=None, help="override the shapes' rows (a CPU check)")
+    parser.add_argument("--part", choices=("ffn", "norm_qkv"), default="ffn")
     args = parser.parse_args(argv)
+    if args.part == "norm_qkv" and args.variants == parser.get_default("variants"):
+        args.variants = "xla,pallas-64,pallas-32,pallas-128-w8,pallas-64-w8,pallas-32-w2"
+    qkv = args.part == "norm_qkv"
     device = jax.devices()[0]
     interpret = device.platform == "cpu"
     rng = np.random.default_rng(0)
-    weights = random_weights(rng, args.layers)
+    weights = (random_qkv_weights if qkv else random_weights)(rng, args.layers)
     rows, failed = [], {}
     for shape in args.shapes.split(","):
         m = args.rows or SHAPES[shape]
         x = jnp.asarray(rng.normal(size=(m, D_MODEL)), jnp.bfloat16)
         one = jax.tree_util.tree_map(lambda a: a[0], weights)
-        expected = np.asarray(reference(x[:256], *one))
+        expected = np.asarray((reference_norm_qkv if qkv else reference)(x[:256], *one))
         for variant in args.variants.split(","):
             try:
                 if variant == "xla":
-                    ffn = xla_ffn
+                    ffn = xla_norm_qkv if qkv else xla_ffn
+                elif qkv:
+                    ffn = pallas_norm_qkv_rows(*qkv_variant(variant), interpret)
                 else:
                     blocks, warps = pallas_variant(variant)
                     ffn = lambda x, *w, blocks=blocks, warps=warps: pallas_fused_ffn(  # noqa: E731
                         x, *w, blocks=blocks, warps=warps, interpret=interpret)
                 err = float(np.max(np.abs(np.asarray(jax.jit(ffn)(x[:256], *one), np.float32) - expected)))
-                seconds = time_call(layer_scan(ffn), x, weights)
+                # norm_qkv: the next layer's input depends on q, k and v (none can be dropped as
+                # unused); its one elementwise fusion is the same for both forms.
+                chain = (lambda y: y[2] + y[0] * y[1]) if qkv else (lambda y: y)
+                seconds = time_call(layer_scan(ffn, chain), x, weights)
             except Exception as exc:  # noqa: BLE001 - a block size Triton cannot compile: report, time the others
                 print(f"  {shape} {variant} failed: {type(exc).__name__}: {str(exc)[-400:]}", flush=True)
                 failed[f"{shape}:{variant}"] = f"{type(exc).__name__}: {str(exc)[-2000:]}"
                 continue
             per_layer = seconds / args.layers
-            flops = 4 * m * D_MODEL * D_FF
+            flops = 2 * m * D_MODEL * 3 * D_MODEL if qkv else 4 * m * D_MODEL * D_FF
             rows.append(dict(shape=shape, rows=m, variant=variant, us_per_layer=per_layer * 1e6,
                              tflops=flops / per_layer / 1e12, max_error=err))
             print(f"  {shape:>5} {variant:>18}: {per_layer * 1e6:9.2f} us per layer  max err {err:.1e}", flush=True)
-    result = dict(benchmark="ffn", device=str(device.device_kind), platform=device.platform, jax=jax.__version__,
+    result = dict(benchmark=args.part, device=str(device.device_kind), platform=device.platform, jax=jax.__version__,
                   python=platform.python_version(), commit=git_commit(), d_model=D_MODEL, d_ff=D_FF,
                   layers=args.layers, rows=rows, failed=failed)
-    print(f"\nFFN half of a block (d_model {D_MODEL}, d_ff {D_FF}, bf16) on {device.device_kind}, jax {jax.__version__}, "
-          f"commit {result['commit']}")
+    what = (f"LayerNorm -> QKV -> QK-norms ({HEADS} heads of {HEAD_DIM})" if qkv
+            else f"FFN half of a block (d_model {D_MODEL}, d_ff {D_FF}, bf16)")
+    print(f"\n{what} on {device.device_kind}, jax {jax.__version__}, commit {result['commit']}")
     header = f"{'shape':>6} {'rows':>6} {'variant':>18} {'us/layer':>9} {'TFLOP/s':>8} {'vs xla':>7} {'max err':>9}"
     print(header)
     print("-" * len(header))

@@ -310,6 +310,26 @@ def test_bench_ffn_times_both_forms_and_checks_them(tmp_path):
         assert json.load(f)["benchmark"] == "ffn"
 
 
+def test_bench_ffn_times_the_fused_norm_qkv_against_xla(tmp_path):
+    """``bench.bench_ffn --part norm_qkv`` on the CPU at a few rows: XLA's LayerNorm -> QKV ->
+    QK-norms and the Pallas kernel over the layer scan, both within bf16 rounding of the float32
+    reference; a bad variant name is refused."""
+    import pytest
+
+    from bench.bench_ffn import main, qkv_variant
+
+    assert qkv_variant("pallas-64") == (64, 4) and qkv_variant("pallas-32-w2") == (32, 2)
+    with pytest.raises(ValueError, match="unknown variant"):
+        qkv_variant("pallas-64x128")
+    out = tmp_path / "qkv.json"
+    result = main(["--part", "norm_qkv", "--rows", "40", "--layers", "2", "--shapes", "gen1",
+                   "--variants", "xla,pallas-16", "--out", str(out)])
+    assert [r["variant"] for r in result["rows"]] == ["xla", "pallas-16"] and not result["failed"]
+    assert all(r["us_per_layer"] > 0 and r["max_error"] < 0.1 for r in result["rows"])
+    with open(out) as f:
+        assert json.load(f)["benchmark"] == "norm_qkv"
+
+
 def test_bench_cached_temporal_times_both_forms_and_checks_them(tmp_path):
     """bench.bench_cached_temporal at tiny shapes on the CPU (the kernel in Pallas' interpreter):
     both forms over the layer scan agree with the float32 einsum form within bf16 rounding, the

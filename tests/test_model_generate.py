@@ -772,6 +772,16 @@ def test_rational_erf_is_xlas_erf():
     assert float(rational_erf(jnp.float32(0.0))) == 0.0 and float(rational_erf(jnp.float32(9.0))) == pytest.approx(1.0)
 
 
+def _training_gradient_jaxpr(params, cfg, video, joints, actions) -> str:
+    """The jaxpr text of ``loss_fn``'s gradient on a batch of the prompt twice over (T frames)."""
+    from chronodreamer_jax.model import loss_fn
+
+    batch = {"video_tokens": jnp.asarray(np.concatenate([video, video], 1)), "actions": jnp.asarray(actions),
+             "joints": jnp.asarray(np.concatenate([joints, joints], 1))}
+    batch["contact_tokens"] = batch["video_tokens"]
+    return str(jax.make_jaxpr(jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(0))[0]))(params))
+
+
 def _assert_generate_equals_the_default(params, cfg, seed):
     """generate with ``cfg`` (a decoding variant of CFG) against CFG: the same tokens, joints and
     logits within 1e-5 (fp32), for one key. Returns the prompt and generate's keywords."""
@@ -844,12 +854,8 @@ def test_generate_with_the_pallas_norms_equals_the_default(params, ffn_impl):
         return text.count("name=layer_norm")
 
     assert kernels(CFG) == 0 and kernels(cfg) >= (6 if ffn_impl == "xla" else 5)
-    from chronodreamer_jax.model import loss_fn  # training runs XLA's norms (the kernels have no VJP)
-    batch = {"video_tokens": jnp.asarray(np.concatenate([video, video], 1)), "actions": jnp.asarray(actions),
-             "joints": jnp.asarray(np.concatenate([joints, joints], 1))}
-    batch["contact_tokens"] = batch["video_tokens"]
-    grad_text = str(jax.make_jaxpr(jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(0))[0]))(params))
-    assert "pallas_call" not in grad_text
+    # training runs XLA's norms (the kernels have no VJP)
+    assert "pallas_call" not in _training_gradient_jaxpr(params, cfg, video, joints, actions)
     with pytest.raises(ValueError, match="norm_impl must be one of"):
         CFG.replace(norm_impl="triton")
 
@@ -905,6 +911,79 @@ def test_generate_with_the_fused_ffn_equals_the_default(params):
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
     with pytest.raises(ValueError, match="ffn_impl must be one of"):
         CFG.replace(ffn_impl="triton")
+
+
+def test_pallas_norm_qkv_matches_numpy_and_refuses_bad_shapes():
+    """The fused LayerNorm -> QKV -> QK-norm kernel (the interpreter here) against NumPy in float32,
+    with a last block of rows past M; in bf16 against XLA's composition within a rounding step;
+    shapes that do not fit, or are not powers of two, are refused."""
+    from chronodreamer_jax.model.transformer import lean_layer_norm, pallas_norm_qkv
+
+    rng = np.random.default_rng(12)
+    M, D, H = 37, 32, 4
+    d = D // H
+    x = (2 * rng.normal(size=(M, D)) + 0.5).astype(np.float32)
+    g, b = (1 + 0.2 * rng.normal(size=D)).astype(np.float32), (0.2 * rng.normal(size=D)).astype(np.float32)
+    w, wb = (rng.normal(size=(D, 3 * D)) / 4).astype(np.float32), rng.normal(size=3 * D).astype(np.float32)
+    norms = [(1 + 0.2 * rng.normal(size=d)).astype(np.float32), (0.2 * rng.normal(size=d)).astype(np.float32),
+             (1 + 0.2 * rng.normal(size=d)).astype(np.float32), (0.2 * rng.normal(size=d)).astype(np.float32)]
+
+    def ln(a, scale, bias):
+        return (a - a.mean(-1, keepdims=True)) / np.sqrt(a.var(-1, keepdims=True) + 1e-6) * scale + bias
+
+    y = ln(x, g, b) @ w + wb
+    expected = [y[:, i * D:(i + 1) * D].reshape(M, H, d) for i in range(3)]
+    expected[0], expected[1] = ln(expected[0], *norms[:2]), ln(expected[1], *norms[2:])
+    got = pallas_norm_qkv(*map(jnp.asarray, (x, g, b, w, wb)), [jnp.asarray(n) for n in norms], num_heads=H, rows=16)
+    for name, e, o in zip("qkv", expected, got):
+        assert o.shape == (M, H, d) and o.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(o), e, rtol=1e-4, atol=1e-4, err_msg=name)
+    bf = lambda a: jnp.asarray(a, jnp.bfloat16)  # noqa: E731
+    h = lean_layer_norm(bf(x), g, b)
+    ref = [(h @ bf(w)[:, i * D:(i + 1) * D] + bf(wb)[i * D:(i + 1) * D]).reshape(M, H, d) for i in range(3)]
+    ref[0], ref[1] = lean_layer_norm(ref[0], *norms[:2]), lean_layer_norm(ref[1], *norms[2:])
+    got = pallas_norm_qkv(bf(x), g, b, bf(w), bf(wb), norms, num_heads=H, rows=16)
+    for name, r, o in zip("qkv", ref, got):
+        assert o.dtype == jnp.bfloat16
+        np.testing.assert_allclose(np.asarray(o, np.float32), np.asarray(r, np.float32), atol=0.07, rtol=0.02,
+                                   err_msg=name)
+    with pytest.raises(ValueError, match="do not fit"):
+        pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w[:, :D]), jnp.asarray(wb), norms, num_heads=H)
+    with pytest.raises(ValueError, match="qk_norm"):
+        pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms[:2], num_heads=H)
+    with pytest.raises(ValueError, match="num_heads"):
+        pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms, num_heads=3)
+    with pytest.raises(ValueError, match="rows a power of two"):
+        pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms, num_heads=H, rows=24)
+
+
+def test_pallas_norm_qkv_lowers_to_triton_at_the_paper_shapes():
+    """Lowered for CUDA on any machine: the planner's 1-frame and 2-frame passes (8 x 1,025 and
+    16 x 1,025 rows of 256, 8 heads of 32, bf16)."""
+    from chronodreamer_jax.model.transformer import pallas_norm_qkv
+
+    S, bf, f = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
+    fn = jax.jit(lambda x, g, b, w, wb, n: pallas_norm_qkv(x, g, b, w, wb, n, num_heads=8, interpret=False))
+    for m in (8 * 1025, 16 * 1025):
+        text = fn.trace(S((m, 256), bf), S((256,), f), S((256,), f), S((256, 768), bf), S((768,), bf),
+                        [S((32,), f)] * 4).lower(lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "norm_qkv" in text
+
+
+def test_generate_with_the_fused_spatial_qkv_equals_the_default(params):
+    """``spatial_qkv_impl="pallas"``: the same tokens and joints as XLA's form, logits within 1e-5
+    (fp32), the kernel in generate's program and not in training's; it needs the QK-norms; an
+    unknown impl is refused."""
+    cfg = CFG.replace(spatial_qkv_impl="pallas")
+    video, joints, actions, kw = _assert_generate_equals_the_default(params, cfg, seed=10)
+    text = str(jax.make_jaxpr(lambda p: generate(p, cfg, video, joints, actions, jax.random.key(0), **kw))(params))
+    assert text.count("name=norm_qkv") >= 1
+    # training runs XLA's form (the kernel has no VJP)
+    assert "norm_qkv" not in _training_gradient_jaxpr(params, cfg, video, joints, actions)
+    with pytest.raises(ValueError, match="needs qk_norm=True"):
+        CFG.replace(spatial_qkv_impl="pallas", qk_norm=False)
+    with pytest.raises(ValueError, match="spatial_qkv_impl must be one of"):
+        CFG.replace(spatial_qkv_impl="triton")
 
 
 def test_cached_temporal_impl_auto_resolves_by_back_end(monkeypatch):

@@ -17,6 +17,7 @@ _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
 DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
 FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
 NORM_IMPLS = ("xla", "pallas")  # WorldModelConfig.norm_impl
+SPATIAL_QKV_IMPLS = ("xla", "pallas")  # WorldModelConfig.spatial_qkv_impl
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -104,6 +105,15 @@ class WorldModelConfig:
     # function. Decoding only: training runs "xla". Measured no faster: an H100 planning step
     # 159.8 -> 160.7 ms (docs/benchmarks.md, thirty-sixth session).
     norm_impl: str = "xla"
+    # The spatial half's input side in cached decoding, LayerNorm -> QKV projection -> QK-norms:
+    # "xla" (the norms' fusions and one GEMM per projection) or "pallas" (one Pallas/Triton kernel,
+    # transformer.pallas_norm_qkv: the rows normalized once, the products on the matrix units,
+    # q and k normalized over d in registers; needs qk_norm, d_model and head_dim powers of two;
+    # Pallas' interpreter on a CPU). The same function. Decoding only: training runs "xla".
+    # Measured slower on an H100 (thirty-seventh session, bench/bench_ffn.py --part norm_qkv, 24
+    # layers): 66.6 against XLA's 40.0 us per layer at the planner's 1-frame pass, 91.2 against
+    # 66.9 at the 2-frame pass. It stays opt-in.
+    spatial_qkv_impl: str = "xla"
     # Cached decoding's frame loop as this many consecutive scans (groups of frames), each reading
     # only the cache entries its frames can see (a static bound per group: a frame at time t sees
     # times < t). 1: one scan over every frame, reading every entry but the last (which no pass
@@ -250,6 +260,10 @@ class WorldModelConfig:
             bad(f"ffn_impl must be one of {FFN_IMPLS}, got {self.ffn_impl!r}")
         if self.norm_impl not in NORM_IMPLS:
             bad(f"norm_impl must be one of {NORM_IMPLS}, got {self.norm_impl!r}")
+        if self.spatial_qkv_impl not in SPATIAL_QKV_IMPLS:
+            bad(f"spatial_qkv_impl must be one of {SPATIAL_QKV_IMPLS}, got {self.spatial_qkv_impl!r}")
+        if self.spatial_qkv_impl == "pallas" and not self.qk_norm:
+            bad("spatial_qkv_impl='pallas' fuses the QK-norms: it needs qk_norm=True")
         if type(self.scan_unroll) is not int or not 0 <= self.scan_unroll <= self.num_layers:
             bad(f"scan_unroll must be an int in [0, num_layers={self.num_layers}] (0: auto), got {self.scan_unroll!r}")
         if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:

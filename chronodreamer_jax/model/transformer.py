@@ -689,6 +689,72 @@ def pallas_fused_ffn(x_MD, ln_scale_D, ln_bias_D, w_in_DF, b_in_F, w_out_FD, b_o
       _pallas_row_vector(b_out_D))
 
 
+PALLAS_QKV_ROWS = 64  # rows per program of the fused LayerNorm -> QKV -> QK-norm kernel
+PALLAS_QKV_WARPS = 4
+
+
+def pallas_norm_qkv(x_MD, ln_scale_D, ln_bias_D, w_DE, b_E, qk_norm, *, num_heads: int,
+                    rows: int = PALLAS_QKV_ROWS, warps: int = PALLAS_QKV_WARPS, interpret: bool | None = None):
+    """``LayerNorm(x) @ W + b`` split into q, k, v, with the QK LayerNorms, as one Pallas/Triton kernel.
+
+    The spatial half's input side of an ST-block, forward only (decoding): x (M, D) rows; W (D, 3D)
+    with columns [q | k | v] and b (3D,), as :class:`QKVProjection`; ``qk_norm``
+    ``(q_scale, q_bias, k_scale, k_bias)``, each (d,) with d = D / ``num_heads``. XLA runs this as
+    the norm's statistics and normalising fusions, one GEMM per projection and two kernels per
+    QK-norm, each reading and writing the (M, D) activations (an H100 profile of the planner's
+    rollout: ~50 us per layer-pass). One program takes a block of ``rows`` rows: it normalizes them
+    once (float32 statistics, rounded to W's dtype as :func:`lean_layer_norm` gives it), then per
+    head runs the three (rows x D)(D x d) products on the matrix units, adds the bias in W's dtype
+    (XLA's rounding: the product is rounded first) and normalizes q and k over d. The last block's
+    rows past M are clamped to row M-1 (they recompute and rewrite that row), so M needs no
+    padding. D, d and ``rows`` must be powers of two. Returns q, k, v, each (M, H, d) in W's dtype.
+    On a CPU it runs in Pallas' interpreter (tests).
+    """
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as pl_triton
+
+    M, D = x_MD.shape
+    H = num_heads
+    d = D // H if H > 0 else 0
+    if H < 1 or d * H != D:
+        raise ValueError(f"pallas norm-QKV: d_model {D} is not num_heads {num_heads} x head_dim")
+    if w_DE.shape != (D, 3 * D) or b_E.shape != (3 * D,) or ln_scale_D.shape != (D,) or ln_bias_D.shape != (D,):
+        raise ValueError(f"pallas norm-QKV: shapes do not fit rows {x_MD.shape}: W {w_DE.shape} (need {(D, 3 * D)}), "
+                         f"b {b_E.shape}, norm {ln_scale_D.shape} / {ln_bias_D.shape}")
+    if len(qk_norm) != 4 or any(jnp.shape(a) != (d,) for a in qk_norm):
+        raise ValueError(f"pallas norm-QKV: qk_norm must be (q_scale, q_bias, k_scale, k_bias), each ({d},), "
+                         f"got {[jnp.shape(a) for a in qk_norm]}")
+    for name, n in (("d_model", D), ("head_dim", d), ("rows", rows)):
+        if n < 1 or n & (n - 1):
+            raise ValueError(f"pallas norm-QKV needs {name} a power of two, got {n}; use spatial_qkv_impl='xla'")
+    mm = w_DE.dtype
+
+    def kernel(x_ref, g_ref, beta_ref, w_ref, b_ref, qg_ref, qb_ref, kg_ref, kb_ref, q_ref, k_ref, v_ref):
+        row = jnp.minimum(pl.program_id(0) * rows + jnp.arange(rows, dtype=jnp.int32), M - 1)
+        xn = _normalize_f32(x_ref[row, :].astype(f32), g_ref[...], beta_ref[...])[0].astype(mm)  # (R, D)
+        for h in range(H):  # static: the heads' three (R, D)(D, d) products each
+            cols = pl.ds(h * d, d)
+            for part, o_ref in enumerate((q_ref, k_ref, v_ref)):
+                at = pl.ds(part * D + h * d, d)
+                y = jnp.dot(xn, w_ref[:, at], preferred_element_type=f32).astype(mm) + b_ref[:, at].astype(mm)
+                if part < 2:  # the QK LayerNorm over d, rounded as XLA's
+                    scale_ref, bias_ref = (qg_ref, qb_ref) if part == 0 else (kg_ref, kb_ref)
+                    y = _normalize_f32(y.astype(f32), scale_ref[...], bias_ref[...])[0].astype(mm)
+                o_ref[row, cols] = y.astype(o_ref.dtype)
+
+    out = jax.ShapeDtypeStruct((M, D), mm)
+    q, k, v = pl.pallas_call(
+        kernel,
+        out_shape=(out, out, out),
+        grid=(pl.cdiv(M, rows),),
+        interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
+        compiler_params=pl_triton.CompilerParams(num_warps=warps),
+        name="norm_qkv",
+    )(x_MD, *map(_pallas_row_vector, (ln_scale_D, ln_bias_D)), w_DE, _pallas_row_vector(b_E),
+      *map(_pallas_row_vector, qk_norm))
+    return tuple(a.reshape(M, H, d) for a in (q, k, v))
+
+
 PALLAS_NORM_ROWS = 32  # rows per program of the Pallas LayerNorm
 PALLAS_NORM_WARPS = 4
 
@@ -833,9 +899,21 @@ class STBlock(nn.Module):
     def _spatial(self, x_BTPD, decoding: bool = False):
         cfg = self.cfg
         B, T, P, D = x_BTPD.shape
-        h_NPD = self._norm(self.spatial_norm, x_BTPD.reshape(B * T, P, D), decoding)
-        q, k, v = self._qkv(h_NPD, self.spatial_qkv,
-                            *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)), decoding)
+        if decoding and cfg.spatial_qkv_impl == "pallas":  # norm -> QKV -> QK-norms in one kernel
+            dt = cfg.compute_dtype
+            param = lambda module, name: module.variables["params"][name]  # noqa: E731
+            q, k, v = pallas_norm_qkv(
+                x_BTPD.reshape(B * T * P, D).astype(dt), param(self.spatial_norm, "scale"),
+                param(self.spatial_norm, "bias"), param(self.spatial_qkv, "kernel").astype(dt),
+                param(self.spatial_qkv, "bias").astype(dt),
+                [param(n, name) for n in (self.spatial_q_norm, self.spatial_k_norm) for name in ("scale", "bias")],
+                num_heads=cfg.num_heads)
+            q, k, v = (a.reshape(B * T, P, cfg.num_heads, cfg.head_dim) for a in (q, k, v))
+        else:
+            h_NPD = self._norm(self.spatial_norm, x_BTPD.reshape(B * T, P, D), decoding)
+            q, k, v = self._qkv(h_NPD, self.spatial_qkv,
+                                *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)),
+                                decoding)
         o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl,
                                        pad_multiple=cfg.attn_pad_multiple)
         return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
