@@ -208,7 +208,8 @@ def cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_BPHTd, v_cache_
     computes fewer logits; the result is the same.
 
     A third, :func:`pallas_cached_temporal_attention`, takes every layer's cache at once; the model
-    picks it with ``cached_temporal_impl="pallas"``.
+    picks it with ``cached_temporal_impl="pallas"``, which "auto" resolves to on an NVIDIA GPU
+    (:func:`resolved_cached_temporal_impl`).
     """
     impl = impl or _default_cached_temporal_impl()
     if visible is not None:
