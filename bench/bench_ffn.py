@@ -14,8 +14,9 @@ scan does (one call times 24 kernels, not Python's dispatch), and is reported pe
 Every variant is checked against a float32 evaluation of the same function (``max err``).
 
 ``--part norm_qkv`` times the spatial half's input side instead, LayerNorm -> QKV projection ->
-QK-norms (8 heads of 32): ``xla`` is the model's form (``spatial_qkv_impl="xla"``), ``pallas-R[-wW]``
-``transformer.pallas_norm_qkv`` with ``R`` rows per program (``spatial_qkv_impl="pallas"``).
+QK-norms (8 heads of 32): ``xla`` is the model's form (``spatial_qkv_impl="xla"``),
+``pallas-R[-wW][-hN]`` ``transformer.pallas_norm_qkv`` with ``R`` rows and ``N`` heads (default all)
+per program (``spatial_qkv_impl="pallas"``).
 
     python -m bench.bench_ffn [--out runs/bench_ffn.json] [--shapes gen1,gen2]
         [--variants xla,pallas-64x128,pallas-64x64-w8] [--part ffn|norm_qkv]
@@ -52,11 +53,12 @@ def pallas_variant(name: str) -> tuple:
 
 
 def qkv_variant(name: str) -> tuple:
-    """``"pallas-64-w8"`` -> ``(64, 8)``; the warps default to the module's."""
-    m = re.fullmatch(r"pallas-(\d+)(?:-w(\d+))?", name)
+    """``"pallas-64-w8-h1"`` -> ``(64, 8, 1)``: rows, warps (default the module's), heads per
+    program (default None: all)."""
+    m = re.fullmatch(r"pallas-(\d+)(?:-w(\d+))?(?:-h(\d+))?", name)
     if not m:
-        raise ValueError(f"unknown variant {name!r}; use xla or pallas-R[-wW]")
-    return int(m[1]), int(m[2]) if m[2] else PALLAS_QKV_WARPS
+        raise ValueError(f"unknown variant {name!r}; use xla or pallas-R[-wW][-hN]")
+    return int(m[1]), int(m[2]) if m[2] else PALLAS_QKV_WARPS, int(m[3]) if m[3] else None
 
 
 def xla_norm_qkv(x, g, b, w, wb, qg, qb, kg, kb):
@@ -68,10 +70,10 @@ def xla_norm_qkv(x, g, b, w, wb, qg, qb, kg, kb):
     return jnp.stack([q.reshape(x.shape), k.reshape(x.shape), v])
 
 
-def pallas_norm_qkv_rows(rows: int, warps: int, interpret: bool):
+def pallas_norm_qkv_rows(rows: int, warps: int, heads: int | None, interpret: bool):
     def run(x, g, b, w, wb, qg, qb, kg, kb):
         out = pallas_norm_qkv(x, g, b, w, wb, (qg, qb, kg, kb), num_heads=HEADS, rows=rows, warps=warps,
-                              interpret=interpret)
+                              heads_per_program=heads, interpret=interpret)
         return jnp.stack([a.reshape(x.shape) for a in out])
     return run
 
@@ -135,7 +137,7 @@ def main(argv=None):
     parser.add_argument("--part", choices=("ffn", "norm_qkv"), default="ffn")
     args = parser.parse_args(argv)
     if args.part == "norm_qkv" and args.variants == parser.get_default("variants"):
-        args.variants = "xla,pallas-64,pallas-32,pallas-128-w8,pallas-64-w8,pallas-32-w2"
+        args.variants = "xla,pallas-64,pallas-64-h1,pallas-64-h2,pallas-128-w8-h1,pallas-64-w8-h1"
     qkv = args.part == "norm_qkv"
     device = jax.devices()[0]
     interpret = device.platform == "cpu"

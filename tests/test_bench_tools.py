@@ -318,13 +318,13 @@ def test_bench_ffn_times_the_fused_norm_qkv_against_xla(tmp_path):
 
     from bench.bench_ffn import main, qkv_variant
 
-    assert qkv_variant("pallas-64") == (64, 4) and qkv_variant("pallas-32-w2") == (32, 2)
+    assert qkv_variant("pallas-64") == (64, 4, None) and qkv_variant("pallas-32-w2-h1") == (32, 2, 1)
     with pytest.raises(ValueError, match="unknown variant"):
         qkv_variant("pallas-64x128")
     out = tmp_path / "qkv.json"
     result = main(["--part", "norm_qkv", "--rows", "40", "--layers", "2", "--shapes", "gen1",
-                   "--variants", "xla,pallas-16", "--out", str(out)])
-    assert [r["variant"] for r in result["rows"]] == ["xla", "pallas-16"] and not result["failed"]
+                   "--variants", "xla,pallas-16,pallas-16-h4", "--out", str(out)])
+    assert [r["variant"] for r in result["rows"]] == ["xla", "pallas-16", "pallas-16-h4"] and not result["failed"]
     assert all(r["us_per_layer"] > 0 and r["max_error"] < 0.1 for r in result["rows"])
     with open(out) as f:
         assert json.load(f)["benchmark"] == "norm_qkv"

@@ -938,6 +938,11 @@ def test_pallas_norm_qkv_matches_numpy_and_refuses_bad_shapes():
     for name, e, o in zip("qkv", expected, got):
         assert o.shape == (M, H, d) and o.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(o), e, rtol=1e-4, atol=1e-4, err_msg=name)
+    for heads in (1, 2):  # programs over (rows, heads): the same numbers
+        split = pallas_norm_qkv(*map(jnp.asarray, (x, g, b, w, wb)), [jnp.asarray(n) for n in norms], num_heads=H,
+                                rows=16, heads_per_program=heads)
+        for name, a, o in zip("qkv", split, got):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(o), err_msg=f"{name}, {heads} heads per program")
     bf = lambda a: jnp.asarray(a, jnp.bfloat16)  # noqa: E731
     h = lean_layer_norm(bf(x), g, b)
     ref = [(h @ bf(w)[:, i * D:(i + 1) * D] + bf(wb)[i * D:(i + 1) * D]).reshape(M, H, d) for i in range(3)]
@@ -955,6 +960,9 @@ def test_pallas_norm_qkv_matches_numpy_and_refuses_bad_shapes():
         pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms, num_heads=3)
     with pytest.raises(ValueError, match="rows a power of two"):
         pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms, num_heads=H, rows=24)
+    with pytest.raises(ValueError, match="heads_per_program"):
+        pallas_norm_qkv(jnp.asarray(x), g, b, jnp.asarray(w), jnp.asarray(wb), norms, num_heads=H,
+                        heads_per_program=3)
 
 
 def test_pallas_norm_qkv_lowers_to_triton_at_the_paper_shapes():
@@ -963,8 +971,9 @@ def test_pallas_norm_qkv_lowers_to_triton_at_the_paper_shapes():
     from chronodreamer_jax.model.transformer import pallas_norm_qkv
 
     S, bf, f = jax.ShapeDtypeStruct, jnp.bfloat16, jnp.float32
-    fn = jax.jit(lambda x, g, b, w, wb, n: pallas_norm_qkv(x, g, b, w, wb, n, num_heads=8, interpret=False))
-    for m in (8 * 1025, 16 * 1025):
+    for m, heads in ((8 * 1025, None), (16 * 1025, None), (8 * 1025, 1)):
+        fn = jax.jit(lambda x, g, b, w, wb, n: pallas_norm_qkv(x, g, b, w, wb, n, num_heads=8, heads_per_program=heads,
+                                                               interpret=False))
         text = fn.trace(S((m, 256), bf), S((256,), f), S((256,), f), S((256, 768), bf), S((768,), bf),
                         [S((32,), f)] * 4).lower(lowering_platforms=("cuda",)).as_text()
         assert "triton" in text and "norm_qkv" in text

@@ -695,7 +695,8 @@ PALLAS_QKV_WARPS = 4
 
 
 def pallas_norm_qkv(x_MD, ln_scale_D, ln_bias_D, w_DE, b_E, qk_norm, *, num_heads: int,
-                    rows: int = PALLAS_QKV_ROWS, warps: int = PALLAS_QKV_WARPS, interpret: bool | None = None):
+                    rows: int = PALLAS_QKV_ROWS, warps: int = PALLAS_QKV_WARPS, heads_per_program: int | None = None,
+                    interpret: bool | None = None):
     """``LayerNorm(x) @ W + b`` split into q, k, v, with the QK LayerNorms, as one Pallas/Triton kernel.
 
     The spatial half's input side of an ST-block, forward only (decoding): x (M, D) rows; W (D, 3D)
@@ -703,10 +704,13 @@ def pallas_norm_qkv(x_MD, ln_scale_D, ln_bias_D, w_DE, b_E, qk_norm, *, num_head
     ``(q_scale, q_bias, k_scale, k_bias)``, each (d,) with d = D / ``num_heads``. XLA runs this as
     the norm's statistics and normalising fusions, one GEMM per projection and two kernels per
     QK-norm, each reading and writing the (M, D) activations (an H100 profile of the planner's
-    rollout: ~50 us per layer-pass). One program takes a block of ``rows`` rows: it normalizes them
-    once (float32 statistics, rounded to W's dtype as :func:`lean_layer_norm` gives it), then per
-    head runs the three (rows x D)(D x d) products on the matrix units, adds the bias in W's dtype
-    (XLA's rounding: the product is rounded first) and normalizes q and k over d. The last block's
+    rollout: ~50 us per layer-pass). One program takes a block of ``rows`` rows and
+    ``heads_per_program`` heads (default: all): it normalizes the rows (float32 statistics, rounded
+    to W's dtype as :func:`lean_layer_norm` gives it), then per head runs the three (rows x D)(D x d)
+    products on the matrix units, adds the bias in W's dtype (XLA's rounding: the product is
+    rounded first) and normalizes q and k over d. Fewer heads per program give more programs (the
+    planner's 8,200 rows in blocks of 64 are 129 programs with all heads, for 132 SMs), each
+    normalizing its rows again (they come from L2). The last block's
     rows past M are clamped to row M-1 (they recompute and rewrite that row), so M needs no
     padding. D, d and ``rows`` must be powers of two. Returns q, k, v, each (M, H, d) in W's dtype.
     On a CPU it runs in Pallas' interpreter (tests).
@@ -728,15 +732,19 @@ def pallas_norm_qkv(x_MD, ln_scale_D, ln_bias_D, w_DE, b_E, qk_norm, *, num_head
     for name, n in (("d_model", D), ("head_dim", d), ("rows", rows)):
         if n < 1 or n & (n - 1):
             raise ValueError(f"pallas norm-QKV needs {name} a power of two, got {n}; use spatial_qkv_impl='xla'")
+    hp = H if heads_per_program is None else heads_per_program
+    if type(hp) is not int or hp < 1 or H % hp:
+        raise ValueError(f"pallas norm-QKV: heads_per_program must divide num_heads {H}, got {heads_per_program!r}")
     mm = w_DE.dtype
 
     def kernel(x_ref, g_ref, beta_ref, w_ref, b_ref, qg_ref, qb_ref, kg_ref, kb_ref, q_ref, k_ref, v_ref):
         row = jnp.minimum(pl.program_id(0) * rows + jnp.arange(rows, dtype=jnp.int32), M - 1)
         xn = _normalize_f32(x_ref[row, :].astype(f32), g_ref[...], beta_ref[...])[0].astype(mm)  # (R, D)
-        for h in range(H):  # static: the heads' three (R, D)(D, d) products each
-            cols = pl.ds(h * d, d)
+        for i in range(hp):  # static: the program's heads, three (R, D)(D, d) products each
+            h = pl.program_id(1) * hp + i
+            cols = pl.ds(pl.multiple_of(h * d, d), d)
             for part, o_ref in enumerate((q_ref, k_ref, v_ref)):
-                at = pl.ds(part * D + h * d, d)
+                at = pl.ds(pl.multiple_of(part * D + h * d, d), d)
                 y = jnp.dot(xn, w_ref[:, at], preferred_element_type=f32).astype(mm) + b_ref[:, at].astype(mm)
                 if part < 2:  # the QK LayerNorm over d, rounded as XLA's
                     scale_ref, bias_ref = (qg_ref, qb_ref) if part == 0 else (kg_ref, kb_ref)
@@ -747,7 +755,7 @@ def pallas_norm_qkv(x_MD, ln_scale_D, ln_bias_D, w_DE, b_E, qk_norm, *, num_head
     q, k, v = pl.pallas_call(
         kernel,
         out_shape=(out, out, out),
-        grid=(pl.cdiv(M, rows),),
+        grid=(pl.cdiv(M, rows), H // hp),
         interpret=jax.default_backend() == "cpu" if interpret is None else interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="norm_qkv",
