@@ -380,18 +380,20 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
     assert "triton" in text
 
 
-@pytest.mark.parametrize("shared", [False, "auto", True])
-def test_generate_with_the_pallas_cached_attention_equals_the_default(params, shared):
+@pytest.mark.parametrize("shared,decode_cache", [(False, "exact"), ("auto", "exact"), (True, "exact"),
+                                                 (True, "last_step")])
+def test_generate_with_the_pallas_cached_attention_equals_the_default(params, shared, decode_cache):
     """``cached_temporal_impl="pallas"`` (the kernel over the stacked caches, the layer picked inside)
     gives the default's tokens, contact tokens and joints, prompt shared or not (True: its
-    keys/values held apart, as the planner runs it)."""
-    cfg = CFG.replace(cached_temporal_impl="pallas")
+    keys/values held apart, as the planner runs it), in both cache modes."""
+    base = CFG.replace(decode_cache=decode_cache)
+    cfg = base.replace(cached_temporal_impl="pallas")
     video, joints, actions = _prompt(CFG, B=3, Th=2, Tf=2, seed=4)
     if shared:
         video, joints = np.repeat(video[:1], 3, 0), np.repeat(joints[:1], 3, 0)
         actions[:, :2] = actions[:1, :2]
     kw = dict(num_frames=2, maskgit_steps=2, temperature=0.0, unmask_mode="greedy", shared_prompt=shared)
-    ref = generate(params, CFG, video, joints, actions, jax.random.key(1), **kw)
+    ref = generate(params, base, video, joints, actions, jax.random.key(1), **kw)
     got = generate(params, cfg, video, joints, actions, jax.random.key(1), **kw)
     for name in ("video_tokens", "contact_tokens"):
         np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)
