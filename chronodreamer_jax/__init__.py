@@ -37,6 +37,20 @@ if (
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _CPU_FLAG).strip()
 
 
+def on_cuda_gpu() -> bool:
+    """Whether jax's default back end is an NVIDIA (CUDA) GPU: the Pallas/Triton kernels' defaults
+    (the splat renderer's, the world model's cached temporal attention) were measured there only.
+    False where that cannot be told."""
+    import jax
+
+    if jax.default_backend() != "gpu":
+        return False
+    try:
+        return "cuda" in jax.devices()[0].client.platform_version.lower()
+    except (AttributeError, IndexError, RuntimeError):
+        return False
+
+
 def cpu_fusion_compiler_options() -> dict:
     """``jax.jit`` compiler options that turn XLA's CPU fusion emitters back on for one function,
     where the flag above turned them off for the whole process; ``{}`` where it is not set (a

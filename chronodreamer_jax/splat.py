@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from chronodreamer_jax import on_cuda_gpu
+
 __all__ = [
     "Camera",
     "SplatConfig",
@@ -712,19 +714,11 @@ def _render_batch(points_BN3, forces_BN3, valid_BN, camera: Camera, cfg: SplatCo
 def _default_method():
     """``"loops"`` on a CPU, ``"pallas"`` on an NVIDIA GPU (the kernel is written for Triton's CUDA
     back end), ``"scatter"`` elsewhere."""
-    backend = jax.default_backend()
-    if backend == "cpu":
+    if jax.default_backend() == "cpu":
         return "loops"
-    if backend == "gpu" and _is_cuda():
+    if on_cuda_gpu():
         return "pallas"
     return "scatter"
-
-
-def _is_cuda() -> bool:
-    try:
-        return "cuda" in jax.devices()[0].client.platform_version.lower()
-    except (AttributeError, IndexError, RuntimeError):
-        return False
 
 
 def render_contact_splat(points, forces, valid, camera: Camera, cfg: SplatConfig = SplatConfig(), *,

@@ -1004,9 +1004,9 @@ def test_cached_temporal_impl_auto_resolves_by_back_end(monkeypatch):
 
     assert tr.resolved_cached_temporal_impl(CFG.replace(cached_temporal_impl="reduce")) == "reduce"
     if jax.default_backend() == "cpu":
-        assert not tr._on_cuda()
+        assert not tr.on_cuda_gpu()
         assert tr.resolved_cached_temporal_impl(CFG) == "einsum"
-    monkeypatch.setattr(tr, "_on_cuda", lambda: True)
+    monkeypatch.setattr(tr, "on_cuda_gpu", lambda: True)
     monkeypatch.setattr(tr, "_default_cached_temporal_impl", lambda: "reduce")  # a GPU's default form
     assert CFG.head_dim & (CFG.head_dim - 1) == 0 and tr.resolved_cached_temporal_impl(CFG) == "pallas"
     odd = CFG.replace(d_model=CFG.num_heads * 12)

@@ -380,9 +380,9 @@ def test_default_method_follows_the_backend(monkeypatch):
     if jax.default_backend() == "cpu":
         assert splat_module._default_method() == "loops"
     monkeypatch.setattr(splat_module.jax, "default_backend", lambda: "gpu")
-    monkeypatch.setattr(splat_module, "_is_cuda", lambda: True)
+    monkeypatch.setattr(splat_module, "on_cuda_gpu", lambda: True)
     assert splat_module._default_method() == "pallas"
-    monkeypatch.setattr(splat_module, "_is_cuda", lambda: False)
+    monkeypatch.setattr(splat_module, "on_cuda_gpu", lambda: False)
     assert splat_module._default_method() == "scatter"
     monkeypatch.setattr(splat_module.jax, "default_backend", lambda: "tpu")
     assert splat_module._default_method() == "scatter"
@@ -462,3 +462,29 @@ def test_camera_from_mujoco_matches_mujoco_renderer():
     u = float(cam.cx) - float(cam.fx) * x[1] / x[0]
     v = float(cam.cy) - float(cam.fy) * x[2] / x[0]
     assert abs(xs.mean() - u) < 0.75 and abs(ys.mean() - v) < 0.75
+
+
+def test_on_cuda_gpu_reads_the_default_back_end(monkeypatch):
+    """``chronodreamer_jax.on_cuda_gpu``: False off a GPU; on a GPU, whether its client names CUDA
+    (False where the client cannot tell)."""
+    import chronodreamer_jax
+
+    if jax.default_backend() == "cpu":
+        assert chronodreamer_jax.on_cuda_gpu() is False
+
+    class Client:
+        def __init__(self, version):
+            self.platform_version = version
+
+    class Device:
+        def __init__(self, client):
+            self.client = client
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    for version, expected in (("CUDA 12080", True), ("rocm 60342", False)):
+        monkeypatch.setattr(jax, "devices", lambda v=version: [Device(Client(v))])
+        assert chronodreamer_jax.on_cuda_gpu() is expected
+    monkeypatch.setattr(jax, "devices", lambda: [Device(object())])  # no platform_version
+    assert chronodreamer_jax.on_cuda_gpu() is False
+    monkeypatch.setattr(jax, "default_backend", lambda: "tpu")
+    assert chronodreamer_jax.on_cuda_gpu() is False

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from chronodreamer_jax import on_cuda_gpu
 from chronodreamer_jax.model.config import REMAT_POLICIES, WorldModelConfig
 
 Params = Any
@@ -462,16 +463,6 @@ def _default_cached_temporal_impl() -> str:
     return "einsum" if jax.default_backend() == "cpu" else "reduce"
 
 
-def _on_cuda() -> bool:
-    """Whether the default back end is an NVIDIA GPU (Pallas' Triton kernels are measured there only)."""
-    if jax.default_backend() != "gpu":
-        return False
-    try:
-        return "cuda" in jax.devices()[0].client.platform_version.lower()
-    except Exception:  # noqa: BLE001 - a client without the attribute: not known to be CUDA
-        return False
-
-
 def resolved_cached_temporal_impl(cfg) -> str:
     """``cfg.cached_temporal_impl`` with "auto" resolved for the default back end: "einsum" on a
     CPU, "pallas" on an NVIDIA GPU when the head size is a power of two (Triton's blocks; an H100
@@ -480,7 +471,7 @@ def resolved_cached_temporal_impl(cfg) -> str:
     if impl != "auto":
         return impl
     head_dim = cfg.head_dim
-    if _on_cuda() and head_dim & (head_dim - 1) == 0:
+    if on_cuda_gpu() and head_dim & (head_dim - 1) == 0:
         return "pallas"
     return _default_cached_temporal_impl()
 
