@@ -889,12 +889,20 @@ class STBlock(nn.Module):
         x = x + residual
         return x, norm(x)
 
-    def _qkv(self, x, proj, q_norm, k_norm, decoding: bool = False):
+    def _qkv(self, x, proj, q_norm, k_norm, decoding: bool = False, qk_norms: bool = True):
+        """q, k, v of ``proj(x)``, q and k through their norms (with ``cfg.qk_norm``, unless
+        ``qk_norms=False``: a kernel that normalizes them itself)."""
         cfg = self.cfg
         q, k, v = proj(x)
-        if cfg.qk_norm:
+        if cfg.qk_norm and qk_norms:
             q, k = self._norm(q_norm, q, decoding), self._norm(k_norm, k, decoding)
         return q, k, v
+
+    @staticmethod
+    def _qk_norm_params(q_norm, k_norm) -> list:
+        """``[q_scale, q_bias, k_scale, k_bias]`` of two QK LayerNorms: what the Pallas kernels that
+        normalize q and k themselves take."""
+        return [n.variables["params"][name] for n in (q_norm, k_norm) for name in ("scale", "bias")]
 
     def _spatial(self, x_BTPD, decoding: bool = False):
         cfg = self.cfg
@@ -906,8 +914,7 @@ class STBlock(nn.Module):
                 x_BTPD.reshape(B * T * P, D).astype(dt), param(self.spatial_norm, "scale"),
                 param(self.spatial_norm, "bias"), param(self.spatial_qkv, "kernel").astype(dt),
                 param(self.spatial_qkv, "bias").astype(dt),
-                [param(n, name) for n in (self.spatial_q_norm, self.spatial_k_norm) for name in ("scale", "bias")],
-                num_heads=cfg.num_heads)
+                self._qk_norm_params(self.spatial_q_norm, self.spatial_k_norm), num_heads=cfg.num_heads)
             q, k, v = (a.reshape(B * T, P, cfg.num_heads, cfg.head_dim) for a in (q, k, v))
         else:
             h_NPD = self._norm(self.spatial_norm, x_BTPD.reshape(B * T, P, D), decoding)
@@ -918,11 +925,12 @@ class STBlock(nn.Module):
                                        pad_multiple=cfg.attn_pad_multiple)
         return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
 
-    def _temporal_qkv(self, x_BTPD, decoding: bool = False):
+    def _temporal_qkv(self, x_BTPD, decoding: bool = False, qk_norms: bool = True):
         cfg = self.cfg
         h = self._norm(self.temporal_norm, x_BTPD, decoding) if cfg.temporal_prenorm else x_BTPD
         return self._qkv(h, self.temporal_qkv,
-                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)), decoding)
+                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)), decoding,
+                         qk_norms)
 
     def _ffn(self, x_BTPD, train: bool, decoding: bool = False, normed=None):
         """``x + FFN(Norm(x))``; ``normed``: Norm(x) when the caller has it already."""
@@ -970,37 +978,28 @@ class STBlock(nn.Module):
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
         """
         cfg = self.cfg
+        B, C, P, D = x_BCPD.shape
         x_BCPD = self._spatial(x_BCPD, decoding=True)
-        if layer is not None and cfg.qk_norm:
-            # The Pallas kernel normalizes q and k itself (XLA's QK-norms of this pass were ~6 us
-            # kernels of their own) and hands back the normed keys for the cache.
-            h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
-            q, k, v = self.temporal_qkv(h)
-            norms = [n.variables["params"][name] for n in (self.temporal_q_norm, self.temporal_k_norm)
-                     for name in ("scale", "bias")]
-            o, k = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale,
-                                                    k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt,
-                                                    visible=visible, qk_norm=norms)
-            return self._decode_tail(x_BCPD, o), (k, v)
-        q, k, v = self._temporal_qkv(x_BCPD, decoding=True)
+        # The Pallas kernel normalizes q and k itself (XLA's QK-norms of this pass were ~6 us
+        # kernels of their own) and hands back the normed keys for the cache.
+        fused_norms = layer is not None and cfg.qk_norm
+        q, k, v = self._temporal_qkv(x_BCPD, decoding=True, qk_norms=not fused_norms)
         if layer is None:
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
                                           impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
                                           v_prompt_BPHTd=v_prompt, visible=visible)
         else:
-            o = pallas_cached_temporal_attention(q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale,
-                                                 k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt,
-                                                 visible=visible)
-        return self._decode_tail(x_BCPD, o), (k, v)
-
-    def _decode_tail(self, x_BCPD, o_BCPHd):
-        """X2 = X1 + TemporalOut(o), then X3 = X2 + FFN(Norm(X2)): (B, C, P, D)."""
-        B, C, P, D = x_BCPD.shape
-        delta = self.temporal_out(o_BCPHd.reshape(B, C, P, D))
-        if self.cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
+            o = pallas_cached_temporal_attention(
+                q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt,
+                v_prompt_LBPHTd=v_prompt, visible=visible,
+                qk_norm=self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if fused_norms else None)
+            if fused_norms:
+                o, k = o
+        delta = self.temporal_out(o.reshape(B, C, P, D))
+        if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
-            return self._ffn(x_BCPD, False, decoding=True, normed=normed)
-        return self._ffn(x_BCPD + delta, False, decoding=True)
+            return self._ffn(x_BCPD, False, decoding=True, normed=normed), (k, v)
+        return self._ffn(x_BCPD + delta, False, decoding=True), (k, v)
 
 
 def _grid_shift(values_BTSC):
