@@ -109,7 +109,10 @@ OP_CATEGORIES = (
     ("GELU", lambda kernel, op: "_ffn/convert" in op),
     ("cache writes", lambda kernel, op: "dynamic_update_slice" in op),
     ("residual adds", lambda kernel, op: op.endswith("/add")),
-    ("cached temporal attention", lambda kernel, op: "STBlock.decode/" in op),
+    # XLA's "reduce" fusions by their op; the Pallas kernel (the GPU default since the
+    # thirty-seventh session) by its name: cached_temporal_attention, cached_temporal_attention__1, ...
+    ("cached temporal attention",
+     lambda kernel, op: kernel.startswith("cached_temporal_attention") or "STBlock.decode/" in op),
 )
 
 

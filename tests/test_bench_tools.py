@@ -112,6 +112,7 @@ def test_ops_table_groups_kernel_instances_by_what_they_run():
         ("mystery_kernel", 0.2, 2.0, 0.0),
         ("loop_slice_fusion_13", 0.5, 96.0, 0.0),  # a weight's slice, named after the dot it feeds
         ("loop_slice_fusion_2", 0.25, 48.0, 0.0),
+        ("cached_temporal_attention__3", 1.5, 48.0, 0.01),  # the Pallas kernel, no HLO op found
     ]
     qkv = "STBlock.decode/STBlock._spatial/STBlock._qkv/"
     ops = {
@@ -130,7 +131,7 @@ def test_ops_table_groups_kernel_instances_by_what_they_run():
     assert table["spatial attention (cuDNN flash)"] == (30.0, 400.0)
     assert table["copies (memcpy)"] == (9.0, 3000.0)
     assert table["QK-norms"] == (3.2, 384.0)
-    assert table["cached temporal attention"] == (4.5, 192.0)
+    assert table["cached temporal attention"] == (6.0, 240.0)
     assert table["copies (slice fusions)"] == (0.75, 144.0)
     assert table["GELU"] == (5.0, 192.0) and table["LayerNorms"] == (1.0, 192.0)
     assert table["GEMMs (Triton fusions)"] == (3.0, 384.0) and table["GEMMs (cuBLAS)"] == (3.0, 192.0)
