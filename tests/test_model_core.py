@@ -212,6 +212,63 @@ def test_pallas_spatial_attention_gives_the_same_outputs_and_gradients():
         CFG.replace(temporal_attn_impl="pallas")
 
 
+def _mgpu_kernel_contract(calls):
+    """What attention_mgpu.attention computes (no scale, no mask, float16 in and out), recording
+    the operands it was given."""
+    def kernel(q, k, v):
+        calls.append((q, k, v))
+        logits = jnp.einsum("nqhd,nkhd->nhqk", q.astype(jnp.float32), k.astype(jnp.float32))
+        out = jnp.einsum("nhqk,nkhd->nqhd", jax.nn.softmax(logits, -1), v.astype(jnp.float32))
+        return out.astype(q.dtype)
+    return kernel
+
+
+@pytest.mark.parametrize("q_len,k_len,d", [(1025, 1025, 32), (128, 128, 64), (70, 64, 16), (128, 100, 64)])
+def test_mgpu_attention_pads_heads_and_masks_padded_keys(q_len, k_len, d):
+    """The Mosaic GPU attention's wrapper (its kernel runs only on a Hopper GPU; here its contract
+    as an einsum): heads padded to a multiple of 64, q scaled, padded keys given a -30000 logit
+    through the spare column, so the output equals the plain attention; the kernel gets float16
+    operands of its block multiples."""
+    from chronodreamer_jax.model.transformer import dot_product_attention, mgpu_dot_product_attention
+
+    rng = np.random.default_rng(q_len + d)
+    q = jnp.asarray(rng.normal(size=(2, q_len, 2, d)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(2, k_len, 2, d)), jnp.float32) for _ in range(2))
+    calls = []
+    got = mgpu_dot_product_attention(q, k, v, scale=d ** -0.5, kernel=_mgpu_kernel_contract(calls))
+    want = dot_product_attention(q, k, v, scale=d ** -0.5, causal=False, impl="einsum")
+    assert got.shape == q.shape and got.dtype == q.dtype
+    np.testing.assert_allclose(got, want, atol=3e-3)  # float16 operands
+    (kq, kk, kv), = calls
+    assert kq.dtype == kk.dtype == kv.dtype == jnp.float16
+    assert kq.shape[1] % 128 == 0 and kk.shape[1] % 64 == 0 and kq.shape[-1] % 64 == 0
+    if k_len % 64:  # a padded key is masked by its column, whatever the query
+        assert kq.shape[-1] > d and float(jnp.min(kq[:, :q_len, :, d])) == 1.0
+        assert float(jnp.max(kk[:, k_len:, :, d])) == -30000.0 and float(jnp.max(jnp.abs(kk[:, :k_len, :, d]))) == 0
+    with pytest.raises(ValueError, match="multiples of 64"):
+        mgpu_dot_product_attention(q, k, v, scale=1.0, blocks=(32, 64), kernel=_mgpu_kernel_contract([]))
+    with pytest.raises(ValueError, match="mgpu attention needs"):
+        mgpu_dot_product_attention(q, k[:, :, :1], v, scale=1.0, kernel=_mgpu_kernel_contract([]))
+
+
+def test_mgpu_spatial_attention_is_for_decoding_only(params):
+    """``spatial_attn_impl="mgpu"`` (forward-only kernel): training and the full-sequence apply run
+    "auto" (the same loss and gradients as the default here), and the temporal axis refuses it."""
+    from chronodreamer_jax.model import loss_fn
+
+    v, a, j = _inputs(CFG, seed=7)
+    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
+    grad = lambda cfg: jax.value_and_grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(2))[0])(params)  # noqa: E731
+    (ref_loss, ref), (got_loss, got) = grad(CFG), grad(CFG.replace(spatial_attn_impl="mgpu"))
+    np.testing.assert_allclose(got_loss, ref_loss, rtol=1e-6)
+    for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="temporal_attn_impl='mgpu'"):
+        CFG.replace(temporal_attn_impl="mgpu")
+    with pytest.raises(ValueError, match="bidirectional"):
+        tr.dot_product_attention(v, v, v, scale=1.0, causal=True, impl="mgpu")
+
+
 def test_save_attention_outputs_keeps_only_the_cudnn_forward():
     """The "attention" remat policy saves the outputs of the primitive cuDNN's flash forward binds
     (the name is checked against the installed jax) and of nothing else: the block's matmuls, norms

@@ -334,6 +334,40 @@ def test_pallas_cached_attention_with_the_prompt_apart_and_a_visible_bound(C, pr
         pallas_cached_temporal_attention(q, k, v, kc, vc, 0, Tp, scale=0.4, time_block=3)
 
 
+@pytest.mark.parametrize("C,qk_norm,dtype", [(1, True, jnp.float32), (2, True, jnp.float32), (2, False, jnp.float32),
+                                              (2, True, jnp.bfloat16)])
+def test_pallas_cached_attention_on_the_packed_projection(C, qk_norm, dtype):
+    """The packed form (one GEMM's (B, C, P, 3, H, d) output and its bias): the same output as the
+    kernel on q, k and v with the bias added by XLA first, and the chunk's keys (normed) and values
+    for the cache, in float32 and in bf16 (the bias added in float32 and rounded, as XLA does)."""
+    from chronodreamer_jax.model.transformer import (lean_layer_norm, pallas_cached_temporal_attention,
+                                                     pallas_cached_temporal_attention_packed)
+
+    rng = np.random.default_rng(40 + C)
+    L, B, P, H, T, Tp, d = 2, 2, 9, 2, 5, 3, 4
+    normal = lambda *shape: jnp.asarray(rng.normal(size=shape), dtype)  # noqa: E731
+    qkv, bias = normal(B, C, P, 3, H, d), normal(3, H, d)
+    kc, vc = normal(L, B, P, H, T, d), normal(L, B, P, H, T, d)
+    kp, vp = normal(L, 1, P, H, Tp, d), normal(L, 1, P, H, Tp, d)
+    norms = [jnp.asarray(rng.normal(size=d), jnp.float32) for _ in range(4)] if qk_norm else None
+    q, k, v = (qkv[:, :, :, i] + bias[i] for i in range(3))  # XLA's bias add, in the dtype
+    kw = dict(scale=0.4, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp, visible=2, rows=4, qk_norm=norms)
+    ref = pallas_cached_temporal_attention(q, k, v, kc, vc, 1, Tp + 2, **kw)
+    ref, ref_k = ref if qk_norm else (ref, k)
+    got, got_k, got_v = pallas_cached_temporal_attention_packed(qkv, bias, kc, vc, 1, Tp + 2, **kw)
+    assert got.shape == got_k.shape == got_v.shape == (B, C, P, H, d) and got.dtype == dtype
+    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(ref, np.float32))
+    np.testing.assert_array_equal(np.asarray(got_k, np.float32), np.asarray(ref_k, np.float32))
+    np.testing.assert_array_equal(np.asarray(got_v, np.float32), np.asarray(v, np.float32))
+    if qk_norm:
+        np.testing.assert_allclose(np.asarray(got_k, np.float32),
+                                   np.asarray(lean_layer_norm(k, norms[2], norms[3]), np.float32), atol=1e-6)
+    with pytest.raises(ValueError, match="packed projection"):
+        pallas_cached_temporal_attention_packed(qkv[:, :, :, :2], bias, kc, vc, 1, Tp + 2, **kw)
+    with pytest.raises(ValueError, match="packed projection"):
+        pallas_cached_temporal_attention_packed(qkv, bias[:, :1], kc, vc, 1, Tp + 2, **kw)
+
+
 def test_power_of_two_runs_cover_the_times_in_order():
     from chronodreamer_jax.model.transformer import _power_of_two_runs
 
@@ -371,6 +405,17 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
     text = apart.trace(q, q, q, rows_cache, rows_cache, prompt, prompt, i32, i32).lower(
         lowering_platforms=("cuda",)).as_text()
     assert "triton" in text and "cached_temporal_attention" in text
+    # As the model runs it: the packed projection with its bias, the QK-norms inside.
+    from chronodreamer_jax.model.transformer import pallas_cached_temporal_attention_packed
+    f32v = jax.ShapeDtypeStruct((32,), jnp.float32)
+    packed = jax.jit(lambda qkv, bias, kc, vc, kp, vp, layer, t0, *norms: pallas_cached_temporal_attention_packed(
+        qkv, bias, kc, vc, layer, t0, scale=32 ** -0.5, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp, visible=6,
+        qk_norm=norms, interpret=False))
+    for C in (1, 2):
+        qkv, bias = jax.ShapeDtypeStruct((8, C, 1025, 3, 8, 32), bf), jax.ShapeDtypeStruct((3, 8, 32), bf)
+        text = packed.trace(qkv, bias, rows_cache, rows_cache, prompt, prompt, i32, i32, *[f32v] * 4).lower(
+            lowering_platforms=("cuda",)).as_text()
+        assert "triton" in text and "cached_temporal_attention" in text
     # Under vmap over candidates with a shared cache (the batching rule adds a grid axis).
     one = lambda q, k, v, kc, vc: pallas_cached_temporal_attention(  # noqa: E731
         q, k, v, kc, vc, 1, 5, scale=0.3, interpret=False)

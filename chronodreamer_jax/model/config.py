@@ -12,7 +12,7 @@ import math
 
 import jax.numpy as jnp
 
-_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas")
+_ATTN_IMPLS = ("auto", "cudnn", "xla", "einsum", "reduce", "pallas", "mgpu")
 _CACHED_TEMPORAL_IMPLS = ("auto", "einsum", "reduce", "pallas")
 DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see generate
 FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
@@ -43,7 +43,9 @@ class WorldModelConfig:
     (often the fastest for the short temporal axis, T = 16); "reduce" (temporal only) writes the
     temporal products as fused float32 multiply-and-sum reductions; "pallas" (spatial only) is the
     Pallas/Triton flash attention (``transformer.pallas_dot_product_attention``; Pallas'
-    interpreter on a CPU).
+    interpreter on a CPU); "mgpu" (spatial only) runs cached decoding's spatial attention through
+    the Mosaic GPU FlashAttention-3 kernel (``transformer.mgpu_dot_product_attention``: Hopper
+    GPUs only, forward only; every other pass, training included, runs "auto").
     """
 
     # Architecture (paper defaults).
@@ -250,8 +252,8 @@ class WorldModelConfig:
                 bad(f"{name} must be one of {_ATTN_IMPLS}, got {getattr(self, name)!r}")
         if self.spatial_attn_impl == "reduce":
             bad("spatial_attn_impl='reduce' is not offered (it is for the short temporal axis)")
-        if self.temporal_attn_impl == "pallas":
-            bad("temporal_attn_impl='pallas' is not offered (it is for the long spatial axis)")
+        if self.temporal_attn_impl in ("pallas", "mgpu"):
+            bad(f"temporal_attn_impl={self.temporal_attn_impl!r} is not offered (it is for the long spatial axis)")
         if self.cached_temporal_impl not in _CACHED_TEMPORAL_IMPLS:
             bad(f"cached_temporal_impl must be one of {_CACHED_TEMPORAL_IMPLS}, got {self.cached_temporal_impl!r}")
         if self.decode_cache not in DECODE_CACHES:

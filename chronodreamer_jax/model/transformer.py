@@ -80,10 +80,11 @@ def dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, causal: bool,
             except Exception:  # noqa: BLE001 - unsupported shape/cuDNN version: fall back to XLA
                 pass
         return jax.nn.dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation=None, **kwargs)
-    if impl == "pallas":
+    if impl in ("pallas", "mgpu"):
         if causal:
-            raise ValueError("the pallas attention is for the bidirectional spatial attention")
-        return pallas_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, scale=scale)
+            raise ValueError(f"the {impl} attention is for the bidirectional spatial attention")
+        fn = pallas_dot_product_attention if impl == "pallas" else mgpu_dot_product_attention
+        return fn(q_NQHd, k_NKHd, v_NKHd, scale=scale)
     if impl == "cudnn":
         return padded_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, implementation="cudnn", multiple=pad_multiple,
                                             **kwargs)
@@ -147,6 +148,75 @@ def pallas_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, blocks
                                num_stages=stages,
                                interpret=jax.default_backend() == "cpu" if interpret is None else interpret)
     return out[:, :length]
+
+
+# Blocks (queries per warpgroup, keys per step) and pipelined key/value steps of the Mosaic GPU
+# flash attention (FlashAttention-3's layout: two compute warpgroups, one TMA warpgroup).
+MGPU_ATTN_BLOCKS = (64, 64)
+MGPU_ATTN_STEPS = 2
+# Logit of a padded key: its mask column (-MGPU_MASK_LOGIT) meets the queries' column of ones.
+# float16 holds it; exp of it minus any real row maximum is 0 in float32.
+MGPU_MASK_LOGIT = 30000.0
+
+
+def mgpu_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, blocks=MGPU_ATTN_BLOCKS,
+                               steps: int = MGPU_ATTN_STEPS, kernel=None):
+    """Bidirectional attention through ``jax.experimental.pallas.ops.gpu.attention_mgpu`` (Hopper).
+
+    That kernel (FlashAttention-3 on wgmma and TMA) takes float16 ``(N, seq, H, width)`` with
+    ``width`` a multiple of 64, no logit scale and no mask, ``seq`` a multiple of its blocks. So: q is
+    scaled before the cast (float16 keeps 3 more mantissa bits than bf16; the operands are
+    QK-normed queries/keys and projected values, far inside its range), and the heads are padded
+    with zero columns (the planner's d = 32 -> 64: the products are unchanged). When the keys must
+    be padded (1025 -> 1088), one spare column carries the mask: 1 in every query, 0 in every real
+    key, ``-MGPU_MASK_LOGIT`` in every padded key, so each padded key's logit is -30000 and its
+    weight exactly 0. Padded query rows are cut off. Forward only.
+
+    Measured slower than cuDNN (an H200, thirty-eighth session, ``bench/bench_attention.py --layers
+    24``): 0.118-0.121 against 0.103 ms per layer at the planner's 1-frame pass, 0.190-0.204
+    against 0.170 at the 2-frame pass; the planning step 132.7 -> 149.8 ms. At d = 32 the padded
+    heads double its matrix work and the padding copies add kernels, so it stays opt-in
+    (``spatial_attn_impl="mgpu"``).
+
+    ``kernel(q, k, v) -> out`` replaces the GPU kernel (tests run an einsum with its contract on
+    the CPU, where Mosaic GPU does not run). Shapes: (N, Q, H, d), (N, K, H, d) -> (N, Q, H, d).
+    """
+    n, q_len, heads, d = q_NQHd.shape
+    k_len = k_NKHd.shape[1]
+    if k_NKHd.shape != (n, k_len, heads, d) or v_NKHd.shape != k_NKHd.shape:
+        raise ValueError(f"mgpu attention needs q (N, Q, H, d) and k, v (N, K, H, d); got {q_NQHd.shape}, "
+                         f"{k_NKHd.shape}, {v_NKHd.shape}")
+    block_q, block_kv = blocks
+    if block_q % 64 or block_kv % 64:
+        raise ValueError(f"mgpu attention blocks must be multiples of 64, got {blocks}")
+    pad_q, pad_k = (-q_len) % (2 * block_q), (-k_len) % block_kv  # two compute warpgroups per program
+    width = -(-(d + (1 if pad_k else 0)) // 64) * 64
+    dt = jnp.float16
+
+    def widen(x, col=None):  # (N, L, H, d) -> (N, L, H, width) float16, column d = col if given
+        parts = [x.astype(dt)]
+        if col is not None:
+            parts.append(jnp.broadcast_to(jnp.asarray(col, dt), x.shape[:3] + (1,)))
+        extra = width - d - (0 if col is None else 1)
+        if extra:
+            parts.append(jnp.zeros(x.shape[:3] + (extra,), dt))
+        return jnp.concatenate(parts, -1) if len(parts) > 1 else parts[0]
+
+    seq_pad = lambda x, p: jnp.pad(x, ((0, 0), (0, p), (0, 0), (0, 0))) if p else x  # noqa: E731
+    q = seq_pad(widen(q_NQHd.astype(f32) * np.float32(scale), 1.0 if pad_k else None), pad_q)
+    k = seq_pad(widen(k_NKHd, 0.0 if pad_k else None), pad_k)
+    if pad_k:
+        k = k.at[:, k_len:, :, d].set(np.float16(-MGPU_MASK_LOGIT))
+    v = seq_pad(widen(v_NKHd), pad_k)
+    if kernel is None:
+        from jax.experimental.pallas.ops.gpu import attention_mgpu
+
+        config = attention_mgpu.TuningConfig(block_q=block_q, block_kv=block_kv,
+                                             max_concurrent_steps=min(steps, (k_len + pad_k) // block_kv))
+        out = attention_mgpu.attention(q, k, v, config)
+    else:
+        out = kernel(q, k, v)
+    return out[:, :q_len, :, :d].astype(q_NQHd.dtype)
 
 
 def temporal_attention_reduce(q_BQPHd, k_BKPHd, v_BKPHd, *, scale: float):
@@ -303,7 +373,7 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
                                      scale: float, k_prompt_LBPHTd=None, v_prompt_LBPHTd=None,
                                      visible: int | None = None, qk_norm=None, rows: int = PALLAS_TEMPORAL_ROWS,
                                      warps: int = PALLAS_TEMPORAL_WARPS, time_block: int = PALLAS_TEMPORAL_TIME_BLOCK,
-                                     interpret: bool | None = None):
+                                     interpret: bool | None = None, _packed_bias=None):
     """:func:`cached_temporal_attention` as one Pallas/Triton kernel over the stacked caches of all layers.
 
     ``k_cache_LBPHTd`` / ``v_cache_LBPHTd``: (L, B, P, H, T, d), the whole cache; ``layer`` (int,
@@ -329,10 +399,19 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     clamped to row P-1, so they recompute and rewrite that row's (identical) values; no masks are
     needed. ``d`` and ``rows`` must be powers of two (Triton's block sizes). On a CPU the kernel
     runs in Pallas' interpreter (slow; for tests). Returns (B, C, P, H, d) in q's dtype.
+    :func:`pallas_cached_temporal_attention_packed` is the same kernel on one packed projection.
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as pl_triton
 
+    packed = _packed_bias is not None  # q_BCPHd is then the packed (B, C, P, 3, H, d) projection
+    if packed:
+        qkv_BCP3Hd = q_BCPHd
+        if qkv_BCP3Hd.ndim != 6 or qkv_BCP3Hd.shape[3] != 3 or _packed_bias.shape != (3,) + qkv_BCP3Hd.shape[4:]:
+            raise ValueError(f"pallas cached temporal attention: packed projection {qkv_BCP3Hd.shape} and bias "
+                             f"{_packed_bias.shape} must be (B, C, P, 3, H, d) and (3, H, d)")
+        q_BCPHd = k_BCPHd = v_BCPHd = jax.ShapeDtypeStruct(qkv_BCP3Hd.shape[:3] + qkv_BCP3Hd.shape[4:],
+                                                           qkv_BCP3Hd.dtype)
     B, C, P, H, d = q_BCPHd.shape
     T = k_cache_LBPHTd.shape[4]
     if k_cache_LBPHTd.shape[1:] != (B, P, H, T, d) or v_cache_LBPHTd.shape != k_cache_LBPHTd.shape:
@@ -364,12 +443,18 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
                          f"each ({d},), got {[jnp.shape(a) for a in qk_norm]}")
     scalars = jnp.stack([jnp.asarray(layer, jnp.int32), jnp.asarray(t0, jnp.int32)])
 
-    def kernel(scalars_ref, q_ref, k_ref, v_ref, kc_ref, vc_ref, *refs):
+    def kernel(scalars_ref, *refs):
         refs = list(refs)
+        if packed:
+            qkv_ref, bias_ref = refs.pop(0), refs.pop(0)
+        else:
+            q_ref, k_ref, v_ref = refs.pop(0), refs.pop(0), refs.pop(0)
+        kc_ref, vc_ref = refs.pop(0), refs.pop(0)
         kp_ref, vp_ref = (refs.pop(0), refs.pop(0)) if prompt else (None, None)
         norm_refs = [refs.pop(0) for _ in range(4)] if qk_norm is not None else None
         o_ref = refs.pop(0)
-        kn_ref = refs.pop(0) if qk_norm is not None else None
+        kn_ref = refs.pop(0) if qk_norm is not None or packed else None
+        vn_ref = refs.pop(0) if packed else None
         b, h = pl.program_id(0), pl.program_id(2)
         b_prompt = b if prompt_rows == B else 0
         layer_i, t0_i = scalars_ref[0], scalars_ref[1]
@@ -387,16 +472,27 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
             y = _normalize_f32(x.astype(f32), norm_refs[2 * which][...], norm_refs[2 * which + 1][...])[0]
             return y.astype(x.dtype).astype(f32)
 
-        chunk_keys = [normed(k_ref[b, j, row, h, :], 1) for j in range(C)]  # (R, d) each
+        def chunk(which, c):  # frame c's raw q (0), k (1) or v (2): (R, d) in the inputs' dtype
+            if not packed:
+                return (q_ref, k_ref, v_ref)[which][b, c, row, h, :]
+            # the projection's bias added as XLA's separate add fusion did: in float32, then rounded
+            x = qkv_ref[b, c, row, which, h, :]
+            return (x.astype(f32) + bias_ref[which, h, :][None, :]).astype(x.dtype)
+
+        chunk_keys = [normed(chunk(1, j), 1) for j in range(C)]  # (R, d) each
+        chunk_values = [chunk(2, j) for j in range(C)]
         if kn_ref is not None:
             for j in range(C):
                 kn_ref[b, j, row, h, :] = chunk_keys[j].astype(kn_ref.dtype)
+        if vn_ref is not None:
+            for j in range(C):
+                vn_ref[b, j, row, h, :] = chunk_values[j]
 
         # A single time stays a (R, d) load with (R,) logits: written as (R, 1, d) blocks it made
         # the kernel 2-3x slower on an H100 (thirty-seventh session).
         def load(kind, i, n, keys):  # -> (R, d) for n = 1, else (R, n, d); float32
             if kind == "chunk":
-                return chunk_keys[i] if keys else v_ref[b, i, row, h, :].astype(f32)
+                return chunk_keys[i] if keys else chunk_values[i].astype(f32)
             ref = {("prompt", True): kp_ref, ("prompt", False): vp_ref,
                    ("cache", True): kc_ref, ("cache", False): vc_ref}[kind, keys]
             times = i if n == 1 else pl.ds(i, n)
@@ -405,7 +501,7 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         def seen_by(kind, i):  # the chunk frames that attend to this source
             return range(i, C) if kind == "chunk" else range(C)
 
-        qs = [normed(q_ref[b, c, row, h, :], 0) * scale for c in range(C)]  # (R, d) each
+        qs = [normed(chunk(0, c), 0) * scale for c in range(C)]  # (R, d) each
         logits = [[] for _ in range(C)]  # per chunk frame: (R,) or (R, n) per source it sees, in order
         for kind, i, n in sources:
             key = load(kind, i, n, True)
@@ -441,12 +537,18 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         for c in range(C):
             o_ref[b, c, row, h, :] = (outs[c] / denoms[c][:, None]).astype(o_ref.dtype)
 
-    operands = [scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd]
+    if packed:
+        operands = [scalars, qkv_BCP3Hd, jnp.asarray(_packed_bias, f32), k_cache_LBPHTd, v_cache_LBPHTd]
+    else:
+        operands = [scalars, q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, v_cache_LBPHTd]
     if prompt:
         operands += [k_prompt_LBPHTd, v_prompt_LBPHTd]
     out_shape = jax.ShapeDtypeStruct(q_BCPHd.shape, q_BCPHd.dtype)
     if qk_norm is not None:
         operands += [jnp.asarray(a) for a in qk_norm]
+    if packed:  # (out, the chunk's keys (normed with qk_norm), its values): the cache's entries
+        out_shape = (out_shape,) + (jax.ShapeDtypeStruct(q_BCPHd.shape, q_BCPHd.dtype),) * 2
+    elif qk_norm is not None:
         out_shape = (out_shape, jax.ShapeDtypeStruct(k_BCPHd.shape, k_BCPHd.dtype))
     return pl.pallas_call(
         kernel,
@@ -456,6 +558,21 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         compiler_params=pl_triton.CompilerParams(num_warps=warps),
         name="cached_temporal_attention",
     )(*operands)
+
+
+def pallas_cached_temporal_attention_packed(qkv_BCP3Hd, qkv_bias_3Hd, k_cache_LBPHTd, v_cache_LBPHTd, layer, t0,
+                                            **kwargs):
+    """:func:`pallas_cached_temporal_attention` on the temporal projection as one GEMM's output.
+
+    ``qkv_BCP3Hd``: ``x @ W`` without its bias, (B, C, P, 3, H, d) (W's columns [q | k | v], a free
+    reshape of the GEMM's (..., 3 D)); ``qkv_bias_3Hd``: the bias, (3, H, d). The kernel reads each
+    head's q, k and v from it and adds the bias itself (in float32, rounded to the projection's
+    dtype, as XLA's add fusion did), so XLA's kernel that added it and split the GEMM's output
+    into three arrays for the custom call is gone. Takes the same keywords. Returns ``(out, k, v)``,
+    each (B, C, P, H, d): the chunk's keys (normed with ``qk_norm``) and values for the cache.
+    """
+    return pallas_cached_temporal_attention(qkv_BCP3Hd, None, None, k_cache_LBPHTd, v_cache_LBPHTd, layer, t0,
+                                            _packed_bias=qkv_bias_3Hd, **kwargs)
 
 
 def _default_cached_temporal_impl() -> str:
@@ -889,12 +1006,11 @@ class STBlock(nn.Module):
         x = x + residual
         return x, norm(x)
 
-    def _qkv(self, x, proj, q_norm, k_norm, decoding: bool = False, qk_norms: bool = True):
-        """q, k, v of ``proj(x)``, q and k through their norms (with ``cfg.qk_norm``, unless
-        ``qk_norms=False``: a kernel that normalizes them itself)."""
+    def _qkv(self, x, proj, q_norm, k_norm, decoding: bool = False):
+        """q, k, v of ``proj(x)``, q and k through their norms (with ``cfg.qk_norm``)."""
         cfg = self.cfg
         q, k, v = proj(x)
-        if cfg.qk_norm and qk_norms:
+        if cfg.qk_norm:
             q, k = self._norm(q_norm, q, decoding), self._norm(k_norm, k, decoding)
         return q, k, v
 
@@ -921,16 +1037,18 @@ class STBlock(nn.Module):
             q, k, v = self._qkv(h_NPD, self.spatial_qkv,
                                 *((self.spatial_q_norm, self.spatial_k_norm) if cfg.qk_norm else (None, None)),
                                 decoding)
-        o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=cfg.spatial_attn_impl,
+        impl = cfg.spatial_attn_impl
+        if impl == "mgpu" and not decoding:  # the kernel is forward only
+            impl = "auto"
+        o_NPHd = dot_product_attention(q, k, v, scale=cfg.attn_scale, causal=False, impl=impl,
                                        pad_multiple=cfg.attn_pad_multiple)
         return x_BTPD + self.spatial_out(o_NPHd.reshape(B * T, P, D)).reshape(B, T, P, D)
 
-    def _temporal_qkv(self, x_BTPD, decoding: bool = False, qk_norms: bool = True):
+    def _temporal_qkv(self, x_BTPD, decoding: bool = False):
         cfg = self.cfg
         h = self._norm(self.temporal_norm, x_BTPD, decoding) if cfg.temporal_prenorm else x_BTPD
         return self._qkv(h, self.temporal_qkv,
-                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)), decoding,
-                         qk_norms)
+                         *((self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else (None, None)), decoding)
 
     def _ffn(self, x_BTPD, train: bool, decoding: bool = False, normed=None):
         """``x + FFN(Norm(x))``; ``normed``: Norm(x) when the caller has it already."""
@@ -980,21 +1098,23 @@ class STBlock(nn.Module):
         cfg = self.cfg
         B, C, P, D = x_BCPD.shape
         x_BCPD = self._spatial(x_BCPD, decoding=True)
-        # The Pallas kernel normalizes q and k itself (XLA's QK-norms of this pass were ~6 us
-        # kernels of their own) and hands back the normed keys for the cache.
-        fused_norms = layer is not None and cfg.qk_norm
-        q, k, v = self._temporal_qkv(x_BCPD, decoding=True, qk_norms=not fused_norms)
         if layer is None:
+            q, k, v = self._temporal_qkv(x_BCPD, decoding=True)
             o = cached_temporal_attention(q, k, v, k_cache, v_cache, t0, scale=cfg.attn_scale,
                                           impl=resolved_cached_temporal_impl(cfg), k_prompt_BPHTd=k_prompt,
                                           v_prompt_BPHTd=v_prompt, visible=visible)
         else:
-            o = pallas_cached_temporal_attention(
-                q, k, v, k_cache, v_cache, layer, t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt,
-                v_prompt_LBPHTd=v_prompt, visible=visible,
-                qk_norm=self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if fused_norms else None)
-            if fused_norms:
-                o, k = o
+            # The Pallas kernel takes the projection's GEMM output as it is, adds its bias and
+            # normalizes q and k itself (XLA's QK-norms were ~6 us kernels of their own, and its
+            # bias add split the output into q, k and v for the custom call), and hands back the
+            # chunk's keys and values for the cache.
+            h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
+            proj, dt = self.temporal_qkv.variables["params"], cfg.compute_dtype
+            qkv = (h.astype(dt) @ proj["kernel"].astype(dt)).reshape(B, C, P, 3, cfg.num_heads, cfg.head_dim)
+            o, k, v = pallas_cached_temporal_attention_packed(
+                qkv, proj["bias"].astype(dt).reshape(3, cfg.num_heads, cfg.head_dim), k_cache, v_cache, layer,
+                t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt, visible=visible,
+                qk_norm=self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else None)
         delta = self.temporal_out(o.reshape(B, C, P, D))
         if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
