@@ -251,7 +251,9 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
 
     models, (hist, joints, acts, cands) = rollout_case(smoke, wm_overrides)
     profiles, splats = [], []
-    if models.wm_cfg.cached_temporal_impl == "pallas":  # is the kernel right here, and how fast alone?
+    # Is the kernel right here, and how fast alone? (Wherever the model runs it: "auto" on an NVIDIA GPU.)
+    from chronodreamer_jax.model.transformer import resolved_cached_temporal_impl
+    if resolved_cached_temporal_impl(models.wm_cfg) == "pallas":
         try:
             profiles += check_cached_temporal_kernel(smoke)
         except Exception as exc:  # noqa: BLE001 - e.g. the kernel wrong on this card: still profile the rollout
@@ -313,55 +315,54 @@ def part_rollout(smoke: bool = False, variants=ROLLOUT_VARIANTS, top_instances: 
     return profiles
 
 
-CACHED_KERNEL_SWEEP = ((16, 4), (8, 2), (16, 2), (32, 4), (32, 8))  # (rows, warps); the first is the default
+# (rows, warps) of the kernel check; the first is the kernel's default. The block sizes hardly
+# matter (bench/bench_cached_temporal.py times more of them), so the check runs only that one.
+CACHED_KERNEL_SWEEP = ((16, 4),)
 
 
-def check_cached_temporal_kernel(smoke: bool = False, reps: int = 20, sweep=CACHED_KERNEL_SWEEP) -> list:
-    """The Pallas cached temporal attention against the "reduce" form at the planner's shapes
-    (paper: 8 rows x 1,025 positions x 8 heads x 32, a 24-layer cache of 16 frames, t0 = 12), for
-    the 2-frame and the 1-frame pass: the largest difference in float32 and in bfloat16 (the
-    kernel is right on this device) and the ms per call of each (median of ``reps``, layer 5 of
-    the stack; the reduce form is handed that layer's slice, as the layer scan does), the kernel
-    at each (rows per program, warps) of ``sweep``."""
-    from chronodreamer_jax.model import transformer as tr
+def check_cached_temporal_kernel(smoke: bool = False, reps: int = 5, sweep=CACHED_KERNEL_SWEEP) -> list:
+    """The Pallas cached temporal attention against the "reduce" form at the planner's layout, for
+    the 2-frame and the 1-frame pass: the largest difference over all layers in float32 and in
+    bfloat16 (the kernel is right on this device) and the ms per call of all layers (a
+    ``lax.scan``, as the model's layer scan runs them; at least ``reps`` calls, the median), the
+    kernel at each (rows per program, warps) of ``sweep``. The inputs and the timed calls are
+    ``bench.bench_cached_temporal``'s (paper: 24 layers, 8 rows x 1,025 positions x 8 heads x 32,
+    the 7 prompt frames apart with batch 1, the rows' 9 cache entries all visible)."""
+    from bench import bench_cached_temporal as bct
+    from bench.bench_splat import time_call
 
-    L, B, P, H, T, d = (3, 2, 19, 2, 8, 8) if smoke else (24, 8, 1025, 8, 16, 32)
-    layer, t0, scale = min(5, L - 1), T - 4, d ** -0.5
+    shapes = dict(bct.PAPER)
+    if smoke:
+        shapes.update(layers=2, rows=2, positions=19, heads=2, head_dim=8)
+    interpret = jax.default_backend() == "cpu"
+    visible, scale = shapes["cache"], shapes["head_dim"] ** -0.5
+    t0 = jnp.int32(shapes["prompt"] + visible)
+    kernels = [(f"pallas_r{r}_w{w}", f"pallas-r{r}-w{w}") for r, w in sweep]
     rng = np.random.default_rng(0)
     rows = []
     for C in (2, 1):
-        row = {"label": f"cached temporal attention, C = {C}: pallas against reduce", "C": C}
+        row = {"label": f"cached temporal attention, C = {C}, {shapes['layers']} layers: pallas against reduce", "C": C}
         for dtype in (jnp.float32, jnp.bfloat16):
-            q, k, v = (jnp.asarray(rng.normal(size=(B, C, P, H, d)), dtype) for _ in range(3))
-            kc, vc = (jnp.asarray(rng.normal(size=(L, B, P, H, T, d)), dtype) for _ in range(2))
-            pallas = jax.jit(lambda q, k, v, kc, vc: tr.pallas_cached_temporal_attention(
-                q, k, v, kc, vc, layer, t0, scale=scale))
-            reduce = jax.jit(lambda q, k, v, kc, vc: tr.cached_temporal_attention(
-                q, k, v, kc[layer], vc[layer], t0, scale=scale, impl="reduce"))
-            a, b = (np.asarray(f(q, k, v, kc, vc), np.float32) for f in (pallas, reduce))
+            inputs = bct.make_inputs(rng, shapes, C, dtype)
+            calls = {label: bct.attention_over_layers(variant, scale, visible, interpret=interpret)
+                     for label, variant in [("reduce", "reduce")] + kernels}
+            reduce_out = np.asarray(calls["reduce"](*inputs, t0), np.float32)
             name = "f32" if dtype == jnp.float32 else "bf16"
-            row[f"max_abs_diff_{name}"] = float(np.max(np.abs(a - b)))
+            row[f"max_abs_diff_{name}"] = float(np.max(np.abs(
+                np.asarray(calls[kernels[0][0]](*inputs, t0), np.float32) - reduce_out)))
             if dtype == jnp.bfloat16:  # the planner's dtype: time it
-                timed = [("reduce", reduce)] + [
-                    (f"pallas_r{r}_w{w}", jax.jit(lambda q, k, v, kc, vc, r=r, w=w: tr.pallas_cached_temporal_attention(
-                        q, k, v, kc, vc, layer, t0, scale=scale, rows=r, warps=w))) for r, w in sweep]
-                for label, f in timed:
+                for label, f in calls.items():
                     try:  # a block size Triton cannot compile (registers, shared memory) is reported
-                        jax.block_until_ready(f(q, k, v, kc, vc))  # compile outside the timing
+                        seconds = time_call(f, *inputs, t0, min_repeats=reps, min_seconds=0.2)
                     except Exception as exc:  # noqa: BLE001 - the other sizes still get timed
                         row[f"{label}_error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
                         continue
-                    times = []
-                    for _ in range(reps):
-                        t = time.perf_counter()
-                        jax.block_until_ready(f(q, k, v, kc, vc))
-                        times.append(time.perf_counter() - t)
-                    row[f"{label}_ms"] = round(1e3 * float(np.median(times)), 4)
-                row["pallas_ms"] = row.get(f"pallas_r{sweep[0][0]}_w{sweep[0][1]}_ms")
-        kernels = ", ".join(f"{k[:-3]} {v:.3f}" if k.endswith("_ms") else f"{k[:-6]} failed"
-                            for k, v in row.items() if k.startswith("pallas_r"))
+                    row[f"{label}_ms"] = round(1e3 * seconds, 4)
+                row["pallas_ms"] = row.get(f"{kernels[0][0]}_ms")
+        timed = ", ".join(f"{k[:-3]} {v:.3f}" if k.endswith("_ms") else f"{k[:-6]} failed"
+                          for k, v in row.items() if k.startswith("pallas_r"))
         print(f"\n== {row['label']}: max |diff| f32 {row['max_abs_diff_f32']:.3g}, bf16 {row['max_abs_diff_bf16']:.3g}; "
-              f"ms per call: reduce {row.get('reduce_ms')}, {kernels}")
+              f"ms per call: reduce {row.get('reduce_ms')}, {timed}")
         rows.append(row)
     return rows
 

@@ -171,6 +171,7 @@ def test_the_cached_temporal_kernel_check_compares_and_times_both_forms():
     rows = check_cached_temporal_kernel(smoke=True, reps=2, sweep=((8, 4), (3, 4)))
     assert [r["C"] for r in rows] == [2, 1]
     for r in rows:
+        assert "2 layers" in r["label"]
         assert r["max_abs_diff_f32"] < 1e-5 and r["max_abs_diff_bf16"] < 5e-2
         assert r["pallas_ms"] > 0 and r["reduce_ms"] > 0
         # A block size that cannot be built is reported, and the others are still timed.
