@@ -717,6 +717,35 @@ def test_frame_groups_split_the_frames_into_consecutive_near_equal_groups():
         CFG.replace(decode_frame_groups=-1)
 
 
+@pytest.mark.parametrize("unroll", [1, 2])
+def test_indexed_scan_weights_give_the_same_model(params, unroll):
+    """``scan_weights="indexed"`` (each layer's weights taken by a dynamic index along L inside
+    the layer scan, not handed in as its inputs): generate's tokens and joints, logits within
+    1e-5, the full-sequence outputs and the loss gradients (fp32) equal the default's; its jaxprs
+    index the stacked weights; a bad value is refused."""
+    from chronodreamer_jax.model import apply, loss_fn
+
+    base = CFG.replace(scan_unroll=unroll)
+    cfg = base.replace(scan_weights="indexed")
+    _assert_generate_equals_the_default(params, cfg, seed=5, base=base)
+    rng = np.random.default_rng(6)
+    video = rng.integers(0, CFG.vocab_size, (2, CFG.T, CFG.S)).astype(np.int32)
+    actions, joints = (rng.normal(size=(2, CFG.T, n)).astype(np.float32) for n in (CFG.action_dim, CFG.num_joints))
+    full_ref, full_got = (apply(params, c, video, actions, joints, train=False) for c in (base, cfg))
+    for name in full_ref:
+        np.testing.assert_allclose(np.asarray(full_got[name]), np.asarray(full_ref[name]), rtol=1e-5, atol=1e-5)
+    batch = {"video_tokens": video, "contact_tokens": (video + 1) % CFG.vocab_size, "actions": actions,
+             "joints": joints}
+    grad = lambda c: jax.grad(lambda p: loss_fn(p, c, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    for r, g in zip(jax.tree_util.tree_leaves(grad(base)), jax.tree_util.tree_leaves(grad(cfg))):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-6)
+    count = lambda c: str(jax.make_jaxpr(lambda p: apply(p, c, video, actions, joints, train=False))(params)).count(
+        "dynamic_slice")  # noqa: E731
+    assert count(cfg) > count(base)
+    with pytest.raises(ValueError, match="scan_weights must be one of"):
+        CFG.replace(scan_weights="stacked")
+
+
 def test_generate_with_the_layer_scan_unrolled_gives_the_same_tokens(params):
     """``scan_unroll``: two layers per iteration of the layer scan (the tiny model's both) give
     generate's tokens and joints, logits within 1e-5 (fp32); its jaxpr's layer scans carry the
@@ -829,12 +858,12 @@ def _training_gradient_jaxpr(params, cfg, video, joints, actions) -> str:
     return str(jax.make_jaxpr(jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(0))[0]))(params))
 
 
-def _assert_generate_equals_the_default(params, cfg, seed):
-    """generate with ``cfg`` (a decoding variant of CFG) against CFG: the same tokens, joints and
-    logits within 1e-5 (fp32), for one key. Returns the prompt and generate's keywords."""
+def _assert_generate_equals_the_default(params, cfg, seed, base=CFG):
+    """generate with ``cfg`` (a decoding variant of ``base``) against ``base``: the same tokens,
+    joints and logits within 1e-5 (fp32), for one key. Returns the prompt and generate's keywords."""
     video, joints, actions = _prompt(CFG, B=2, Th=2, Tf=2, seed=seed)
     kw = dict(num_frames=2, maskgit_steps=2, temperature=1.0, return_logits=True)
-    ref = generate(params, CFG, video, joints, actions, jax.random.key(seed), **kw)
+    ref = generate(params, base, video, joints, actions, jax.random.key(seed), **kw)
     got = generate(params, cfg, video, joints, actions, jax.random.key(seed), **kw)
     for name in ("video_tokens", "contact_tokens"):
         np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(ref[name]), err_msg=name)

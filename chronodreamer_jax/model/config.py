@@ -18,6 +18,7 @@ DECODE_CACHES = ("exact", "last_step")  # WorldModelConfig.decode_cache: see gen
 FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
 NORM_IMPLS = ("xla", "pallas")  # WorldModelConfig.norm_impl
 SPATIAL_QKV_IMPLS = ("xla", "pallas")  # WorldModelConfig.spatial_qkv_impl
+SCAN_WEIGHTS = ("xs", "indexed")  # WorldModelConfig.scan_weights
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -137,6 +138,13 @@ class WorldModelConfig:
     # 12 layers: -2.8, -2.7 to -4.5, -1.5, -2.4, +0.3%), compile 37 -> 40-52 s (12: 84 s; 24 did not
     # compile in 180 s); generate at the peer's call 173.4 -> 167.8 ms; the train step 543 -> 540 ms.
     scan_unroll: int = 0
+    # With scan_layers: how the layer scan hands each layer its weights. "xs": as the scan's
+    # inputs; lax.scan with an unroll of u reshapes them to (L / u, u, ...) and slices them per
+    # layer, and on a GPU each slice is a copy (thirty-eighth session: six weight copies per
+    # layer-pass in an H100 rollout's HLO, 5.8 ms of kernels in an H200 profile). "indexed": closed over
+    # and taken by one dynamic index along the layer axis, the form XLA's Triton GEMM can read in
+    # place. The same results (tested); unmeasured on a GPU.
+    scan_weights: str = "xs"
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
     # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch
@@ -266,6 +274,8 @@ class WorldModelConfig:
             bad(f"spatial_qkv_impl must be one of {SPATIAL_QKV_IMPLS}, got {self.spatial_qkv_impl!r}")
         if self.spatial_qkv_impl == "pallas" and not self.qk_norm:
             bad("spatial_qkv_impl='pallas' fuses the QK-norms: it needs qk_norm=True")
+        if self.scan_weights not in SCAN_WEIGHTS:
+            bad(f"scan_weights must be one of {SCAN_WEIGHTS}, got {self.scan_weights!r}")
         if type(self.scan_unroll) is not int or not 0 <= self.scan_unroll <= self.num_layers:
             bad(f"scan_unroll must be an int in [0, num_layers={self.num_layers}] (0: auto), got {self.scan_unroll!r}")
         if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:

@@ -1525,6 +1525,12 @@ def _run_blocks(cfg: WorldModelConfig, blocks: Params, x, body, xs_extra=None):
     if cfg.remat:
         body = jax.checkpoint(body, policy=_remat_policy(cfg))
     layers = jnp.arange(cfg.num_layers)
+    if cfg.scan_layers and cfg.scan_weights == "indexed":  # one dynamic index along L per weight
+        def indexed_body(x, inp):
+            extra, layer = inp
+            p = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, layer, keepdims=False), blocks)
+            return body(p, x, extra, layer)
+        return jax.lax.scan(indexed_body, x, (xs_extra, layers), unroll=resolved_scan_unroll(cfg))
     if cfg.scan_layers:
         def scan_body(x, inp):
             p, extra, layer = inp
