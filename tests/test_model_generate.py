@@ -362,6 +362,16 @@ def test_pallas_cached_attention_on_the_packed_projection(C, qk_norm, dtype):
     if qk_norm:
         np.testing.assert_allclose(np.asarray(got_k, np.float32),
                                    np.asarray(lean_layer_norm(k, norms[2], norms[3]), np.float32), atol=1e-6)
+    # Every layer's bias and norms stacked (L, ...): the kernel takes the layer's row (here 1).
+    other = lambda a: jnp.stack([a * 0 + 7, a]) if a is not None else None  # noqa: E731
+    stacked = pallas_cached_temporal_attention_packed(
+        qkv, other(bias), kc, vc, 1, Tp + 2, **{**kw, "qk_norm": [other(a) for a in norms] if qk_norm else None})
+    for a, b in zip(stacked, (got, got_k, got_v)):
+        np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+    with pytest.raises(ValueError, match="qk_norm must be"):
+        pallas_cached_temporal_attention_packed(qkv, bias, kc, vc, 1, Tp + 2,
+                                                **{**kw, "qk_norm": [other(normal(d).astype(jnp.float32))] * 2
+                                                   + [normal(d).astype(jnp.float32)] * 2})
     with pytest.raises(ValueError, match="packed projection"):
         pallas_cached_temporal_attention_packed(qkv[:, :, :, :2], bias, kc, vc, 1, Tp + 2, **kw)
     with pytest.raises(ValueError, match="packed projection"):
@@ -411,9 +421,11 @@ def test_pallas_cached_attention_lowers_to_triton_at_the_paper_shapes():
     packed = jax.jit(lambda qkv, bias, kc, vc, kp, vp, layer, t0, *norms: pallas_cached_temporal_attention_packed(
         qkv, bias, kc, vc, layer, t0, scale=32 ** -0.5, k_prompt_LBPHTd=kp, v_prompt_LBPHTd=vp, visible=6,
         qk_norm=norms, interpret=False))
-    for C in (1, 2):
-        qkv, bias = jax.ShapeDtypeStruct((8, C, 1025, 3, 8, 32), bf), jax.ShapeDtypeStruct((3, 8, 32), bf)
-        text = packed.trace(qkv, bias, rows_cache, rows_cache, prompt, prompt, i32, i32, *[f32v] * 4).lower(
+    for C, stacked in ((1, False), (2, False), (1, True), (2, True)):  # stacked: every layer's bias and norms
+        qkv = jax.ShapeDtypeStruct((8, C, 1025, 3, 8, 32), bf)
+        bias = jax.ShapeDtypeStruct((24, 3, 8, 32) if stacked else (3, 8, 32), jnp.float32)
+        norm = jax.ShapeDtypeStruct((24, 32), jnp.float32) if stacked else f32v
+        text = packed.trace(qkv, bias, rows_cache, rows_cache, prompt, prompt, i32, i32, *[norm] * 4).lower(
             lowering_platforms=("cuda",)).as_text()
         assert "triton" in text and "cached_temporal_attention" in text
     # Under vmap over candidates with a shared cache (the batching rule adds a grid axis).

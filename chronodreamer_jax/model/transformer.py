@@ -383,7 +383,8 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     apart, (L, 1 or B, P, H, Tp, d), all visible; cache entry i is then time Tp + i (as in
     :func:`cached_temporal_attention`). With batch 1 each program reads the one shared history.
     ``visible`` (static, optional): only the cache's first ``visible`` entries are read.
-    ``qk_norm`` (optional): ``(q_scale, q_bias, k_scale, k_bias)``, each (d,), of the QK
+    ``qk_norm`` (optional): ``(q_scale, q_bias, k_scale, k_bias)``, each (d,) or every layer's
+    (L, d) (the kernel then takes ``layer``'s row: a per-layer slice would be a copy), of the QK
     LayerNorms over d. ``q`` and ``k`` are then the raw projections: the kernel normalizes them
     (float32 statistics, the result rounded to their dtype, as :func:`lean_layer_norm` gives it),
     which saves XLA's separate norm kernels, and returns ``(out, k_normed)``: the chunk's normed
@@ -407,9 +408,11 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
     packed = _packed_bias is not None  # q_BCPHd is then the packed (B, C, P, 3, H, d) projection
     if packed:
         qkv_BCP3Hd = q_BCPHd
-        if qkv_BCP3Hd.ndim != 6 or qkv_BCP3Hd.shape[3] != 3 or _packed_bias.shape != (3,) + qkv_BCP3Hd.shape[4:]:
+        bias_shape = (3,) + qkv_BCP3Hd.shape[4:]
+        if (qkv_BCP3Hd.ndim != 6 or qkv_BCP3Hd.shape[3] != 3
+                or _packed_bias.shape not in (bias_shape, (k_cache_LBPHTd.shape[0],) + bias_shape)):
             raise ValueError(f"pallas cached temporal attention: packed projection {qkv_BCP3Hd.shape} and bias "
-                             f"{_packed_bias.shape} must be (B, C, P, 3, H, d) and (3, H, d)")
+                             f"{_packed_bias.shape} must be (B, C, P, 3, H, d) and (3, H, d) or (L, 3, H, d)")
         q_BCPHd = k_BCPHd = v_BCPHd = jax.ShapeDtypeStruct(qkv_BCP3Hd.shape[:3] + qkv_BCP3Hd.shape[4:],
                                                            qkv_BCP3Hd.dtype)
     B, C, P, H, d = q_BCPHd.shape
@@ -438,9 +441,13 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         if n < 1 or n & (n - 1):
             raise ValueError(f"pallas cached temporal attention needs {name} a power of two, got {n}; "
                              "use cached_temporal_impl='reduce'")
-    if qk_norm is not None and (len(qk_norm) != 4 or any(jnp.shape(a) != (d,) for a in qk_norm)):
+    L_all = k_cache_LBPHTd.shape[0]
+    if qk_norm is not None and (len(qk_norm) != 4 or len({jnp.shape(a) for a in qk_norm}) != 1
+                                or jnp.shape(qk_norm[0]) not in ((d,), (L_all, d))):
         raise ValueError(f"pallas cached temporal attention: qk_norm must be (q_scale, q_bias, k_scale, k_bias), "
-                         f"each ({d},), got {[jnp.shape(a) for a in qk_norm]}")
+                         f"each ({d},) or ({L_all}, {d}), got {[jnp.shape(a) for a in qk_norm]}")
+    norms_by_layer = qk_norm is not None and jnp.ndim(qk_norm[0]) == 2
+    bias_by_layer = packed and _packed_bias.ndim == 4
     scalars = jnp.stack([jnp.asarray(layer, jnp.int32), jnp.asarray(t0, jnp.int32)])
 
     def kernel(scalars_ref, *refs):
@@ -469,7 +476,8 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
         def normed(x, which):  # the QK LayerNorm over d, rounded to the inputs' dtype as XLA's
             if norm_refs is None:
                 return x.astype(f32)
-            y = _normalize_f32(x.astype(f32), norm_refs[2 * which][...], norm_refs[2 * which + 1][...])[0]
+            g, beta = ((r[layer_i, :] if norms_by_layer else r[...]) for r in norm_refs[2 * which:2 * which + 2])
+            y = _normalize_f32(x.astype(f32), g, beta)[0]
             return y.astype(x.dtype).astype(f32)
 
         def chunk(which, c):  # frame c's raw q (0), k (1) or v (2): (R, d) in the inputs' dtype
@@ -477,7 +485,8 @@ def pallas_cached_temporal_attention(q_BCPHd, k_BCPHd, v_BCPHd, k_cache_LBPHTd, 
                 return (q_ref, k_ref, v_ref)[which][b, c, row, h, :]
             # the projection's bias added as XLA's separate add fusion did: in float32, then rounded
             x = qkv_ref[b, c, row, which, h, :]
-            return (x.astype(f32) + bias_ref[which, h, :][None, :]).astype(x.dtype)
+            bias = bias_ref[layer_i, which, h, :] if bias_by_layer else bias_ref[which, h, :]
+            return (x.astype(f32) + bias[None, :]).astype(x.dtype)
 
         chunk_keys = [normed(chunk(1, j), 1) for j in range(C)]  # (R, d) each
         chunk_values = [chunk(2, j) for j in range(C)]
@@ -565,7 +574,8 @@ def pallas_cached_temporal_attention_packed(qkv_BCP3Hd, qkv_bias_3Hd, k_cache_LB
     """:func:`pallas_cached_temporal_attention` on the temporal projection as one GEMM's output.
 
     ``qkv_BCP3Hd``: ``x @ W`` without its bias, (B, C, P, 3, H, d) (W's columns [q | k | v], a free
-    reshape of the GEMM's (..., 3 D)); ``qkv_bias_3Hd``: the bias, (3, H, d). The kernel reads each
+    reshape of the GEMM's (..., 3 D)); ``qkv_bias_3Hd``: the bias, (3, H, d), or every layer's
+    (L, 3, H, d), of which the kernel takes ``layer``'s (as with ``qk_norm``). The kernel reads each
     head's q, k and v from it and adds the bias itself (in float32, rounded to the projection's
     dtype, as XLA's add fusion did), so XLA's kernel that added it and split the GEMM's output
     into three arrays for the custom call is gone. Takes the same keywords. Returns ``(out, k, v)``,
@@ -1083,7 +1093,8 @@ class STBlock(nn.Module):
         x_BTPD = x_BTPD + self.temporal_out(o.reshape(B, T, P, D))
         return self._ffn(x_BTPD, train)
 
-    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None, k_prompt=None, v_prompt=None, visible=None):
+    def decode(self, x_BCPD, k_cache, v_cache, t0, layer=None, k_prompt=None, v_prompt=None, visible=None,
+               stacked_small=None):
         """C consecutive frames starting at time ``t0`` attending to cached earlier frames.
 
         The cache holds the temporal keys/values of frames < t0 (entries at times >= t0 are ignored:
@@ -1094,6 +1105,9 @@ class STBlock(nn.Module):
         cache's first entries (see :func:`cached_temporal_attention`). Returns the output
         (B, C, P, D) and the chunk's own keys and values
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
+        ``stacked_small`` (with ``layer``): every layer's temporal projection bias and QK-norm
+        parameters, ``{"qkv_bias": (L, 3, H, d) float32, "qk_norm": [4 x (L, d)] or None}``, for
+        the kernel to index (this layer's slices would each be a copy for the custom call).
         """
         cfg = self.cfg
         B, C, P, D = x_BCPD.shape
@@ -1111,10 +1125,14 @@ class STBlock(nn.Module):
             h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
             proj, dt = self.temporal_qkv.variables["params"], cfg.compute_dtype
             qkv = (h.astype(dt) @ proj["kernel"].astype(dt)).reshape(B, C, P, 3, cfg.num_heads, cfg.head_dim)
+            if stacked_small is None:
+                bias = proj["bias"].astype(dt).reshape(3, cfg.num_heads, cfg.head_dim)
+                norms = self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else None
+            else:
+                bias, norms = stacked_small["qkv_bias"], stacked_small["qk_norm"]
             o, k, v = pallas_cached_temporal_attention_packed(
-                qkv, proj["bias"].astype(dt).reshape(3, cfg.num_heads, cfg.head_dim), k_cache, v_cache, layer,
-                t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt, visible=visible,
-                qk_norm=self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else None)
+                qkv, bias, k_cache, v_cache, layer, t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt,
+                v_prompt_LBPHTd=v_prompt, visible=visible, qk_norm=norms)
         delta = self.temporal_out(o.reshape(B, C, P, D))
         if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
@@ -1687,6 +1705,14 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     # copied out for a custom call (see pallas_cached_temporal_attention). The other forms get the
     # layer's slice from the scan.
     stacked = resolved_cached_temporal_impl(cfg) == "pallas"
+    stacked_small = None
+    if stacked:  # the kernel's small per-layer operands, stacked, taken by layer inside it
+        blocks, L = params["blocks"], cfg.num_layers
+        stacked_small = {
+            "qkv_bias": blocks["temporal_qkv"]["bias"].astype(cfg.compute_dtype).astype(f32).reshape(
+                L, 3, cfg.num_heads, cfg.head_dim),
+            "qk_norm": [blocks[n][m].astype(f32) for n in ("temporal_q_norm", "temporal_k_norm")
+                        for m in ("scale", "bias")] if cfg.qk_norm else None}
 
     C = video_tokens_BCS.shape[1]
     if kv_frames is not None and not (type(kv_frames) is int and 0 <= kv_frames <= C):
@@ -1695,7 +1721,7 @@ def decode_chunk(params, cfg: WorldModelConfig, cache, video_tokens_BCS, actions
     def body(p, x, kv, layer):
         if stacked:
             x, kv_chunk = block.apply({"params": p}, x, cache["k"], cache["v"], t0, layer, cache.get("k_prompt"),
-                                      cache.get("v_prompt"), cache_visible, method=STBlock.decode)
+                                      cache.get("v_prompt"), cache_visible, stacked_small, method=STBlock.decode)
         else:
             k_cache, v_cache, k_prompt, v_prompt = kv
             x, kv_chunk = block.apply({"params": p}, x, k_cache, v_cache, t0, None, k_prompt, v_prompt,
