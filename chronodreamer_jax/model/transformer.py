@@ -211,8 +211,8 @@ def mgpu_dot_product_attention(q_NQHd, k_NKHd, v_NKHd, *, scale: float, blocks=M
     if kernel is None:
         from jax.experimental.pallas.ops.gpu import attention_mgpu
 
-        config = attention_mgpu.TuningConfig(block_q=block_q, block_kv=block_kv,
-                                             max_concurrent_steps=min(steps, (k_len + pad_k) // block_kv))
+        # (the kernel itself caps the pipelined steps at the key blocks there are)
+        config = attention_mgpu.TuningConfig(block_q=block_q, block_kv=block_kv, max_concurrent_steps=steps)
         out = attention_mgpu.attention(q, k, v, config)
     else:
         out = kernel(q, k, v)
