@@ -1105,7 +1105,7 @@ class STBlock(nn.Module):
         cache's first entries (see :func:`cached_temporal_attention`). Returns the output
         (B, C, P, D) and the chunk's own keys and values
         (B, C, P, H, d), which the caller writes into the cache once the frames are final.
-        ``stacked_small`` (with ``layer``): every layer's temporal projection bias and QK-norm
+        ``stacked_small`` (needed with ``layer``): every layer's temporal projection bias and QK-norm
         parameters, ``{"qkv_bias": (L, 3, H, d) float32, "qk_norm": [4 x (L, d)] or None}``, for
         the kernel to index (this layer's slices would each be a copy for the custom call).
         """
@@ -1122,17 +1122,15 @@ class STBlock(nn.Module):
             # normalizes q and k itself (XLA's QK-norms were ~6 us kernels of their own, and its
             # bias add split the output into q, k and v for the custom call), and hands back the
             # chunk's keys and values for the cache.
-            h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
-            proj, dt = self.temporal_qkv.variables["params"], cfg.compute_dtype
-            qkv = (h.astype(dt) @ proj["kernel"].astype(dt)).reshape(B, C, P, 3, cfg.num_heads, cfg.head_dim)
             if stacked_small is None:
-                bias = proj["bias"].astype(dt).reshape(3, cfg.num_heads, cfg.head_dim)
-                norms = self._qk_norm_params(self.temporal_q_norm, self.temporal_k_norm) if cfg.qk_norm else None
-            else:
-                bias, norms = stacked_small["qkv_bias"], stacked_small["qk_norm"]
+                raise ValueError("STBlock.decode with layer (the Pallas kernel) needs stacked_small")
+            h = self._norm(self.temporal_norm, x_BCPD, True) if cfg.temporal_prenorm else x_BCPD
+            dt = cfg.compute_dtype
+            kernel = self.temporal_qkv.variables["params"]["kernel"]
+            qkv = (h.astype(dt) @ kernel.astype(dt)).reshape(B, C, P, 3, cfg.num_heads, cfg.head_dim)
             o, k, v = pallas_cached_temporal_attention_packed(
-                qkv, bias, k_cache, v_cache, layer, t0, scale=cfg.attn_scale, k_prompt_LBPHTd=k_prompt,
-                v_prompt_LBPHTd=v_prompt, visible=visible, qk_norm=norms)
+                qkv, stacked_small["qkv_bias"], k_cache, v_cache, layer, t0, scale=cfg.attn_scale,
+                k_prompt_LBPHTd=k_prompt, v_prompt_LBPHTd=v_prompt, visible=visible, qk_norm=stacked_small["qk_norm"])
         delta = self.temporal_out(o.reshape(B, C, P, D))
         if cfg.ffn_impl != "pallas":  # (norm_impl="pallas": the residual sum and its norm in one kernel)
             x_BCPD, normed = self._norm(self.ffn_norm, x_BCPD, True, residual=delta)
