@@ -20,6 +20,14 @@ def _inputs(cfg, B=2, seed=0):
             rng.normal(size=(B, cfg.T, cfg.num_joints)).astype(np.float32))
 
 
+def _loss_and_grads(params, cfg, v, a, j, key=4):
+    """loss_fn's (loss, gradients) for ``cfg`` on one batch (contact targets: the video tokens + 3)."""
+    from chronodreamer_jax.model import loss_fn
+
+    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
+    return jax.value_and_grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(key))[0])(params)
+
+
 @pytest.fixture(scope="module")
 def params():
     return init(jax.random.key(0), CFG)
@@ -167,11 +175,8 @@ def test_attention_implementations_agree(params):
 
 @pytest.mark.parametrize("policy", ["nothing", "dots", "attention"])
 def test_remat_policies_give_the_same_gradients(params, policy):
-    from chronodreamer_jax.model import loss_fn
-
     v, a, j = _inputs(CFG)
-    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
-    grad = lambda cfg: jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    grad = lambda cfg: _loss_and_grads(params, cfg, v, a, j)[1]  # noqa: E731
     ref, got = grad(CFG), grad(CFG.replace(remat=True, remat_policy=policy))
     for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
         np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)  # fp32 reassociation
@@ -179,11 +184,8 @@ def test_remat_policies_give_the_same_gradients(params, policy):
 
 
 def test_reduce_temporal_attention_has_the_same_gradients(params):
-    from chronodreamer_jax.model import loss_fn
-
     v, a, j = _inputs(CFG)
-    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
-    grad = lambda cfg: jax.grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
+    grad = lambda cfg: _loss_and_grads(params, cfg, v, a, j)[1]  # noqa: E731
     for r, g in zip(jax.tree_util.tree_leaves(grad(CFG)),
                     jax.tree_util.tree_leaves(grad(CFG.replace(temporal_attn_impl="reduce")))):
         np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
@@ -254,11 +256,8 @@ def test_mgpu_attention_pads_heads_and_masks_padded_keys(q_len, k_len, d):
 def test_mgpu_spatial_attention_is_for_decoding_only(params):
     """``spatial_attn_impl="mgpu"`` (forward-only kernel): training and the full-sequence apply run
     "auto" (the same loss and gradients as the default here), and the temporal axis refuses it."""
-    from chronodreamer_jax.model import loss_fn
-
     v, a, j = _inputs(CFG, seed=7)
-    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
-    grad = lambda cfg: jax.value_and_grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(2))[0])(params)  # noqa: E731
+    grad = lambda cfg: _loss_and_grads(params, cfg, v, a, j, key=2)  # noqa: E731
     (ref_loss, ref), (got_loss, got) = grad(CFG), grad(CFG.replace(spatial_attn_impl="mgpu"))
     np.testing.assert_allclose(got_loss, ref_loss, rtol=1e-6)
     for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
@@ -563,14 +562,10 @@ def test_lean_gelu_matches_the_exact_gelu_in_value_and_gradient():
 
 
 def test_lean_activations_give_the_same_loss_and_gradients(params):
-    from chronodreamer_jax.model import loss_fn
-
     v, a, j = _inputs(CFG)
-    batch = {"video_tokens": v, "contact_tokens": (v + 3) % CFG.vocab_size, "actions": a, "joints": j}
     lean = CFG.replace(lean_activations=True)
     assert jax.tree_util.tree_structure(init(jax.random.key(0), lean)) == jax.tree_util.tree_structure(params)
-    f = lambda cfg: jax.value_and_grad(lambda p: loss_fn(p, cfg, batch, jax.random.key(4))[0])(params)  # noqa: E731
-    (l_ref, g_ref), (l_got, g_got) = f(CFG), f(lean)
+    (l_ref, g_ref), (l_got, g_got) = _loss_and_grads(params, CFG, v, a, j), _loss_and_grads(params, lean, v, a, j)
     np.testing.assert_allclose(float(l_got), float(l_ref), rtol=1e-5)
     for r, g in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_got)):
         np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
