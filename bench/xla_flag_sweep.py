@@ -10,8 +10,10 @@ the environment's ``XLA_FLAGS``. A ``--wm LABEL=field:value,...`` variant replac
 a ``--rollout LABEL=keyword:value,...`` variant passes keywords to the plan workload's ``make_rollout``
 (e.g. ``args=weights_as_arguments:true``). A ``--tree LABEL=DIR`` variant imports ``chronodreamer_jax`` from
 ``DIR`` instead (the rows' "package" says which was imported; e.g. an older commit's package, ``git archive REV chronodreamer_jax | tar -x -C
-DIR``), with no extra flags. The baseline ("base", nothing added) runs first and again last, so
-that drift of the machine over the sweep shows in the table.
+DIR``). Options given the same label make one variant, e.g. a config field with the flag it needs:
+``--wm 'lt=gelu:tanh' --variant 'lt=--xla_gpu_enable_cublaslt=true'``. The baseline ("base",
+nothing added) runs first and again last, so that drift of the machine over the sweep shows in the
+table.
 
 Workloads (paper configs, random weights: the speed does not depend on them):
 
@@ -151,13 +153,17 @@ def print_table(rows: list) -> None:
 
 
 def sweep(args) -> dict:
-    # (label, XLA flags, tree, world-model overrides, make_rollout keywords)
-    variants = ([("base", "", None, None, None)]
-                + [(lbl, "", path, None, None) for lbl, path in parse_pairs(args.tree, "tree")]
-                + [(lbl, "", None, parse_overrides(spec), None) for lbl, spec in parse_pairs(args.wm, "wm")]
-                + [(lbl, "", None, None, parse_overrides(spec, "rollout"))
-                   for lbl, spec in parse_pairs(args.rollout, "rollout")]
-                + [(lbl, flags, None, None, None) for lbl, flags in parse_pairs(args.variant, "variant")])
+    # (label, XLA flags, tree, world-model overrides, make_rollout keywords). One label given to
+    # several options is one variant with all of them (e.g. a config field that only pays with a
+    # flag: --wm 'lt=gelu:tanh' --variant 'lt=--xla_gpu_enable_cublaslt=true').
+    merged = {}
+    for slot, pairs in ((2, [(lbl, path) for lbl, path in parse_pairs(args.tree, "tree")]),
+                        (3, [(lbl, parse_overrides(spec)) for lbl, spec in parse_pairs(args.wm, "wm")]),
+                        (4, [(lbl, parse_overrides(spec, "rollout")) for lbl, spec in parse_pairs(args.rollout, "rollout")]),
+                        (1, parse_pairs(args.variant, "variant"))):
+        for label, value in pairs:
+            merged.setdefault(label, [label, "", None, None, None])[slot] = value
+    variants = [("base", "", None, None, None)] + [tuple(v) for v in merged.values()]
     if args.rollout and args.workload != "plan":
         raise SystemExit("--rollout: make_rollout keywords apply to --workload plan only")
     for label, _, path, _, _ in variants:

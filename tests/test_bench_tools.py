@@ -266,14 +266,18 @@ def test_xla_flag_sweep_runs_each_variant_in_its_own_process(tmp_path):
         main(["--tree", f"old={tmp_path}", "--smoke"])
     result = main(["--workload", "generate", "--smoke", "--repeats", "1", "--no-base-again",
                    "--wm", "g2=decode_frame_groups:2", "--variant", "bogus=--xla_no_such_flag_anywhere=1",
+                   "--wm", "both=decode_frame_groups:2", "--variant", "both=--xla_no_such_flag_anywhere=1",
                    "--out", str(tmp_path)])
     rows = {r["label"]: r for r in result["rows"]}
     assert rows["base"]["status"] == "ok" and rows["base"]["ms"] > 0 and rows["base"]["package"] == "."
     assert rows["g2"]["status"] == "ok" and rows["g2"]["token_agreement"] == 1.0 and rows["g2"]["vs_base"] > 0
     assert rows["g2"]["wm_overrides"] == {"decode_frame_groups": 2}
     assert rows["bogus"]["status"].startswith("failed") and "xla_no_such_flag_anywhere" in rows["bogus"]["status"]
+    # one label on --wm and --variant: one row with the fields and the flags (which fail it)
+    assert rows["both"]["wm_overrides"] == {"decode_frame_groups": 2}
+    assert rows["both"]["xla_flags"] == "--xla_no_such_flag_anywhere=1" and rows["both"]["status"].startswith("failed")
     with open(tmp_path / "sweep.json") as f:
-        assert [r["label"] for r in json.load(f)["rows"]] == ["base", "g2", "bogus"]
+        assert [r["label"] for r in json.load(f)["rows"]] == ["base", "g2", "both", "bogus"]
 
 
 def test_xla_flag_sweep_passes_make_rollout_keywords_to_the_plan_workload(tmp_path):
