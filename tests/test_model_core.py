@@ -561,6 +561,38 @@ def test_lean_gelu_matches_the_exact_gelu_in_value_and_gradient():
     assert tr.lean_gelu(x.astype(jnp.bfloat16)).dtype == jnp.bfloat16
 
 
+def test_tanh_gelu_is_close_to_the_exact_model_and_traces_the_epilogue_form(params):
+    """``gelu="tanh"``: outputs and loss gradients within the approximation's size of the erf
+    model's (fp32, the same params), no erf left in its jaxpr and the tanh of the pattern cuBLASLt's
+    rewrite matches (x * 0.5 * (1 + tanh(c (x + 0.044715 x^3))), in the GEMM's dtype); bad values
+    and the Pallas FFN (erf only) are refused."""
+    cfg = CFG.replace(gelu="tanh")
+    v, a, j = _inputs(CFG, seed=3)
+    ref, got = (apply(params, c, v, a, j, train=False) for c in (CFG, cfg))
+    for name in ref:
+        diff = float(np.max(np.abs(np.asarray(got[name]) - np.asarray(ref[name]))))
+        assert 0 < diff < 5e-3, (name, diff)  # a different function, close to the exact one
+    (loss_ref, g_ref), (loss_got, g_got) = (_loss_and_grads(params, c, v, a, j) for c in (CFG, cfg))
+    assert abs(float(loss_got) - float(loss_ref)) < 1e-3 * abs(float(loss_ref))
+    for g, r in zip(jax.tree_util.tree_leaves(g_got), jax.tree_util.tree_leaves(g_ref)):
+        g, r = np.asarray(g), np.asarray(r)
+        assert np.linalg.norm(g - r) <= 0.02 * np.linalg.norm(r) + 1e-6, (np.linalg.norm(g - r), np.linalg.norm(r))
+    jaxpr = lambda c: str(jax.make_jaxpr(lambda p: apply(p, c, v, a, j, train=False))(params))  # noqa: E731
+    assert "erf" in jaxpr(CFG) and "erf" not in jaxpr(cfg) and "tanh" in jaxpr(cfg)
+    bf16 = CFG.replace(gelu="tanh", dtype="bfloat16")
+    block = tr.STBlock(bf16)
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(1, bf16.T, bf16.S + 1, bf16.d_model)), jnp.float32)
+    bp = block.init(jax.random.key(2), x)
+    ffn_jaxpr = str(jax.make_jaxpr(lambda p: block.apply(p, x, False, method=tr.STBlock._ffn))(bp))
+    # the whole GELU in bf16, the dot's dtype (cuBLASLt's rewrite matches no convert in between)
+    gelu_lines = [ln for ln in ffn_jaxpr.splitlines() if " = tanh " in ln or " = integer_pow[y=3] " in ln]
+    assert len(gelu_lines) == 2 and all(ln.split(":", 1)[1].startswith("bf16[") for ln in gelu_lines), gelu_lines
+    with pytest.raises(ValueError, match="gelu must be one of"):
+        CFG.replace(gelu="relu")
+    with pytest.raises(ValueError, match="needs gelu='erf'"):
+        CFG.replace(gelu="tanh", ffn_impl="pallas")
+
+
 def test_lean_activations_give_the_same_loss_and_gradients(params):
     v, a, j = _inputs(CFG)
     lean = CFG.replace(lean_activations=True)

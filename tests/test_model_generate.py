@@ -213,6 +213,31 @@ def test_lower_generate_compiles_the_program_that_generate_then_runs(params, cap
         lower_generate(params, CFG, v, j, a[:, :3], jax.random.key(0), num_frames=2)
 
 
+def test_tanh_gelu_models_decode_with_the_gemm_epilogue_options(params, monkeypatch, caplog):
+    """``decode_compiler_options``: the cuBLASLt-epilogue options for a tanh-GELU model on a CUDA
+    GPU only; ``generate`` then compiles that model with them. Here on the CPU with the GPU check
+    patched: the CPU compiler ignores GPU options, so the tokens are those of the plain program."""
+    import importlib
+
+    from chronodreamer_jax.model import GPU_GEMM_EPILOGUES, decode_compiler_options
+
+    gen = importlib.import_module("chronodreamer_jax.model.generate")  # the module (the package exports the function)
+
+    tanh = CFG.replace(gelu="tanh")
+    assert decode_compiler_options(CFG) == decode_compiler_options(tanh) == {}  # the CPU
+    v, j, a = _prompt(CFG, B=2, Th=2, Tf=2, seed=8)
+    kw = dict(num_frames=2, maskgit_steps=2, temperature=0.0)
+    plain = generate(params, tanh, v, j, a, jax.random.key(3), **kw)
+    monkeypatch.setattr(gen, "on_cuda_gpu", lambda: True)
+    assert decode_compiler_options(tanh) == GPU_GEMM_EPILOGUES and decode_compiler_options(CFG) == {}
+    assert gen._generate_program(tanh) is gen._generate_with_epilogues and gen._generate_program(CFG) is gen._generate_jit
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        got = generate(params, tanh, v, j, a, jax.random.key(3), **kw)
+    assert caplog.text.count("Finished XLA compilation of jit(_generate)") == 1  # its own program
+    for name in ("video_tokens", "contact_tokens", "joints"):
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(plain[name]))
+
+
 def test_cast_matmul_params_is_bit_exact_in_bf16():
     from chronodreamer_jax.model import apply
     from chronodreamer_jax.model.generate import cast_matmul_params

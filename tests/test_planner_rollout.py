@@ -154,6 +154,28 @@ def test_rollout_compiler_options_reach_its_compile():
         bad(*args)
 
 
+def test_rollout_compiles_with_the_world_models_decoding_options(monkeypatch):
+    """make_rollout adds the world model's own options (``wm.decode_compiler_options``: the GEMM
+    epilogues of a tanh-GELU model on a CUDA GPU) to its compile: a bad one there names itself at
+    the first call; the epilogue set on the CPU (which ignores it) gives the plain splats."""
+    import pytest
+
+    from chronodreamer_jax.planner import rollout as rollout_mod
+
+    models = _models()
+    plain, encode_history = make_rollout(models, num_frames=2, unmask_mode="greedy", decode_rgb=False)
+    rng = np.random.default_rng(5)
+    args = (jax.random.PRNGKey(1), encode_history(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)),
+            jnp.zeros((2, 4)), jnp.zeros((2, 3)), jnp.asarray(rng.uniform(-1, 1, (2, 2, 3)), jnp.float32))
+    monkeypatch.setattr(rollout_mod.wm, "decode_compiler_options", lambda cfg: dict(wm.GPU_GEMM_EPILOGUES))
+    epilogues, _ = make_rollout(models, num_frames=2, unmask_mode="greedy", decode_rgb=False)
+    np.testing.assert_array_equal(np.asarray(epilogues(*args)[1]), np.asarray(plain(*args)[1]))
+    monkeypatch.setattr(rollout_mod.wm, "decode_compiler_options", lambda cfg: {"xla_gpu_enable_cublaslt_typo": True})
+    bad, _ = make_rollout(models, num_frames=2, unmask_mode="greedy", decode_rgb=False)
+    with pytest.raises(Exception, match="xla_gpu_enable_cublaslt_typo"):
+        bad(*args)
+
+
 def test_rollout_with_the_weights_as_arguments_equals_the_baked_one():
     """``weights_as_arguments=True``: the same outputs as the default (weights baked in as
     constants); the compiled program takes the parameters as arguments (no weight constants), so

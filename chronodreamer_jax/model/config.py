@@ -19,6 +19,7 @@ FFN_IMPLS = ("xla", "pallas")  # WorldModelConfig.ffn_impl
 NORM_IMPLS = ("xla", "pallas")  # WorldModelConfig.norm_impl
 SPATIAL_QKV_IMPLS = ("xla", "pallas")  # WorldModelConfig.spatial_qkv_impl
 SCAN_WEIGHTS = ("xs", "indexed")  # WorldModelConfig.scan_weights
+GELUS = ("erf", "tanh")  # WorldModelConfig.gelu
 # remat_policy name -> jax.checkpoint_policies attribute ("attention": the model's own policy,
 # transformer.save_attention_outputs).
 REMAT_POLICIES = {"nothing": "nothing_saveable", "dots": "dots_with_no_batch_dims_saveable",
@@ -142,9 +143,18 @@ class WorldModelConfig:
     # inputs; lax.scan with an unroll of u reshapes them to (L / u, u, ...) and slices them per
     # layer, and on a GPU each slice is a copy (thirty-eighth session: six weight copies per
     # layer-pass in an H100 rollout's HLO, 5.8 ms of kernels in an H200 profile). "indexed": closed over
-    # and taken by one dynamic index along the layer axis, the form XLA's Triton GEMM can read in
-    # place. The same results (tested); unmeasured on a GPU.
+    # and taken by one dynamic index along the layer axis. The same results (tested). On an H100
+    # (thirty-ninth session) XLA still copies the weights out, as one multi-output slice fusion
+    # per layer-iteration instead of one per matrix: the planning step 135.0 -> 134.4 ms (rollout
+    # 129.9 -> 127.7; base again 138.5), generate 154.1 -> 157.1 ms (base again 154.8). Opt-in.
     scan_weights: str = "xs"
+    # The FFN's GELU: "erf" (the exact form, the paper's; in float32, rounded to the compute
+    # dtype) or "tanh" (the tanh approximation, computed in the GEMM's dtype; the two differ by at
+    # most 4.7e-4, near x = 2.7, where a bf16 step is 0.016). "tanh" is the form XLA's cuBLASLt rewrite takes into
+    # the GEMM as its GELU epilogue when cuBLASLt is on (XLA_FLAGS=--xla_gpu_enable_cublaslt=true):
+    # one kernel fewer per layer-pass. A numerical change: weights trained with one form run with
+    # the other only approximately. Default "erf" in both presets.
+    gelu: str = "erf"
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3
     # more compute) or "dots" (keep the outputs of the weight matmuls, i.e. dots without batch
@@ -276,6 +286,10 @@ class WorldModelConfig:
             bad("spatial_qkv_impl='pallas' fuses the QK-norms: it needs qk_norm=True")
         if self.scan_weights not in SCAN_WEIGHTS:
             bad(f"scan_weights must be one of {SCAN_WEIGHTS}, got {self.scan_weights!r}")
+        if self.gelu not in GELUS:
+            bad(f"gelu must be one of {GELUS}, got {self.gelu!r}")
+        if self.gelu == "tanh" and self.ffn_impl == "pallas":
+            bad("ffn_impl='pallas' evaluates the erf GELU: it needs gelu='erf'")
         if type(self.scan_unroll) is not int or not 0 <= self.scan_unroll <= self.num_layers:
             bad(f"scan_unroll must be an int in [0, num_layers={self.num_layers}] (0: auto), got {self.scan_unroll!r}")
         if not isinstance(self.decode_frame_groups, int) or self.decode_frame_groups < 0:

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from chronodreamer_jax import on_cuda_gpu
 from chronodreamer_jax.model import transformer as tr
 from chronodreamer_jax.model.config import WorldModelConfig
 from chronodreamer_jax.model.maskgit import keep_copy_within_margin
@@ -208,8 +209,25 @@ def _frame_outputs(outputs):
     return outputs["video_logits"][:, 0], outputs["contact_logits"][:, 0], outputs["joints"][:, 0]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_frames", "maskgit_steps", "temperature",
-                                             "unmask_mode", "cached", "return_logits", "shared_prompt"))
+# XLA options under which a tanh-GELU model's GELU (WorldModelConfig.gelu="tanh") and biases run
+# inside the GEMMs: cuBLASLt on (its GELU and bias epilogues), XLA's Triton GEMMs off (a dot that
+# XLA gives to a Triton kernel never reaches the cuBLASLt rewrite). GPU options only: the CPU
+# compiler accepts and ignores them. On an H200 (thirty-ninth session) the planning step went 132.6
+# -> 126.4 ms with the tanh GELU and both options; the options with the erf GELU 133.3, Triton off
+# alone 133.8, cuBLASLt alone 131.6 and the tanh GELU alone 130.0 (base 130.3-131.5, other call).
+GPU_GEMM_EPILOGUES = {"xla_gpu_enable_cublaslt": True, "xla_gpu_enable_triton_gemm": False}
+
+
+def decode_compiler_options(cfg: WorldModelConfig) -> dict:
+    """XLA options for a decoding program (``generate``, the planner's rollout) of ``cfg``'s model:
+    :data:`GPU_GEMM_EPILOGUES` for a tanh-GELU model on a CUDA GPU, none otherwise."""
+    return dict(GPU_GEMM_EPILOGUES) if cfg.gelu == "tanh" and on_cuda_gpu() else {}
+
+
+_GENERATE_STATIC = ("cfg", "num_frames", "maskgit_steps", "temperature", "unmask_mode", "cached", "return_logits",
+                    "shared_prompt")
+
+
 def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, prompt_contact_BHS, *, cfg,
               num_frames, maskgit_steps, temperature, unmask_mode, cached, return_logits, shared_prompt=False):
     B, Th, S = prompt_video_BHS.shape
@@ -380,6 +398,17 @@ def _generate(params, prompt_video_BHS, prompt_joints_BHJ, actions_BTA, key, pro
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outs)  # (Tf, B, ...) -> (B, Tf, ...)
 
 
+# Compiler options are fixed per jit object: a second one for the programs that take them. (Both
+# keep the function's name, "jit(_generate)", which logs and profiles look for.)
+_generate_jit = jax.jit(_generate, static_argnames=_GENERATE_STATIC)
+_generate_with_epilogues = jax.jit(_generate, static_argnames=_GENERATE_STATIC, compiler_options=GPU_GEMM_EPILOGUES)
+
+
+def _generate_program(cfg: WorldModelConfig):
+    """The jitted ``_generate`` to run for ``cfg``: with :func:`decode_compiler_options`, if any."""
+    return _generate_with_epilogues if decode_compiler_options(cfg) else _generate_jit
+
+
 def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
              maskgit_steps: int = 2, temperature: float = 0.0, unmask_mode: str = "random",
              cached: bool = True, return_logits: bool = False, prompt_contact=None, shared_prompt="auto"):
@@ -413,7 +442,7 @@ def generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions
     args, kwargs = _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames,
                                        maskgit_steps, temperature, unmask_mode, cached, return_logits,
                                        prompt_contact, shared_prompt)
-    return _generate(*args, **kwargs)
+    return _generate_program(cfg)(*args, **kwargs)
 
 
 def lower_generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, actions, key, *, num_frames: int,
@@ -427,7 +456,7 @@ def lower_generate(params, cfg: WorldModelConfig, prompt_video, prompt_joints, a
     args, kwargs = _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames,
                                        maskgit_steps, temperature, unmask_mode, cached, return_logits,
                                        prompt_contact, shared_prompt)
-    return _generate.lower(*args, **kwargs)
+    return _generate_program(cfg).lower(*args, **kwargs)
 
 
 def _generate_arguments(params, cfg, prompt_video, prompt_joints, actions, key, num_frames, maskgit_steps,

@@ -78,7 +78,8 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     the contact and oracle judges never look at the predicted RGB, and its decoding is half of the
     tokenizer's share of the call (the VLM judge needs it: see ``judge_needs_rgb``).
     ``compiler_options``: XLA options for the rollout's compile only (``jax.jit``'s), e.g.
-    :data:`GPU_COMMAND_BUFFERS`; an unknown option or value raises at the first call.
+    :data:`GPU_COMMAND_BUFFERS`, added to the world model's own (``wm.decode_compiler_options``);
+    an unknown option or value raises at the first call.
 
     ``weights_as_arguments``: pass the two models' parameters to the compiled program as arguments
     instead of baking them in as constants (the default). The same outputs; the program then serves
@@ -87,6 +88,9 @@ def make_rollout(models: RolloutModels, *, num_frames: int, maskgit_steps: int =
     weight copies (``memcpy32_post``, ~3,300 per call) stay, since they are the scan's slices of
     the stacked weights, constants or not (docs/benchmarks.md, thirty-sixth session)."""
     cfg = models.wm_cfg
+    # The world model's own decoding options first (wm.decode_compiler_options: the GEMM epilogues
+    # of a tanh-GELU model on a CUDA GPU); the caller's override them.
+    compiler_options = {**wm.decode_compiler_options(cfg), **(compiler_options or {})} or None
     side = int(round(cfg.S ** 0.5))
     if side * side != cfg.S:
         raise ValueError(f"world model S={cfg.S} is not a square token grid")
