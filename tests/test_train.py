@@ -202,6 +202,11 @@ def test_paper_training_config_uses_lean_activations_and_the_cpu_configs_do_not(
     for name in ("demo", "tiny"):
         assert not train_mod.build_model_config(train_mod.build_config(name)).lean_activations
     assert not train_mod.build_model_config(train_mod.build_config("paper", ["model.lean_activations=false"])).lean_activations
+    # the GELU form is a training choice too (the erf default; "tanh" for cuBLASLt's epilogue)
+    assert paper.gelu == "erf"
+    assert train_mod.build_model_config(train_mod.build_config("demo", ["model.gelu=tanh"])).gelu == "tanh"
+    with pytest.raises(ValueError, match="gelu must be one of"):
+        train_mod.build_model_config(train_mod.build_config("demo", ["model.gelu=relu"]))
 
 
 def _adamw_reference(params, grads, optim, total_steps):

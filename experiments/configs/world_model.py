@@ -38,7 +38,7 @@ _MODEL_FIELDS_NONE = {
     "contact_input": None, "copy_prior": None, "copy_gate_init": None, "copy_neighbours": None,
     "factor_sizes": None, "copy_offsets": None, "copy_context": None,
     "copy_steps": None, "next_frame_prob": None, "step_prior": None, "step_prior_hidden": None,
-    "step_prior_weight": None, "copy_margin": None, "contact_copy_margin": None,
+    "step_prior_weight": None, "copy_margin": None, "contact_copy_margin": None, "gelu": None,
 }
 
 PAPER = {
