@@ -148,12 +148,13 @@ class WorldModelConfig:
     # per layer-iteration instead of one per matrix: the planning step 135.0 -> 134.4 ms (rollout
     # 129.9 -> 127.7; base again 138.5), generate 154.1 -> 157.1 ms (base again 154.8). Opt-in.
     scan_weights: str = "xs"
-    # The FFN's GELU: "erf" (the exact form, the paper's; in float32, rounded to the compute
-    # dtype) or "tanh" (the tanh approximation, computed in the GEMM's dtype; the two differ by at
-    # most 4.7e-4, near x = 2.7, where a bf16 step is 0.016). "tanh" is the form XLA's cuBLASLt rewrite takes into
-    # the GEMM as its GELU epilogue when cuBLASLt is on (XLA_FLAGS=--xla_gpu_enable_cublaslt=true):
-    # one kernel fewer per layer-pass. A numerical change: weights trained with one form run with
-    # the other only approximately. Default "erf" in both presets.
+    # The FFN's GELU: "erf" (the exact form, PyTorch's and the peer's default) or "tanh" (the
+    # tanh approximation, computed in the GEMM's dtype; the two differ by at most 4.7e-4, near x = 2.7, where a bf16 step is 0.016). "tanh" is the form
+    # that XLA's cuBLASLt rewrite takes into the GEMM as its epilogue, bias add included: on a CUDA
+    # GPU, generate and the planner's rollout compile such a model with cuBLASLt on and Triton
+    # GEMMs off (generate.decode_compiler_options; measured there). Another function: a model
+    # decodes exactly with the GELU it was trained with. Under lean_activations the tanh GELU keeps
+    # autodiff's residuals (the custom VJP is the erf one's). Default "erf" in both presets.
     gelu: str = "erf"
     remat: bool = False  # rematerialize each block in the backward pass (less memory, more compute)
     # What a remat block keeps for the backward pass: "nothing" (recompute the whole block, ~1/3

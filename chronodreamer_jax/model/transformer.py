@@ -1069,7 +1069,7 @@ class STBlock(nn.Module):
             out = pallas_fused_ffn(x_BTPD.reshape(-1, shape[-1]), norm["scale"], norm["bias"], w_in["kernel"],
                                    w_in["bias"], w_out["kernel"], w_out["bias"])
             return out.reshape(shape)
-        if self.cfg.gelu == "tanh":  # in the GEMM's dtype, the form XLA's cuBLASLt rewrite fuses (config)
+        if self.cfg.gelu == "tanh":  # in the GEMM's dtype throughout: the pattern cuBLASLt's rewrite fuses
             gelu = functools.partial(jax.nn.gelu, approximate=True)
         else:
             gelu = lean_gelu if self.cfg.lean_activations else functools.partial(nn.gelu, approximate=False)
