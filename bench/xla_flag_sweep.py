@@ -24,6 +24,11 @@ Workloads (paper configs, random weights: the speed does not depend on them):
 - ``train``: the train step (forward, backward, AdamW) at ``--train-batch``, lean activations,
   rematerialised with ``remat_policy="attention"`` (the paper training config's).
 
+``--compile-cache DIR`` shares jax's persistent compilation cache among the children: the baseline
+run again (and any program a sweep before it compiled on the same machine) is loaded instead of
+compiled, ~45 s less per such row at the paper config, and runs the very kernels of the first
+run (XLA's autotuning choices included), so that its row shows only the machine's drift.
+
 Every variant's outputs are compared with the baseline's: the largest splat difference (plan), the
 share of equal tokens (generate), the loss (train). Prints a table after each variant and writes
 ``sweep.json`` into ``--out`` after each variant, so a call cut off by its time limit keeps the rows
@@ -197,6 +202,9 @@ def _run_variants(args, variants: list, result: dict, scratch: str, env_flags: s
         cmd += ["--child-wm", json.dumps(overrides)] if overrides else []
         cmd += ["--child-rollout", json.dumps(rollout_kwargs)] if rollout_kwargs else []
         env = dict(os.environ, XLA_FLAGS=" ".join(f for f in (env_flags, flags) if f))
+        if args.compile_cache:  # jax's persistent cache: keyed by the program, the flags and the options
+            env.update(JAX_COMPILATION_CACHE_DIR=os.path.abspath(args.compile_cache),
+                       JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
         timeout = args.child_timeout_s if left is None else max(1.0, min(args.child_timeout_s, left - 5))
         print(f"\n== {label}: XLA_FLAGS={env['XLA_FLAGS']!r}{f' tree={tree}' if tree else ''}"
               f"{f' world model {overrides}' if overrides else ''}"
@@ -251,6 +259,11 @@ def main(argv=None):
     p.add_argument("--until-s", type=float, default=None,
                    help="start no variant after this many seconds (less --min-left-s); cut a running one there")
     p.add_argument("--min-left-s", type=float, default=45.0)
+    p.add_argument("--compile-cache", default=None,
+                   help="a directory for jax's persistent compilation cache, shared by the children: a "
+                        "program compiled before (the baseline run again, or in an earlier sweep on this "
+                        "machine) is loaded, not compiled (its compile_s is then the load), and runs the "
+                        "same kernels, autotuning included")
     p.add_argument("--smoke", action="store_true", help="tiny shapes: a CPU check of the script")
     p.add_argument("--out", default=None)
     p.add_argument("--child", choices=WORKLOADS, default=None, help=argparse.SUPPRESS)

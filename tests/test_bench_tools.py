@@ -280,6 +280,22 @@ def test_xla_flag_sweep_runs_each_variant_in_its_own_process(tmp_path):
         assert [r["label"] for r in json.load(f)["rows"]] == ["base", "g2", "both", "bogus"]
 
 
+def test_xla_flag_sweep_shares_a_compilation_cache_among_its_children(tmp_path):
+    """``--compile-cache DIR``: the children write jax's persistent cache there; the baseline run
+    again finds its program (no new entry, the same tokens), and so does a second sweep."""
+    from bench.xla_flag_sweep import main
+
+    cache = tmp_path / "cache"
+    argv = ["--workload", "generate", "--smoke", "--repeats", "1", "--compile-cache", str(cache)]
+    first = main(argv + ["--out", str(tmp_path / "a")])
+    assert [r["status"] for r in first["rows"]] == ["ok", "ok"], first["rows"]
+    assert first["rows"][1]["token_agreement"] == 1.0
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries, "no cache entries written"
+    second = main(argv + ["--no-base-again", "--out", str(tmp_path / "b")])
+    assert second["rows"][0]["status"] == "ok" and sorted(p.name for p in cache.iterdir()) == entries
+
+
 def test_xla_flag_sweep_passes_make_rollout_keywords_to_the_plan_workload(tmp_path):
     """``--rollout LABEL=keyword:value``: the plan workload's rollout built with the weights as
     arguments gives the baseline's splats (difference 0); other workloads refuse the option."""
